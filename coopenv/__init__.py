@@ -1,0 +1,1 @@
+"""coopenv: the cooperative-perception environment and its command line."""

@@ -1,0 +1,1 @@
+"""Cooperative LiDAR perception: geometry, boxes and AP evaluation; the detector builds on these."""

@@ -1,0 +1,308 @@
+"""Detection quality: average precision the way the cooperative-perception field reports it, and the
+per-frame measures (precision, recall, F1) the environment rewards on.
+
+Matching follows OpenCOOD's ``eval_utils``: within a frame and a class, detections in descending score
+order each take the *remaining* ground-truth box of highest rotated BEV IoU; the detection is a true
+positive when that IoU is at least the threshold (the box is then used up), otherwise a false positive.
+AP is VOC2010 all-point interpolation. ``sort="global"`` ranks all detections of a class by score before
+accumulating (the standard VOC way); ``sort="frame"`` concatenates frames in the order they were added,
+each in score order, which is OpenCOOD's default and the OPV2V paper's numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from perception.boxes import _bev_iou_pairs, as_box_tensor
+
+__all__ = ["APEvaluator", "FrameQuality", "frame_quality", "voc_ap", "format_ap_table"]
+
+_PADDED_ELEMENTS = 1 << 22
+
+
+def voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
+    """VOC2010 all-point AP: precision made monotone from the right, summed over the recall steps."""
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    steps = np.flatnonzero(mrec[1:] != mrec[:-1]) + 1
+    return float(np.sum((mrec[steps] - mrec[steps - 1]) * mpre[steps]))
+
+
+@dataclass(frozen=True)
+class _Frame:
+    pred_boxes: np.ndarray  # (D, 7), in descending score order
+    pred_scores: np.ndarray  # (D,)
+    pred_labels: np.ndarray  # (D,) int64
+    gt_boxes: np.ndarray  # (G, 7)
+    gt_labels: np.ndarray  # (G,) int64
+
+
+def _validated_frame(pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels) -> _Frame:
+    boxes = as_box_tensor(pred_boxes, "pred_boxes", torch.float64).cpu().numpy()
+    gts = as_box_tensor(gt_boxes, "gt_boxes", torch.float64).cpu().numpy()
+    scores = _vector(pred_scores, "pred_scores", len(boxes), np.float64)
+    if not np.all(np.isfinite(scores)):
+        raise ValueError("pred_scores contains NaN or infinite values")
+    plabels = np.zeros(len(boxes), np.int64) if pred_labels is None else _labels(pred_labels, "pred_labels",
+                                                                               len(boxes))
+    glabels = np.zeros(len(gts), np.int64) if gt_labels is None else _labels(gt_labels, "gt_labels", len(gts))
+    order = np.argsort(-scores, kind="stable")
+    return _Frame(boxes[order], scores[order], plabels[order], gts, glabels)
+
+
+def _vector(value, name: str, length: int, dtype) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        array = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric array") from error
+    if array.size == 0 and length == 0:
+        return array.reshape(0)
+    if array.shape != (length,):
+        raise ValueError(f"{name} must have shape ({length},), got {array.shape}")
+    return array
+
+
+def _labels(value, name: str, length: int) -> np.ndarray:
+    array = _vector(value, name, length, np.float64)
+    if not np.all(np.isfinite(array)) or np.any(array != np.round(array)) or np.any(array < 0):
+        raise ValueError(f"{name} must hold non-negative integer class ids")
+    return array.astype(np.int64)
+
+
+def _check_threshold(value: float, name: str) -> float:
+    value = float(value)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"{name} must be in (0, 1], got {value}")
+    return value
+
+
+def _greedy_match(iou: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """True positives of a batch of padded frames.
+
+    ``iou`` is (F, D, G), G >= 1: IoU of each frame's D score-sorted detections with its G ground-truth
+    boxes, -1 where a pair may not match (padding, another class). ``thresholds`` is (T, F, D). Returns
+    (T, F, D) booleans. Frames and thresholds are matched at once; the loop runs over the detection rank.
+    """
+    available = np.ones((thresholds.shape[0], iou.shape[0], iou.shape[2]), dtype=bool)
+    tp = np.zeros(thresholds.shape, dtype=bool)
+    for rank in range(iou.shape[1]):
+        candidate = np.where(available, iou[None, :, rank, :], -1.0)  # (T, F, G)
+        best = candidate.argmax(axis=2)
+        best_iou = np.take_along_axis(candidate, best[..., None], axis=2)[..., 0]
+        hit = best_iou >= thresholds[:, :, rank]
+        tp[:, :, rank] = hit
+        t_index, f_index = np.nonzero(hit)
+        available[t_index, f_index, best[t_index, f_index]] = False
+    return tp
+
+
+def _match_frames(frames: Sequence[_Frame], thresholds_of: Mapping[int, np.ndarray], n_thresholds: int
+                  ) -> list[np.ndarray]:
+    """Per frame, a (T, D) array of true positives; slots past a class's own thresholds are never true.
+
+    Frames are grouped by size into padded chunks; each chunk's IoU comes from one batched call."""
+    results: list[np.ndarray] = [np.zeros((n_thresholds, len(f.pred_scores)), dtype=bool) for f in frames]
+    by_size = sorted((i for i, f in enumerate(frames) if len(f.pred_scores) and len(f.gt_labels)),
+                     key=lambda i: (len(frames[i].pred_scores), len(frames[i].gt_labels)))
+    start = 0
+    while start < len(by_size):
+        stop = start + 1
+        depth = len(frames[by_size[start]].pred_scores)
+        width = len(frames[by_size[start]].gt_labels)
+        while stop < len(by_size):
+            f = frames[by_size[stop]]
+            d, w = max(depth, len(f.pred_scores)), max(width, len(f.gt_labels))
+            if (stop - start + 1) * d * w > _PADDED_ELEMENTS:
+                break
+            depth, width, stop = d, w, stop + 1
+        chunk = [frames[i] for i in by_size[start:stop]]
+        tp = _match_chunk(chunk, depth, width, thresholds_of, n_thresholds)
+        for k, i in enumerate(by_size[start:stop]):
+            results[i] = tp[:, k, :len(frames[i].pred_scores)]
+        start = stop
+    return results
+
+
+def _match_chunk(chunk: Sequence[_Frame], depth: int, width: int, thresholds_of: Mapping[int, np.ndarray],
+                 n_thresholds: int) -> np.ndarray:
+    n = len(chunk)
+    d_counts = np.array([len(f.pred_scores) for f in chunk])
+    g_counts = np.array([len(f.gt_labels) for f in chunk])
+    # Every (detection, ground truth) pair of the same frame and class, flattened.
+    pred_frame = np.repeat(np.arange(n), d_counts)
+    pred_rank = np.arange(d_counts.sum()) - np.repeat(np.cumsum(d_counts) - d_counts, d_counts)
+    pred_boxes = np.concatenate([f.pred_boxes for f in chunk])
+    pred_labels = np.concatenate([f.pred_labels for f in chunk])
+    gt_boxes = np.concatenate([f.gt_boxes for f in chunk])
+    gt_labels = np.concatenate([f.gt_labels for f in chunk])
+    gt_start = np.cumsum(g_counts) - g_counts
+    pair_pred = np.repeat(np.arange(len(pred_frame)), g_counts[pred_frame])
+    pair_rank_g = np.arange(len(pair_pred)) - np.repeat(
+        np.cumsum(g_counts[pred_frame]) - g_counts[pred_frame], g_counts[pred_frame])
+    pair_gt = gt_start[pred_frame[pair_pred]] + pair_rank_g
+    same = pred_labels[pair_pred] == gt_labels[pair_gt]
+    pair_pred, pair_gt, pair_rank_g = pair_pred[same], pair_gt[same], pair_rank_g[same]
+
+    iou = np.full((n, depth, width), -1.0)
+    if len(pair_pred):
+        values = _bev_iou_pairs(torch.from_numpy(pred_boxes[pair_pred]), torch.from_numpy(gt_boxes[pair_gt]))
+        iou[pred_frame[pair_pred], pred_rank[pair_pred], pair_rank_g] = values.numpy()
+
+    thresholds = np.full((n_thresholds, n, depth), np.inf)
+    for label, values in thresholds_of.items():
+        mine = pred_labels == label
+        for t, value in enumerate(values):
+            thresholds[t, pred_frame[mine], pred_rank[mine]] = value
+    return _greedy_match(iou, thresholds)
+
+
+class APEvaluator:
+    """Average precision over many frames, per class and IoU threshold.
+
+    ``iou_thresholds`` is a sequence applied to every class seen, or a mapping ``{label: thresholds}``
+    that evaluates only those classes with their own thresholds (the AdaFusion paper scores vehicles,
+    label 0, at 0.3 / 0.5 / 0.7 and pedestrians, label 1, at 0.1). Call :meth:`add` once per frame, then
+    :meth:`result`. A frame with neither ground truth nor detections contributes nothing; a class that
+    never has ground truth has no defined recall and reports ``NaN``.
+    """
+
+    def __init__(self, iou_thresholds: Sequence[float] | Mapping[int, Sequence[float]] = (0.3, 0.5, 0.7),
+                 sort: str = "global"):
+        if sort not in ("global", "frame"):
+            raise ValueError(f"sort must be 'global' or 'frame', got {sort!r}")
+        self.sort = sort
+        if isinstance(iou_thresholds, Mapping):
+            if not iou_thresholds:
+                raise ValueError("iou_thresholds must name at least one class")
+            self._per_class = {int(k): self._thresholds(v) for k, v in iou_thresholds.items()}
+            self._default = None
+        else:
+            self._per_class = {}
+            self._default = self._thresholds(iou_thresholds)
+        self._frames: list[_Frame] = []
+
+    @staticmethod
+    def _thresholds(values: Sequence[float]) -> tuple[float, ...]:
+        values = tuple(_check_threshold(v, "iou_thresholds") for v in np.atleast_1d(np.asarray(values)))
+        if not values:
+            raise ValueError("iou_thresholds must hold at least one threshold")
+        return values
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def reset(self) -> None:
+        """Forget every frame added so far."""
+        self._frames.clear()
+
+    def add(self, pred_boxes, pred_scores, gt_boxes, pred_labels=None, gt_labels=None) -> None:
+        """Record one frame: detections ``(D, 7)`` with scores ``(D,)`` and ground truth ``(G, 7)``, all in
+        the same frame of reference; labels default to class 0."""
+        self._frames.append(_validated_frame(pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels))
+
+    def labels(self) -> list[int]:
+        """The classes :meth:`result` reports."""
+        if self._default is None:
+            return sorted(self._per_class)
+        seen: set[int] = set()
+        for f in self._frames:
+            seen.update(np.unique(f.pred_labels).tolist())
+            seen.update(np.unique(f.gt_labels).tolist())
+        return sorted(seen) or [0]
+
+    def result(self) -> dict[int, dict[float, float]]:
+        """``{label: {iou_threshold: AP}}`` with AP in [0, 1]; NaN for a class without ground truth."""
+        labels = self.labels()
+        thresholds_of = {label: self._per_class.get(label, self._default) for label in labels}
+        n_thresholds = max(len(v) for v in thresholds_of.values())
+        tp_per_frame = _match_frames(self._frames, thresholds_of, n_thresholds)
+        if self._frames:
+            tp = np.concatenate(tp_per_frame, axis=1)
+            scores = np.concatenate([f.pred_scores for f in self._frames])
+            pred_labels = np.concatenate([f.pred_labels for f in self._frames])
+            gt_labels = np.concatenate([f.gt_labels for f in self._frames])
+        else:
+            tp = np.zeros((n_thresholds, 0), bool)
+            scores, pred_labels, gt_labels = np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
+
+        result: dict[int, dict[float, float]] = {}
+        for label in labels:
+            mine = np.flatnonzero(pred_labels == label)
+            if self.sort == "global":
+                mine = mine[np.argsort(-scores[mine], kind="stable")]
+            n_gt = int(np.sum(gt_labels == label))
+            result[label] = {}
+            for t, threshold in enumerate(thresholds_of[label]):
+                result[label][threshold] = self._ap(tp[t, mine], n_gt)
+        return result
+
+    @staticmethod
+    def _ap(tp: np.ndarray, n_gt: int) -> float:
+        if n_gt == 0:
+            return math.nan
+        if tp.size == 0:
+            return 0.0
+        tp_cum = np.cumsum(tp)
+        fp_cum = np.cumsum(~tp)
+        return voc_ap(tp_cum / n_gt, tp_cum / (tp_cum + fp_cum))
+
+
+@dataclass(frozen=True)
+class FrameQuality:
+    """Counts and rates of one frame's detections against its ground truth at one IoU threshold.
+
+    Rates with an empty denominator are 1: no detections means no false alarms (precision 1), no ground
+    truth means nothing missed (recall 1), and both empty is a perfect frame (F1 1).
+    """
+
+    tp: int
+    fp: int
+    fn: int
+
+    @property
+    def precision(self) -> float:
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
+
+    @property
+    def recall(self) -> float:
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else 1.0
+
+    @property
+    def f1(self) -> float:
+        denominator = 2 * self.tp + self.fp + self.fn
+        return 2 * self.tp / denominator if denominator else 1.0
+
+
+def frame_quality(pred_boxes, gt_boxes, iou_threshold: float = 0.5, pred_scores=None, pred_labels=None,
+                  gt_labels=None) -> FrameQuality:
+    """Match one frame's detections to ground truth (same rule as :class:`APEvaluator`; detections in
+    score order when scores are given, else in the order given) and count TP, FP and FN."""
+    threshold = _check_threshold(iou_threshold, "iou_threshold")
+    n = len(pred_boxes) if hasattr(pred_boxes, "__len__") else 0
+    scores = np.zeros(n) if pred_scores is None else pred_scores
+    frame = _validated_frame(pred_boxes, scores, gt_boxes, pred_labels, gt_labels)
+    labels = set(frame.pred_labels.tolist()) | set(frame.gt_labels.tolist())
+    tp = _match_frames([frame], {label: (threshold,) for label in labels}, 1)[0]
+    n_tp = int(tp.sum())
+    return FrameQuality(tp=n_tp, fp=len(frame.pred_scores) - n_tp, fn=len(frame.gt_labels) - n_tp)
+
+
+def format_ap_table(result: Mapping[int, Mapping[float, float]], class_names: Mapping[int, str] | None = None,
+                    title: str | None = None) -> str:
+    """A Markdown table of :meth:`APEvaluator.result`, AP in percent."""
+    names = {0: "vehicle", 1: "pedestrian"} if class_names is None else class_names
+    lines = [title, ""] if title else []
+    lines += ["| class | IoU | AP (%) |", "| --- | --- | --- |"]
+    for label, per_threshold in result.items():
+        for threshold, ap in per_threshold.items():
+            shown = "n/a (no ground truth)" if math.isnan(ap) else f"{100 * ap:.2f}"
+            lines.append(f"| {names.get(label, label)} | {threshold:g} | {shown} |")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""Policies for coopenv: heuristic baselines and Stable-Baselines3 training (built on the environment)."""
