@@ -13,7 +13,8 @@ import numpy as np
 
 from perception.evaluation import APEvaluator
 
-__all__ = ["DetectorProfile", "synthetic_scene", "simulate_detections", "evaluate_profile"]
+__all__ = ["DetectorProfile", "synthetic_scene", "simulate_detections", "evaluate_profile", "surface_points",
+           "synthetic_cloud"]
 
 VEHICLE_SIZE = (3.9, 1.6, 1.56)
 PEDESTRIAN_SIZE = (0.6, 0.6, 1.7)
@@ -99,3 +100,39 @@ def evaluate_profile(profile: DetectorProfile, frames: int = 200, seed: int = 0,
         boxes, scores, labels = simulate_detections(rng, gt_boxes, gt_labels, profile)
         evaluator.add(boxes, scores, gt_boxes, pred_labels=labels, gt_labels=gt_labels)
     return evaluator.result()
+
+
+def surface_points(rng: np.random.Generator, boxes: np.ndarray, per_box: int = 200) -> np.ndarray:
+    """(M * per_box, 3) points spread over the four sides and the top of each (M, 7) box, in its frame."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    if len(boxes) == 0:
+        return np.zeros((0, 3))
+    m = len(boxes)
+    face = rng.integers(0, 5, (m, per_box))  # 0..3 sides, 4 top
+    u, v = rng.uniform(-0.5, 0.5, (2, m, per_box))
+    length, width, height = boxes[:, None, 3], boxes[:, None, 4], boxes[:, None, 5]
+    local = np.zeros((m, per_box, 3))
+    side_x = np.where(face == 0, 0.5, np.where(face == 1, -0.5, u))
+    side_y = np.where(face == 2, 0.5, np.where(face == 3, -0.5, v))
+    local[..., 0] = np.where(face == 4, u, side_x) * length
+    local[..., 1] = np.where(face == 4, v, np.where(face < 2, u, side_y)) * width
+    local[..., 2] = np.where(face == 4, 0.5, rng.uniform(-0.5, 0.5, (m, per_box))) * height
+    cos, sin = np.cos(boxes[:, None, 6]), np.sin(boxes[:, None, 6])
+    world = np.stack([local[..., 0] * cos - local[..., 1] * sin + boxes[:, None, 0],
+                      local[..., 0] * sin + local[..., 1] * cos + boxes[:, None, 1],
+                      local[..., 2] + boxes[:, None, 2]], axis=-1)
+    return world.reshape(-1, 3)
+
+
+def synthetic_cloud(rng: np.random.Generator, boxes: np.ndarray, sensor_from_world: np.ndarray,
+                    per_box: int = 200, ground: int = 2000, radius: float = 40.0) -> np.ndarray:
+    """A LiDAR-like (N, 4) float32 cloud in a sensor's frame: points on every box's surface plus a ground
+    plane at z = 0 within ``radius`` of the sensor (no occlusion), with random intensities."""
+    from perception.geometry import invert_pose, transform_points
+
+    centre = invert_pose(sensor_from_world)[:3, 3]
+    r, angle = radius * np.sqrt(rng.uniform(0, 1, ground)), rng.uniform(-np.pi, np.pi, ground)
+    floor = np.column_stack([centre[0] + r * np.cos(angle), centre[1] + r * np.sin(angle), np.zeros(ground)])
+    world = np.concatenate([surface_points(rng, boxes, per_box), floor])
+    points = np.column_stack([world, rng.uniform(0, 1, len(world))])
+    return transform_points(points, sensor_from_world).astype(np.float32)

@@ -1,0 +1,1 @@
+"""Detector presets as YAML files; load them with perception.config.load_preset."""

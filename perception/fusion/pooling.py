@@ -1,0 +1,49 @@
+"""MaxFusion (F-Cooper) and AvgFusion: the element-wise max or the mean over the vehicles that cover a cell."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from perception.fusion import register
+
+__all__ = ["MaxFusion", "AvgFusion", "masked_max", "masked_mean"]
+
+
+def masked_max(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, n, C, H, W) -> (B, C, H, W): max over valid slots; 0 where no slot is valid."""
+    valid = mask[:, :, None]
+    fused = features.masked_fill(~valid, float("-inf")).amax(dim=1)
+    return torch.where(valid.any(dim=1), fused, torch.zeros_like(fused))
+
+
+def masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, n, C, H, W) -> (B, C, H, W): mean over valid slots (the overlap); 0 where no slot is valid."""
+    valid = mask[:, :, None].to(features.dtype)
+    return (features * valid).sum(dim=1) / valid.sum(dim=1).clamp_min(1.0)
+
+
+@register("max")
+class MaxFusion(nn.Module):
+    """F-Cooper: the element-wise maximum over vehicles."""
+
+    uses_shrink_header = True
+
+    def __init__(self, channels: int, max_cav: int):
+        super().__init__()
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
+        return masked_max(features, mask)
+
+
+@register("avg")
+class AvgFusion(nn.Module):
+    """AvgFusion: the mean at the overlaps (where summation would weight overlaps more)."""
+
+    uses_shrink_header = True
+
+    def __init__(self, channels: int, max_cav: int):
+        super().__init__()
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
+        return masked_mean(features, mask)

@@ -1,0 +1,29 @@
+"""S-AdaFusion, the AdaFusion paper's best model: the max and the mean over vehicles, stacked as two input
+channels of a Conv3d that learns, per cell and feature, how to combine them (55 weights at kernel 3)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from perception.fusion import register
+from perception.fusion.pooling import masked_max, masked_mean
+
+__all__ = ["SpatialAdaFusion"]
+
+
+@register("sada")
+class SpatialAdaFusion(nn.Module):
+    """Conv3d(2 -> 1, kernel k over C, H, W) + ReLU on [max, mean]; ``kernel_size`` 3 (paper) or 1 (ablation)."""
+
+    uses_shrink_header = True
+
+    def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
+        super().__init__()
+        if kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
+        self.conv = nn.Conv3d(2, 1, kernel_size, padding=kernel_size // 2)
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
+        pooled = torch.stack([masked_max(features, mask), masked_mean(features, mask)], dim=1)
+        return torch.relu(self.conv(pooled))[:, 0]

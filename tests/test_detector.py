@@ -1,0 +1,201 @@
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from perception.config import BackboneConfig, load_preset
+from perception.detector import CooperativeDetector, Request, Sample
+from perception.evaluation import APEvaluator
+from perception.fusion import fusion_names
+from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
+from perception.head import Detections
+from perception.synthetic import synthetic_cloud
+
+TINY = dataclasses.replace(
+    load_preset("lite"), point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0), pfn_channels=16,
+    backbone=BackboneConfig((1, 1, 1), (2, 2, 2), (16, 32, 32), (1, 2, 4), (16, 16, 16)), shrink_channels=32,
+    compression_ratio=0, max_cav=3)
+POSES = np.stack([pose_matrix(0, 0, 1.8), pose_matrix(4, -3, 1.8, yaw=0.5), pose_matrix(-5, 6, 1.8, yaw=2.0)])
+
+
+def scene(rng, n_cars=3, n_peds=1):
+    cars = np.array([[rng.uniform(-9, 9), rng.uniform(-9, 9), 0.78, 3.9 * rng.uniform(0.95, 1.1), 1.6, 1.56,
+                      rng.uniform(-np.pi, np.pi)] for _ in range(n_cars)])
+    peds = np.array([[rng.uniform(-9, 9), rng.uniform(-9, 9), 0.85, 0.6, 0.6, 1.7, 0.0] for _ in range(n_peds)])
+    world = np.concatenate([cars, peds]).reshape(-1, 7)
+    return world, np.array([0] * n_cars + [1] * n_peds)
+
+
+def sample(rng, poses=POSES[:2]):
+    world, labels = scene(rng)
+    clouds = [synthetic_cloud(rng, world, invert_pose(p), per_box=100, ground=800, radius=14) for p in poses]
+    return Sample(clouds, poses, transform_boxes(world, invert_pose(poses[0])), labels)
+
+
+def test_overfits_a_handful_of_frames():
+    """Loss falls tenfold and AP@0.5 reaches 0.9 on the training frames, with fusion of two vehicles."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    samples = [sample(rng) for _ in range(4)]
+    detector = CooperativeDetector(TINY, "sada")
+    optimiser = torch.optim.Adam(detector.parameters(), lr=3e-3)
+    start, losses = time.perf_counter(), []
+    detector.train()
+    for _ in range(150):
+        optimiser.zero_grad()
+        loss = detector.loss(samples)["loss"]
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 10
+    detector.calibrate_batchnorm([samples])
+    evaluator = APEvaluator(iou_thresholds={0: (0.5,), 1: (0.5,)})
+    for s in samples:
+        d = detector.detect(detector.encode(s.clouds, s.poses), 0)
+        evaluator.add(d.boxes, d.scores, s.gt_boxes, d.labels, s.gt_labels)
+    result = evaluator.result()
+    assert result[0][0.5] >= 0.9 and result[1][0.5] >= 0.9, result
+    assert time.perf_counter() - start < 120  # a guard against a runaway test, not a speed target
+
+
+@pytest.fixture(scope="module")
+def frame():
+    rng = np.random.default_rng(1)
+    world, _ = scene(rng, 4, 2)
+    return [synthetic_cloud(rng, world, invert_pose(p), per_box=100, ground=800, radius=14) for p in POSES]
+
+
+@pytest.mark.parametrize("fusion", ["none", "late", "early", "max", "avg", "sada", "c3d", "cada", "att"])
+def test_every_model_detects(fusion, frame):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(TINY, fusion).eval()
+    encoding = detector.encode(frame, POSES)
+    assert len(encoding.solo) == 3
+    detections = detector.detect(encoding, 0)
+    assert isinstance(detections, Detections)
+    assert detections.boxes.shape == (len(detections), 7)
+    if fusion not in ("none", "late", "early"):
+        mixed = detector.detect(encoding, 0, {1: "sparse", 2: "boxes"}, sparse_fraction=0.2)
+        assert mixed.boxes.shape[1] == 7
+
+
+def test_batched_receivers_equal_one_at_a_time(frame):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(TINY, "sada").eval()
+    with torch.no_grad():
+        detector.head.cls.bias.fill_(0.0)  # an untrained head that still reports boxes
+    encoding = detector.encode(frame, POSES)
+    requests = [Request(0, {1: "full", 2: "sparse"}, 0.3), Request(1, {0: "boxes"}), Request(2, {0: "full"})]
+    together = detector.detect_batch(encoding, requests)
+    for request, batched in zip(requests, together, strict=True):
+        alone = detector.detect(encoding, request.receiver, request.partners, request.sparse_fraction)
+        assert len(alone) == len(batched) > 0
+        np.testing.assert_allclose(batched.boxes, alone.boxes, atol=1e-4)
+        np.testing.assert_allclose(batched.scores, alone.scores, atol=1e-5)
+
+
+def test_no_partners_means_solo_detections(frame):
+    detector = CooperativeDetector(TINY, "sada").eval()
+    with torch.no_grad():
+        detector.head.cls.bias.fill_(0.0)
+    encoding = detector.encode(frame, POSES)
+    alone = detector.detect(encoding, 1, {})
+    np.testing.assert_array_equal(alone.boxes, encoding.solo[1].boxes)
+
+
+def test_late_fusion_moves_partner_boxes_into_the_receiver_frame(frame):
+    detector = CooperativeDetector(TINY, "late").eval()
+    encoding = detector.encode(frame, POSES)
+    box = np.array([[3.0, 1.0, -1.0, 4.0, 1.7, 1.5, 0.3]])
+    encoding.solo[0] = Detections.empty()
+    encoding.solo[1] = Detections(box, np.array([0.9]), np.array([0]))
+    merged = detector.detect(encoding, 0, {1: "boxes"})
+    np.testing.assert_allclose(merged.boxes, transform_boxes(box, relative(POSES[0], POSES[1])), atol=1e-9)
+
+
+def test_early_fusion_merges_partner_points(frame):
+    detector = CooperativeDetector(TINY, "early").eval()
+    encoding = detector.encode(frame, POSES)
+    merged = detector._merged_cloud(encoding.clouds, POSES, 0, [1])
+    assert len(merged) > len(frame[0])
+    moved = merged[len(frame[0]):, :3].numpy()
+    back = (moved - relative(POSES[0], POSES[1])[:3, 3]) @ relative(POSES[0], POSES[1])[:3, :3]
+    partner = frame[1]
+    own = ((partner[:, 0] >= -1.95) & (partner[:, 0] <= 2.95) & (partner[:, 1] >= -1.1) & (partner[:, 1] <= 1.1))
+    np.testing.assert_allclose(back, partner[~own, :3], atol=1e-4)
+
+
+@pytest.mark.parametrize("fusion, partners, message", [
+    ("none", {1: "full"}, "cannot fuse"),
+    ("sada", {1: "points"}, "only an 'early'"),
+    ("sada", {1: "everything"}, "request kind"),
+    ("sada", {0: "full"}, "partner 0"),
+    ("sada", {7: "full"}, "partner 7"),
+])
+def test_bad_requests(fusion, partners, message, frame):
+    detector = CooperativeDetector(TINY, fusion).eval()
+    encoding = detector.encode(frame, POSES)
+    with pytest.raises(ValueError, match=message):
+        detector.detect(encoding, 0, partners)
+
+
+def test_too_many_vehicles_for_max_cav(frame):
+    detector = CooperativeDetector(dataclasses.replace(TINY, max_cav=2), "c3d").eval()
+    encoding = detector.encode(frame, POSES)
+    with pytest.raises(ValueError, match="max_cav"):
+        detector.detect(encoding, 0, {1: "full", 2: "full"})
+
+
+def test_bad_clouds_and_fusion_names():
+    with pytest.raises(ValueError, match="unknown fusion 'nope'"):
+        CooperativeDetector(TINY, "nope")
+    detector = CooperativeDetector(TINY, "none")
+    with pytest.raises(ValueError, match=r"clouds\[0\]"):
+        detector.encode([np.zeros((5, 3), np.float32)], POSES[:1])
+    with pytest.raises(ValueError, match=r"clouds\[0\]"):
+        detector.encode([np.full((5, 4), np.nan, np.float32)], POSES[:1])
+    with pytest.raises(ValueError, match="2 clouds but 1 poses"):
+        detector.encode([np.zeros((5, 4), np.float32)] * 2, POSES[:1])
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path, frame):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(TINY, "sada", kernel_size=1).eval()
+    path = tmp_path / "sada.pt"
+    detector.save(path, epoch=3)
+    loaded = CooperativeDetector.load(path).eval()
+    assert loaded.fusion_name == "sada" and loaded.config == TINY and loaded.fusion_options == {"kernel_size": 1}
+    for a, b in zip(detector.state_dict().values(), loaded.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b)
+    assert CooperativeDetector(TINY, "sada", kernel_size=1).load_weights(path) == {"epoch": 3}
+    with pytest.raises(ValueError, match=r"backbone.num_filters"):
+        CooperativeDetector(dataclasses.replace(TINY, backbone=BackboneConfig(
+            (1, 1, 1), (2, 2, 2), (16, 32, 64), (1, 2, 4), (16, 16, 16))), "sada", kernel_size=1).load_weights(path)
+    with pytest.raises(ValueError, match="fusion 'sada' vs 'max'"):
+        CooperativeDetector(TINY, "max").load_weights(path)
+    with pytest.raises(ValueError, match="fusion options"):
+        CooperativeDetector(TINY, "sada").load_weights(path)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pt"):
+        CooperativeDetector.load(tmp_path / "junk.pt")
+
+
+def test_registered_models_all_build():
+    for name in fusion_names():
+        assert CooperativeDetector(TINY, name).num_parameters() > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu(frame):
+    torch.manual_seed(0)
+    cpu = CooperativeDetector(TINY, "sada").eval()
+    with torch.no_grad():
+        cpu.head.cls.bias.fill_(0.0)
+    gpu = CooperativeDetector(TINY, "sada", device="cuda").eval()
+    gpu.load_state_dict(cpu.state_dict())
+    a = cpu.detect(cpu.encode(frame, POSES), 0)
+    b = gpu.detect(gpu.encode(frame, POSES), 0)
+    assert len(a) == len(b)
+    np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-3)

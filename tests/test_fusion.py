@@ -1,0 +1,111 @@
+import pytest
+import torch
+
+from perception.fusion import build_fusion, fusion_names
+from perception.fusion.pooling import masked_max, masked_mean
+
+SIMPLE = ["max", "avg", "sada", "c3d", "cada", "att"]
+SYMMETRIC = ["max", "avg", "sada"]  # no slot is special
+EGO_CENTRED = ["att"]  # the receiver's slot is special, the partners' order is not
+
+
+def inputs(b=2, n=3, c=4, h=5, w=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    features = torch.rand(b, n, c, h, w, generator=g)
+    mask = torch.rand(b, n, h, w, generator=g) > 0.3
+    mask[:, 0] = True  # the receiver always covers its own grid
+    return features * mask[:, :, None], mask
+
+
+def model(name, c=4, max_cav=5):
+    torch.manual_seed(0)
+    return build_fusion(name, c, max_cav).eval()
+
+
+def test_registry_lists_the_paper_models():
+    assert set(SIMPLE) <= set(fusion_names())
+    with pytest.raises(ValueError, match="unknown fusion model 'nope'"):
+        build_fusion("nope", 4, 5)
+
+
+@pytest.mark.parametrize("name", SIMPLE)
+def test_shapes_and_single_vehicle(name):
+    features, mask = inputs()
+    fusion = model(name)
+    assert fusion(features, mask).shape == (2, 4, 5, 6)
+    assert fusion(features[:, :1], mask[:, :1]).shape == (2, 4, 5, 6)
+
+
+@pytest.mark.parametrize("name", SIMPLE)
+def test_padded_slots_change_nothing(name):
+    features, mask = inputs()
+    fusion = model(name)
+    padded = torch.cat([features, torch.zeros(2, 2, 4, 5, 6)], dim=1)
+    padded_mask = torch.cat([mask, torch.zeros(2, 2, 5, 6, dtype=torch.bool)], dim=1)
+    torch.testing.assert_close(fusion(padded, padded_mask), fusion(features, mask))
+
+
+@pytest.mark.parametrize("name", SIMPLE)
+def test_masked_cells_change_nothing(name):
+    features, mask = inputs()
+    fusion = model(name)
+    garbage = features + 10.0 * (~mask[:, :, None]).float()  # values where nothing was sent
+    torch.testing.assert_close(fusion(garbage, mask), fusion(features, mask))
+
+
+@pytest.mark.parametrize("name", SYMMETRIC + EGO_CENTRED)
+def test_partner_order_does_not_matter(name):
+    features, mask = inputs(n=4)
+    fusion = model(name)
+    order = torch.tensor([0, 3, 1, 2])
+    torch.testing.assert_close(fusion(features[:, order], mask[:, order]), fusion(features, mask))
+
+
+@pytest.mark.parametrize("name", SYMMETRIC)
+def test_symmetric_models_ignore_which_slot_is_the_receiver(name):
+    features, mask = inputs(n=3)
+    mask[:] = True
+    fusion = model(name)
+    order = torch.tensor([2, 0, 1])
+    torch.testing.assert_close(fusion(features[:, order], mask[:, order]), fusion(features, mask))
+
+
+def test_pooling_values():
+    features, mask = inputs()
+    expected_max = torch.where(mask[:, :, None], features, torch.tensor(-1.0)).amax(1)
+    torch.testing.assert_close(masked_max(features, mask), expected_max)
+    counts = mask.sum(1, keepdim=True)[:, :, None]
+    torch.testing.assert_close(masked_mean(features, mask), (features * mask[:, :, None]).sum(1) / counts[:, 0])
+
+
+def test_attention_weights_by_similarity_to_the_receiver():
+    ego = torch.tensor([1.0, 0.0])
+    similar, different = torch.tensor([2.0, 0.0]), torch.tensor([0.0, 2.0])
+    features = torch.stack([ego, similar, different])[None, :, :, None, None]
+    out = model("att", c=2)(features, torch.ones(1, 3, 1, 1, dtype=torch.bool))[0, :, 0, 0]
+    scores = torch.tensor([1.0, 2.0, 0.0]) / 2 ** 0.5
+    expected = (torch.softmax(scores, 0)[:, None] * features[0, :, :, 0, 0]).sum(0)
+    torch.testing.assert_close(out, expected)
+
+
+@pytest.mark.parametrize("name, kwargs, count", [
+    ("sada", {}, 2 * 27 + 1), ("sada", {"kernel_size": 1}, 2 + 1),
+    ("c3d", {}, 5 * 27 + 1), ("c3d", {"kernel_size": 1}, 5 + 1),
+    ("cada", {}, 2 * 5 * 5 + 5 * 5 + 5 + 1), ("max", {}, 0), ("avg", {}, 0), ("att", {}, 0),
+])
+def test_parameter_counts(name, kwargs, count):
+    assert sum(p.numel() for p in build_fusion(name, 256, 5, **kwargs).parameters()) == count
+
+
+def test_slot_models_refuse_more_vehicles_than_max_cav():
+    features, mask = inputs(n=3)
+    with pytest.raises(ValueError, match="max_cav"):
+        build_fusion("c3d", 4, 2)(features, mask)
+
+
+def test_gradients_flow():
+    features, mask = inputs()
+    features.requires_grad_(True)
+    fusion = build_fusion("sada", 4, 5)
+    fusion(features, mask).sum().backward()
+    assert features.grad.abs().sum() > 0 and fusion.conv.weight.grad.abs().sum() > 0
