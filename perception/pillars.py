@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 from torch import nn
 
@@ -67,11 +69,69 @@ class Pillarized:
 def pillarize(clouds: list[torch.Tensor], grid: PillarGrid, max_points_per_pillar: int, max_pillars: int,
               own_vehicle: tuple[float, float, float, float] | None = None) -> Pillarized:
     """Assign the points of each cloud (sensor frame, (N, 4)) to pillars, applying the range, the own
-    vehicle's box (x_min, y_min, x_max, y_max; its points are dropped) and both limits."""
+    vehicle's box (x_min, y_min, x_max, y_max; its points are dropped) and both limits.
+
+    On the CPU one compiled pass over the points does it all (as spconv's voxeliser does); elsewhere the
+    same result comes from batched torch operations."""
     device = clouds[0].device if clouds else torch.device("cpu")
     points = torch.cat([c.reshape(-1, 4) for c in clouds]) if clouds else torch.zeros(0, 4, device=device)
-    cloud = torch.repeat_interleave(torch.arange(len(clouds), device=device),
-                                    torch.tensor([len(c) for c in clouds], device=device))
+    if device.type == "cpu":
+        return _pillarize_cpu(points, [len(c) for c in clouds], grid, max_points_per_pillar, max_pillars,
+                              own_vehicle)
+    return _pillarize_torch(points, [len(c) for c in clouds], grid, max_points_per_pillar, max_pillars,
+                            own_vehicle)
+
+
+def _pillarize_cpu(points: torch.Tensor, sizes: list[int], grid: PillarGrid, max_points_per_pillar: int,
+                   max_pillars: int, own_vehicle: tuple[float, float, float, float] | None) -> Pillarized:
+    own = (1.0, 1.0, -1.0, -1.0) if own_vehicle is None else own_vehicle  # an empty box drops nothing
+    array = points.detach().contiguous().numpy()
+    # Bounds in float32, as the torch path compares them with float32 points.
+    bounds = np.array([grid.x_min, grid.y_min, grid.z_min, grid.x_max, grid.y_max, grid.z_max, grid.size_x,
+                       grid.size_y, *own], dtype=np.float32)
+    keep, cell, counts = _assign_points(array.astype(np.float32, copy=False), np.asarray(sizes, np.int64), *bounds,
+                                        grid.rows, grid.cols, max_points_per_pillar, max_pillars)
+    chosen = torch.from_numpy(keep)
+    return Pillarized(points[chosen], torch.from_numpy(cell[keep]), torch.from_numpy(counts), len(sizes))
+
+
+@numba.njit(cache=True, nogil=True)
+def _assign_points(points, sizes, x_min, y_min, z_min, x_max, y_max, z_max, size_x, size_y, own_x0, own_y0, own_x1,
+                   own_y1, rows, cols, max_points, max_pillars):  # pragma: no cover - compiled
+    """One pass in input order: a point is kept if it is in range and off the own vehicle, its pillar
+    exists or its cloud has fewer than ``max_pillars`` pillars, and the pillar has room."""
+    n = points.shape[0]
+    cells = rows * cols
+    keep = np.zeros(n, np.bool_)
+    cell_of = np.zeros(n, np.int64)
+    counts = np.zeros(len(sizes) * cells, np.int64)
+    i = 0
+    for cloud in range(len(sizes)):
+        pillars = 0
+        for _ in range(sizes[cloud]):
+            x, y, z = points[i, 0], points[i, 1], points[i, 2]
+            if (x_min <= x < x_max and y_min <= y < y_max and z_min <= z < z_max
+                    and not (own_x0 <= x <= own_x1 and own_y0 <= y <= own_y1)):
+                col = min(int((x - x_min) / size_x), cols - 1)
+                row = min(int((y - y_min) / size_y), rows - 1)
+                c = cloud * cells + row * cols + col
+                if counts[c] == 0:
+                    if pillars < max_pillars:
+                        pillars += 1
+                        counts[c] = 1
+                        keep[i] = True
+                elif counts[c] < max_points:
+                    counts[c] += 1
+                    keep[i] = True
+                cell_of[i] = c
+            i += 1
+    return keep, cell_of, counts
+
+
+def _pillarize_torch(points: torch.Tensor, sizes: list[int], grid: PillarGrid, max_points_per_pillar: int,
+                     max_pillars: int, own_vehicle: tuple[float, float, float, float] | None) -> Pillarized:
+    device = points.device
+    cloud = torch.repeat_interleave(torch.arange(len(sizes), device=device), torch.tensor(sizes, device=device))
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     keep = ((x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max)
             & (z >= grid.z_min) & (z < grid.z_max))
@@ -82,26 +142,35 @@ def pillarize(clouds: list[torch.Tensor], grid: PillarGrid, max_points_per_pilla
     col = ((points[:, 0] - grid.x_min) / grid.size_x).long().clamp_(0, grid.cols - 1)
     row = ((points[:, 1] - grid.y_min) / grid.size_y).long().clamp_(0, grid.rows - 1)
     cell = cloud * grid.cells + row * grid.cols + col
+    n_cells = len(sizes) * grid.cells
+    counts = torch.bincount(cell, minlength=n_cells)
 
-    # Group points by cell, input order kept within a cell (stable sort).
-    sorted_cell, order = torch.sort(cell, stable=True)
-    unique_cell, counts = torch.unique_consecutive(sorted_cell, return_counts=True)
-    starts = counts.cumsum(0) - counts
-    rank_in_pillar = torch.arange(len(order), device=device) - torch.repeat_interleave(starts, counts)
-
-    # Rank pillars within their cloud by the input position of their first point.
-    first_point = order[starts]
-    by_appearance = torch.argsort(first_point)
-    pillar_cloud = unique_cell[by_appearance] // grid.cells
-    cloud_start = torch.searchsorted(pillar_cloud, torch.arange(len(clouds), device=device))
-    pillar_rank = torch.empty_like(by_appearance)
-    pillar_rank[by_appearance] = torch.arange(len(by_appearance), device=device) - cloud_start[pillar_cloud]
-
-    kept = (rank_in_pillar < max_points_per_pillar) & torch.repeat_interleave(pillar_rank < max_pillars, counts)
-    chosen = order[kept]
-    kept_cell = cell[chosen]
-    cell_count = torch.bincount(kept_cell, minlength=len(clouds) * grid.cells)
-    return Pillarized(points[chosen], kept_cell, cell_count, len(clouds))
+    # The limits usually do not bind; only then is anything sorted, and only what they touch.
+    nonempty = torch.nonzero(counts).flatten()
+    pillars_per_cloud = torch.bincount(nonempty // grid.cells, minlength=len(sizes))
+    if bool((pillars_per_cloud > max_pillars).any()):
+        index = torch.arange(len(cell), device=device)
+        first = torch.full((n_cells,), len(cell), dtype=torch.long, device=device)
+        first.scatter_reduce_(0, cell, index, "amin")
+        by_appearance = nonempty[torch.argsort(first[nonempty])]  # clouds stay in order: their points do
+        cloud_start = torch.cumsum(pillars_per_cloud, 0) - pillars_per_cloud
+        rank = torch.arange(len(by_appearance), device=device) - cloud_start[by_appearance // grid.cells]
+        allowed = torch.zeros(n_cells, dtype=torch.bool, device=device)
+        allowed[by_appearance[rank < max_pillars]] = True
+        keep = allowed[cell]
+        points, cell = points[keep], cell[keep]
+        counts = torch.bincount(cell, minlength=n_cells)
+    if len(cell) and int(counts.max()) > max_points_per_pillar:
+        crowded = torch.nonzero(counts[cell] > max_points_per_pillar).flatten()
+        sorted_cell, order = torch.sort(cell[crowded], stable=True)  # input order within a cell
+        _, group = torch.unique_consecutive(sorted_cell, return_counts=True)
+        rank = torch.arange(len(order), device=device) - torch.repeat_interleave(torch.cumsum(group, 0) - group,
+                                                                                  group)
+        keep = torch.ones(len(cell), dtype=torch.bool, device=device)
+        keep[crowded[order[rank >= max_points_per_pillar]]] = False
+        points, cell = points[keep], cell[keep]
+        counts = counts.clamp(max=max_points_per_pillar)
+    return Pillarized(points, cell, counts, len(sizes))
 
 
 class PillarEncoder(nn.Module):

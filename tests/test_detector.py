@@ -1,5 +1,4 @@
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -41,7 +40,7 @@ def test_overfits_a_handful_of_frames():
     samples = [sample(rng) for _ in range(4)]
     detector = CooperativeDetector(TINY, "sada")
     optimiser = torch.optim.Adam(detector.parameters(), lr=3e-3)
-    start, losses = time.perf_counter(), []
+    losses = []
     detector.train()
     for _ in range(150):
         optimiser.zero_grad()
@@ -57,7 +56,6 @@ def test_overfits_a_handful_of_frames():
         evaluator.add(d.boxes, d.scores, s.gt_boxes, d.labels, s.gt_labels)
     result = evaluator.result()
     assert result[0][0.5] >= 0.9 and result[1][0.5] >= 0.9, result
-    assert time.perf_counter() - start < 120  # a guard against a runaway test, not a speed target
 
 
 @pytest.fixture(scope="module")

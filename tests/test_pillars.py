@@ -103,3 +103,20 @@ def test_cuda_matches_cpu():
     cpu = encoder([cloud])
     gpu = encoder.cuda()([cloud.cuda()])
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("limits", [(32, 100000), (3, 100000), (32, 40), (2, 25)])
+def test_compiled_and_torch_paths_agree(limits):
+    from perception.pillars import _pillarize_cpu, _pillarize_torch
+
+    rng = np.random.default_rng(4)
+    clouds = [torch.from_numpy(np.column_stack([rng.normal(0, 3, n), rng.normal(0, 2, n), rng.uniform(-3.5, 1.5, n),
+                                                rng.uniform(0, 1, n)]).astype(np.float32)) for n in (400, 0, 250)]
+    points = torch.cat(clouds)
+    sizes = [len(c) for c in clouds]
+    a = _pillarize_cpu(points, sizes, GRID, *limits, CONFIG.own_vehicle)
+    b = _pillarize_torch(points, sizes, GRID, *limits, CONFIG.own_vehicle)
+    torch.testing.assert_close(a.cell_count, b.cell_count)
+    order_a, order_b = torch.argsort(a.cell, stable=True), torch.argsort(b.cell, stable=True)
+    torch.testing.assert_close(a.points[order_a], b.points[order_b])
+    assert a.num_pillars <= 2 * limits[1]
