@@ -28,8 +28,9 @@ from perception.evaluation import APEvaluator  # noqa: E402
 from tests import shapely_reference as ref  # noqa: E402
 
 
-def median_time(function, repeats: int) -> tuple[float, object]:
-    times, result = [], None
+def median_time(function, repeats: int, warm_up: bool = True) -> tuple[float, object]:
+    """Median wall time of ``repeats`` calls, after one untimed call (compiled kernels load on first use)."""
+    times, result = [], function() if warm_up else None
     for _ in range(repeats):
         start = time.perf_counter()
         result = function()
@@ -121,7 +122,7 @@ def main() -> None:
 
     ours, ap = median_time(evaluate, args.repeats)
     theirs, ap_ref = median_time(
-        lambda: {t: ref.average_precision(frames, t, sort="frame") for t in thresholds}, 1)
+        lambda: {t: ref.average_precision(frames, t, sort="frame") for t in thresholds}, 1, warm_up=False)
     error = max(abs(ap[t] - ap_ref[t]) for t in thresholds)
     rows.append((f"APEvaluator {n_frames} frames x (30 det, 20 gt), 3 IoU thresholds", ours, theirs,
                  f"AP@0.5 {100 * ap[0.5]:.2f}, max |diff| {error:.1e}"))

@@ -12,6 +12,7 @@ meet are computed; all others are 0. Everything is batched, in chunks that bound
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import torch
 
@@ -161,15 +162,83 @@ def _intersection_area_chunk(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Exact BEV intersection areas of (K, 7) pairs, elementwise; pairs whose circumscribed circles do not
-    meet are 0 without computing."""
+    meet are 0 without computing. On the CPU a compiled polygon clipper does the work; elsewhere batched
+    torch (the candidate-vertex method)."""
     area = torch.zeros(a.shape[0], dtype=a.dtype, device=a.device)
     reach = (torch.hypot(a[:, 3], a[:, 4]) + torch.hypot(b[:, 3], b[:, 4])) / 2
     near = torch.nonzero(torch.hypot(*(a[:, :2] - b[:, :2]).unbind(-1)) <= reach * (1 + 1e-6)).flatten()
+    if a.device.type == "cpu":
+        pairs_a = a[near].detach().to(torch.float64).numpy()
+        pairs_b = b[near].detach().to(torch.float64).numpy()
+        area[near] = torch.from_numpy(_clipped_areas(pairs_a, pairs_b)).to(a.dtype)
+        return area
     chunk = _CHUNK_PAIRS.get(a.device.type, _CHUNK_PAIRS["cuda"])
     for start in range(0, near.numel(), chunk):
         index = near[start:start + chunk]
         area[index] = _intersection_area_chunk(a[index], b[index])
     return area
+
+
+@numba.njit(cache=True, nogil=True)
+def _rectangle(box, cx, cy):  # pragma: no cover - compiled
+    """The 4 counter-clockwise BEV corners of a box, relative to (cx, cy)."""
+    corners = np.empty((4, 2))
+    c, s = np.cos(box[6]), np.sin(box[6])
+    hl, hw = box[3] / 2, box[4] / 2
+    x, y = box[0] - cx, box[1] - cy
+    signs = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
+    for k in range(4):
+        dx, dy = signs[k][0] * hl, signs[k][1] * hw
+        corners[k, 0] = x + c * dx - s * dy
+        corners[k, 1] = y + s * dx + c * dy
+    return corners
+
+
+@numba.njit(cache=True, nogil=True)
+def _clipped_areas(a, b):  # pragma: no cover - compiled
+    """Intersection areas of (K, 7) float64 box pairs: box a clipped by each edge of box b
+    (Sutherland-Hodgman; both convex and counter-clockwise), then the shoelace area."""
+    out = np.zeros(a.shape[0])
+    polygon = np.empty((16, 2))
+    clipped = np.empty((16, 2))
+    for k in range(a.shape[0]):
+        cx, cy = a[k, 0], a[k, 1]  # work around a's centre: large coordinates cost no precision
+        pa, pb = _rectangle(a[k], cx, cy), _rectangle(b[k], cx, cy)
+        n = 4
+        polygon[:4] = pa
+        scale = max(a[k, 3], a[k, 4], b[k, 3], b[k, 4], 1e-12)
+        eps = 1e-12 * scale * scale
+        for e in range(4):
+            x1, y1 = pb[e, 0], pb[e, 1]
+            x2, y2 = pb[(e + 1) % 4, 0], pb[(e + 1) % 4, 1]
+            m = 0
+            for v in range(n):
+                u = (v + n - 1) % n  # the previous vertex
+                px, py = polygon[u, 0], polygon[u, 1]
+                qx, qy = polygon[v, 0], polygon[v, 1]
+                side_p = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
+                side_q = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)
+                if side_q >= -eps:
+                    if side_p < -eps:
+                        t = side_p / (side_p - side_q)
+                        clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
+                        m += 1
+                    clipped[m, 0], clipped[m, 1] = qx, qy
+                    m += 1
+                elif side_p >= -eps:
+                    t = side_p / (side_p - side_q)
+                    clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
+                    m += 1
+            n = m
+            polygon[:n] = clipped[:n]
+            if n == 0:
+                break
+        twice = 0.0
+        for v in range(n):
+            u = (v + n - 1) % n
+            twice += polygon[u, 0] * polygon[v, 1] - polygon[v, 0] * polygon[u, 1]
+        out[k] = 0.5 * abs(twice) if n >= 3 else 0.0
+    return out
 
 
 def _pair_indices(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -213,3 +213,14 @@ def test_sweep_and_dense_candidate_search_agree(monkeypatch):
     monkeypatch.setattr(boxes_module, "_DENSE_PAIRS", 0)
     np.testing.assert_array_equal(bev_iou(a, b), dense)
     assert (dense > 0).sum() > 50
+
+
+def test_compiled_clipper_and_torch_path_agree():
+    """The CPU uses a compiled polygon clipper, CUDA the batched candidate-vertex method: same areas."""
+    from perception.boxes import _clipped_areas, _intersection_area_chunk
+
+    rng = np.random.default_rng(8)
+    a, b = special_pairs(rng, 200)
+    a, b = np.concatenate([a, random_boxes(rng, 500)]), np.concatenate([b, random_boxes(rng, 500)])
+    torch_path = _intersection_area_chunk(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    np.testing.assert_allclose(_clipped_areas(a, b), torch_path, atol=1e-8)
