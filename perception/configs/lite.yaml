@@ -14,7 +14,7 @@ backbone:
   num_filters: [32, 64, 128]
   upsample_strides: [1, 2, 4]
   num_upsample_filters: [64, 64, 64]
-shrink_channels: 128
+shrink_channels: 64
 compression_ratio: 4
 max_cav: 5
 anchors:
