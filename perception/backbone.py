@@ -57,14 +57,16 @@ class BEVBackbone(nn.Module):
 
 
 class ShrinkHeader(nn.Module):
-    """Conv1x1(C_in -> C, bias) + ReLU + Conv3x3(C -> C, bias) + ReLU: F-Cooper's and AdaFusion's reduction of
-    the 384-channel backbone output to 256 channels before fusion."""
+    """Conv(kernel, stride; C_in -> C, bias) + ReLU + Conv3x3(C -> C, bias) + ReLU (OpenCOOD's DoubleConv):
+    with kernel 1 F-Cooper's and AdaFusion's reduction of the 384-channel backbone output to 256 channels;
+    with kernel 3 and stride 2, V2VNet's and V2X-ViT's, which also halves the resolution."""
 
-    def __init__(self, in_channels: int, channels: int):
+    def __init__(self, in_channels: int, channels: int, kernel_size: int = 1, stride: int = 1):
         super().__init__()
-        self.layers = nn.Sequential(nn.Conv2d(in_channels, channels, 1), nn.ReLU(),
-                                    nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU())
+        self.layers = nn.Sequential(nn.Conv2d(in_channels, channels, kernel_size, stride, padding=kernel_size // 2),
+                                    nn.ReLU(), nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU())
         self.out_channels = channels
+        self.stride = stride
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)

@@ -106,9 +106,16 @@ class CooperativeDetector(nn.Module):
         self.backbone = BEVBackbone(c.pfn_channels, c.backbone)
         channels = self.backbone.out_channels
         self.shrink = None
+        stride = c.backbone.out_stride
         if self.intermediate and getattr(model_cls, "uses_shrink_header", True) and c.shrink_channels:
-            self.shrink = ShrinkHeader(channels, c.shrink_channels)
-            channels = c.shrink_channels
+            self.shrink = ShrinkHeader(channels, c.shrink_channels, getattr(model_cls, "shrink_kernel", 1),
+                                       getattr(model_cls, "shrink_stride", 1))
+            channels, stride = c.shrink_channels, stride * self.shrink.stride
+        rows, cols = c.grid_size
+        if rows % stride or cols % stride:
+            raise ValueError(f"the {rows} x {cols} pillar grid of preset {c.name!r} is not divisible by the "
+                             f"{fusion!r} model's output stride {stride}")
+        self.feature_size = (rows // stride, cols // stride)
         self.compressor = None
         if self.intermediate and not self.fuses_stages and c.compression_ratio:
             self.compressor = ChannelCompressor(channels, c.compression_ratio)
@@ -120,7 +127,7 @@ class CooperativeDetector(nn.Module):
         elif self.intermediate:
             self.fusion = build_fusion(fusion, channels, c.max_cav, **fusion_options)
         self.head = AnchorHead(channels, c.num_anchors_per_cell)
-        self.anchors = AnchorGrid(c)
+        self.anchors = AnchorGrid(c, self.feature_size)
         if device is not None:
             self.to(device)
 
@@ -178,10 +185,6 @@ class CooperativeDetector(nn.Module):
             encoding.solo = [decode_detections(logits[k], residuals[k], self.anchors, self.config)
                              for k in range(len(tensors))]
         return encoding
-
-    @property
-    def feature_size(self) -> tuple[int, int]:
-        return self.config.feature_size
 
     def _solo_maps(self, encoding: Encoding) -> torch.Tensor:
         """Each vehicle's map fused with nobody else's: what it detects on its own."""

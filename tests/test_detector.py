@@ -65,7 +65,8 @@ def frame():
     return [synthetic_cloud(rng, world, invert_pose(p), per_box=100, ground=800, radius=14) for p in POSES]
 
 
-@pytest.mark.parametrize("fusion", ["none", "late", "early", "max", "avg", "sada", "c3d", "cada", "att"])
+@pytest.mark.parametrize("fusion", ["none", "late", "early", "max", "avg", "sada", "c3d", "cada", "att", "v2vnet",
+                                    "v2xvit"])
 def test_every_model_detects(fusion, frame):
     torch.manual_seed(0)
     detector = CooperativeDetector(TINY, fusion).eval()
