@@ -40,6 +40,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo_parser = commands.add_parser("demo", help="evaluate simulated detectors on synthetic frames")
     demo_parser.add_argument("--frames", type=int, default=300, help="frames per detector (default 300)")
     demo_parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    export_parser = commands.add_parser("export", help="record highway-env episodes as OPV2V folders (resumable)")
+    export_parser.add_argument("--scenario", default="intersection", help="highway-env scenario (default intersection)")
+    export_parser.add_argument("--episodes", type=int, default=1, help="episodes to record (default 1)")
+    export_parser.add_argument("--frames", type=int, default=100, help="frames per episode, 10 Hz (default 100)")
+    export_parser.add_argument("--out", required=True, help="output folder; re-run the same command to resume")
+    export_parser.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
+    export_parser.add_argument("--cavs", type=int, default=4, help="vehicles carrying a LiDAR (default 4)")
+    export_parser.add_argument("--lidar", type=int, default=32, choices=(16, 32, 64), help="LiDAR channels preset")
+    export_parser.add_argument("--encoding", default="binary_compressed",
+                               help="PCD encoding: binary_compressed (default), binary or ascii")
     args = parser.parse_args(argv)
 
     if args.command == "demo":
@@ -48,6 +58,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = time.perf_counter()
         print(demo(args.frames, args.seed))
         print(f"\n({time.perf_counter() - start:.1f} s)")
+    elif args.command == "export":
+        if args.episodes < 1 or args.frames < 1 or args.cavs < 1:
+            parser.error("--episodes, --frames and --cavs must be at least 1")
+        return run_export(args)
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """``coopenv export``: highway-env traffic with simulated LiDARs, written as OPV2V folders."""
+    from coopenv.export import ExportError, episode_name, export
+    from coopenv.lidar import PRESETS, LidarSimulator
+    from coopenv.sources.highway import SCENARIOS, HighwaySource
+
+    if args.scenario not in SCENARIOS:
+        raise SystemExit(f"coopenv export: --scenario must be one of {', '.join(sorted(SCENARIOS))}")
+
+    def make_source():
+        return HighwaySource(scenario=args.scenario, n_cavs=args.cavs, seed=args.seed, episode_frames=args.frames,
+                             lidar=LidarSimulator.preset(str(args.lidar)))
+
+    start = time.perf_counter()
+    preset = {"source": "coopenv.sources.highway.HighwaySource", "cavs": args.cavs, "frame_rate": 10,
+              "lidar": {"preset": str(args.lidar), **PRESETS[str(args.lidar)]}}
+    try:
+        manifest = export(make_source, args.out, scenario=args.scenario, episodes=args.episodes, frames=args.frames,
+                          seed=args.seed, preset=preset, encoding=args.encoding)
+    except ExportError as error:
+        raise SystemExit(f"coopenv export: {error}") from error
+    names = {episode_name(args.scenario, args.seed + k) for k in range(args.episodes)}
+    frames = sum(episode["frames"] for episode in manifest["episodes"] if episode["name"] in names)
+    print(f"{args.episodes} episode(s), {frames} frames in {args.out} ({time.perf_counter() - start:.1f} s)")
     return 0
 
 

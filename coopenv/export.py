@@ -1,0 +1,184 @@
+"""Record episodes of a frame source as OPV2V folders (``coopenv export``), resumably.
+
+Layout: ``<out>/<scenario>_seed<seed>/<cav>/<tick>.pcd|.yaml`` (see :mod:`perception.datasets.opv2v`) and
+``<out>/manifest.json`` with the settings, each episode's seed and state, and the package versions.
+Episode ``k`` is reset with ``seed + k``.
+
+Every file is written atomically (temp file, then rename) and each CAV's yaml comes after its cloud, so a
+frame is complete when every CAV of it has its yaml. A re-run with the same settings skips finished
+episodes, replays the unfinished one from its seed (traffic is deterministic for a seed), skips its
+complete frames and redoes a half-written one; leftover temp files are removed. A re-run with other
+settings into the same folder is refused.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import platform
+import re
+import warnings
+from collections.abc import Callable, Iterator, Mapping
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from coopenv.sources import FrameSource
+from perception.datasets import DatasetError, atomic_write, inside_root, remove_temporaries
+from perception.datasets.opv2v import ENCODINGS, frame_written, write_frame
+from perception.scene import Frame
+
+__all__ = ["MANIFEST", "ExportError", "export", "read_manifest", "object_speeds", "episode_name"]
+
+MANIFEST = "manifest.json"
+FORMAT = "opv2v"
+_PACKAGES = ("coopenv", "numpy", "torch", "gymnasium", "highway-env", "embreex", "pypcd4", "h5py", "pyyaml", "tqdm")
+_SETTINGS = ("format", "scenario", "frames_per_episode", "seed", "encoding", "preset")
+_EPISODE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+class ExportError(ValueError):
+    """The export's arguments are invalid or conflict with what the output folder already holds."""
+
+
+def episode_name(scenario: str, seed: int) -> str:
+    """The folder of the episode reset with ``seed``."""
+    return f"{scenario}_seed{seed}"
+
+
+def package_versions() -> dict[str, str | None]:
+    """Versions of Python and of the packages that shape the output (None where not installed)."""
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for package in _PACKAGES:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """The manifest of an export under ``root``, checked: a mapping with an ``episodes`` list whose names
+    are plain folder names inside ``root`` (a name read from a file never leads outside the dataset)."""
+    path = Path(root) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"missing export manifest {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise DatasetError(f"{path}: unreadable manifest ({error})") from error
+    episodes = manifest.get("episodes") if isinstance(manifest, dict) else None
+    if not isinstance(episodes, list) or not all(isinstance(e, dict) for e in episodes):
+        raise DatasetError(f"{path}: a manifest must be a mapping with a list of episodes")
+    for episode in episodes:
+        name = episode.get("name")
+        if not isinstance(name, str) or not _EPISODE_NAME.fullmatch(name) or name in (".", ".."):
+            raise DatasetError(f"{path}: episode name {name!r} is not a plain folder name")
+        inside_root(Path(root) / name, root)
+        if not isinstance(episode.get("complete"), bool) or not isinstance(episode.get("seed"), int):
+            raise DatasetError(f"{path}: episode {name!r} needs a boolean 'complete' and an integer 'seed'")
+    return manifest
+
+
+def object_speeds(frame: Frame, before: Frame | None, after: Frame | None) -> dict[int, float]:
+    """Ground speed (m/s) of each object of ``frame`` from its displacement since ``before`` or, for an
+    object new in ``frame``, until ``after``; objects seen in neither are left out."""
+    speeds: dict[int, float] = {}
+    for other in (before, after):
+        if other is None or other.timestamp == frame.timestamp:
+            continue
+        _, here, there = np.intersect1d(frame.objects.ids, other.objects.ids, return_indices=True)
+        distance = np.hypot(*(frame.objects.boxes[here, :2] - other.objects.boxes[there, :2]).T)
+        for object_id, speed in zip(frame.objects.ids[here].tolist(),
+                                    (distance / abs(frame.timestamp - other.timestamp)).tolist(), strict=True):
+            speeds.setdefault(object_id, speed)
+    return speeds
+
+
+def _episode_frames(source: FrameSource, seed: int, frames: int) -> Iterator[Frame]:
+    yield source.reset(seed=seed)
+    for _ in range(frames - 1):
+        if source.remaining == 0:
+            return
+        yield source.step()
+
+
+def _write_manifest(out: Path, manifest: dict) -> None:
+    text = (json.dumps(manifest, indent=2) + "\n").encode()
+    atomic_write(out / MANIFEST, lambda handle: handle.write(text))
+
+
+def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, scenario: str, episodes: int,
+           frames: int, seed: int = 0, preset: Mapping | None = None, encoding: str = "binary_compressed",
+           progress: bool = True) -> dict:
+    """Write ``episodes`` episodes of ``frames`` frames from fresh sources (``make_source()``, one per
+    episode) under ``out``; returns the manifest. ``preset`` (JSON-able) records how the source was built."""
+    if episodes < 1 or frames < 1:
+        raise ExportError(f"episodes and frames must be at least 1, got {episodes} and {frames}")
+    if encoding not in ENCODINGS:
+        raise ExportError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+    if not _EPISODE_NAME.fullmatch(scenario):
+        raise ExportError(f"scenario {scenario!r} must be a plain name (letters, digits, _ . -)")
+    out = Path(out)
+    settings = {"format": FORMAT, "scenario": scenario, "frames_per_episode": frames, "seed": seed,
+                "encoding": encoding, "preset": json.loads(json.dumps(dict(preset or {})))}
+    manifest = _resume(out, settings)
+    known = {episode["name"]: episode for episode in manifest["episodes"]}
+    wanted = []
+    for k in range(episodes):
+        name = episode_name(scenario, seed + k)
+        wanted.append(known.setdefault(name, {"name": name, "seed": seed + k, "frames": 0, "complete": False}))
+    manifest["episodes"] = list(known.values())
+    out.mkdir(parents=True, exist_ok=True)
+    _write_manifest(out, manifest)
+
+    with tqdm(total=episodes * frames, unit="frame", desc=f"export {scenario}", disable=not progress) as bar:
+        for episode in wanted:
+            if episode["complete"]:
+                bar.update(frames)
+                continue
+            folder = out / episode["name"]
+            if folder.exists():
+                remove_temporaries(folder)
+            written = _export_episode(make_source(), folder, episode["seed"], frames, encoding, bar)
+            episode.update(frames=written, complete=True)
+            _write_manifest(out, manifest)
+    return manifest
+
+
+def _resume(out: Path, settings: dict) -> dict:
+    """The manifest to continue: the existing one if its settings match, a new one if there is none."""
+    if not (out / MANIFEST).exists():
+        if out.exists() and any(out.iterdir()):
+            raise ExportError(f"{out} is not empty and holds no {MANIFEST}; choose an empty or new folder")
+        return {**settings, "versions": package_versions(), "episodes": []}
+    manifest = read_manifest(out)
+    differing = [key for key in _SETTINGS if manifest.get(key) != settings[key]]
+    if differing:
+        raise ExportError(f"{out} holds an export with other settings ({', '.join(differing)}): "
+                         f"{ {key: manifest.get(key) for key in differing} }; choose another folder")
+    if manifest.get("versions") != package_versions():
+        warnings.warn(f"{out}: resuming an export made with other package versions ({manifest.get('versions')})",
+                      stacklevel=3)
+    return manifest
+
+
+def _export_episode(source: FrameSource, folder: Path, seed: int, frames: int, encoding: str, bar) -> int:
+    """Write one episode, skipping frames already complete; returns the number of frames it has."""
+    window: list[Frame | None] = [None]  # previous, current, next: speeds need both neighbours
+    count = 0
+    for frame in itertools.chain(_episode_frames(source, seed, frames), [None]):
+        window.append(frame)
+        if len(window) < 3:
+            continue
+        before, current, after = window
+        if not frame_written(current, folder):
+            write_frame(current, folder, object_speeds=object_speeds(current, before, after), encoding=encoding)
+        count += 1
+        bar.update(1)
+        window.pop(0)
+    bar.update(frames - count)  # an episode that ended early
+    return count

@@ -1,0 +1,124 @@
+"""Recorded frames served like live traffic: OPV2V folders, CODD snippets and ``coopenv export`` output.
+
+:class:`ReplaySource` follows :class:`~coopenv.sources.FrameSource`. Its episodes are the dataset's scenarios
+(OPV2V, exports) or snippets (CODD); ``reset(seed)`` picks one with a generator seeded by ``seed`` (or the
+one asked for) and serves its frames in order. A CAV missing from a frame is gone for the rest of the
+episode, even if the recording has it again later, so the CAV ids of an episode only shrink.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from perception.datasets import DatasetError
+from perception.datasets.codd import CODD, SUFFIXES
+from perception.datasets.opv2v import OPV2V
+from perception.scene import Frame, Objects
+
+__all__ = ["ReplaySource", "open_recording"]
+
+
+def open_recording(path: str | os.PathLike) -> tuple[str, OPV2V | CODD, list[str]]:
+    """Recognise a recording: ``("codd", reader, snippets)`` for an HDF5 file or a folder of them,
+    ``("export", reader, complete episodes)`` for a folder with a ``coopenv export`` manifest, and
+    ``("opv2v", reader, scenarios)`` for any other folder."""
+    from coopenv.export import MANIFEST, read_manifest
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no recording at {path}")
+    if path.is_file() or any(p.suffix in SUFFIXES for p in path.iterdir()):
+        reader = CODD(path)
+        return "codd", reader, reader.episodes
+    if (path / MANIFEST).is_file():
+        manifest = read_manifest(path)
+        names = [episode["name"] for episode in manifest["episodes"] if episode["complete"]]
+        if not names:
+            raise DatasetError(f"{path / MANIFEST}: the export has no complete episode yet")
+        reader = OPV2V(path)
+        missing = sorted(set(names) - set(reader.episodes))
+        if missing:
+            raise DatasetError(f"{path / MANIFEST}: complete episodes without frames on disk: {missing}")
+        return "export", reader, names
+    reader = OPV2V(path)
+    return "opv2v", reader, reader.episodes
+
+
+def keep_cavs(frame: Frame, cav_ids) -> Frame:
+    """``frame`` with only the CAVs in ``cav_ids`` (and their columns of ``num_points``); objects stay."""
+    columns = [i for i, cav_id in enumerate(frame.cavs) if cav_id in cav_ids]
+    if len(columns) == len(frame.cavs):
+        return frame
+    objects = frame.objects
+    return Frame(frame.timestamp, {cav_id: cav for cav_id, cav in frame.cavs.items() if cav_id in cav_ids},
+                 Objects(objects.boxes, objects.classes, objects.ids, objects.num_points[:, columns]))
+
+
+class ReplaySource:
+    """Frames of a recording (see :func:`open_recording`), one episode at a time.
+
+    ``episode`` (a name or an index into :attr:`episodes`) fixes the episode every ``reset`` serves;
+    otherwise each ``reset(seed)`` draws one, reproducibly for a seed.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, episode: str | int | None = None, seed: int | None = None):
+        self.kind, self._reader, self._episodes = open_recording(path)
+        self._fixed = None if episode is None else self._resolve(episode)
+        self._rng = np.random.default_rng(seed)
+        self._episode: str | None = None
+        self._index = 0
+        self._cavs: set[str] = set()
+
+    @property
+    def episodes(self) -> list[str]:
+        return list(self._episodes)
+
+    @property
+    def episode(self) -> str | None:
+        """The episode being served (None before the first reset)."""
+        return self._episode
+
+    @property
+    def remaining(self) -> int:
+        """Frames left after the current one (0 before the first reset)."""
+        if self._episode is None:
+            return 0
+        return self._reader.episode_length(self._episode) - 1 - self._index
+
+    def reset(self, seed: int | None = None, *, episode: str | int | None = None) -> Frame:
+        """Start an episode (``episode`` if given, else the fixed one, else drawn) and return its first frame."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        if episode is not None:
+            self._episode = self._resolve(episode)
+        elif self._fixed is not None:
+            self._episode = self._fixed
+        else:
+            self._episode = self._episodes[int(self._rng.integers(len(self._episodes)))]
+        self._index = 0
+        frame = self._reader.frame(self._episode, 0)
+        self._cavs = set(frame.cavs)
+        return frame
+
+    def step(self) -> Frame:
+        """The next frame of the episode; ``RuntimeError`` before a reset or past the end."""
+        if self._episode is None:
+            raise RuntimeError("ReplaySource.step() before reset()")
+        if self.remaining <= 0:
+            raise RuntimeError(f"episode {self._episode!r} has no frame after frame {self._index}; call reset()")
+        self._index += 1
+        frame = keep_cavs(self._reader.frame(self._episode, self._index), self._cavs)
+        self._cavs = set(frame.cavs)
+        return frame
+
+    def _resolve(self, episode: str | int) -> str:
+        if isinstance(episode, int | np.integer) and not isinstance(episode, bool):
+            if not 0 <= episode < len(self._episodes):
+                raise ValueError(f"episode index {episode} out of range for {len(self._episodes)} episodes")
+            return self._episodes[int(episode)]
+        if episode not in self._episodes:
+            raise ValueError(f"no episode {episode!r}; episodes are {self._episodes}")
+        return str(episode)

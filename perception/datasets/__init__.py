@@ -1,0 +1,149 @@
+"""Recorded datasets: OPV2V folders (:mod:`.opv2v`, reader and writer) and CODD snippets (:mod:`.codd`).
+
+Both readers yield :class:`~perception.scene.Frame` objects in the internal right-handed frame and share the
+helpers here: the errors a bad file raises, the check that keeps every path inside the dataset root, atomic
+writes (temp file in the same folder, then ``os.replace``) and a vectorised count of points inside boxes.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from perception._validate import as_float_array
+
+__all__ = [
+    "DatasetError",
+    "DatasetWarning",
+    "inside_root",
+    "atomic_write",
+    "remove_temporaries",
+    "finite_points",
+    "count_points_in_boxes",
+    "OPV2V",
+    "write_frame",
+    "CODD",
+]
+
+TEMP_SUFFIX = ".tmp"
+# Candidate (point, box) pairs handled at once by count_points_in_boxes: bounds its memory to ~100 MB.
+_CHUNK_PAIRS = 1 << 22
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, truncated, corrupt or inconsistent; the message names the file."""
+
+
+class DatasetWarning(UserWarning):
+    """Something in a dataset was skipped or dropped (the message says what and where)."""
+
+
+def inside_root(path: str | os.PathLike, root: str | os.PathLike) -> Path:
+    """``path`` resolved (symbolic links followed), after checking that it stays inside ``root``.
+
+    Datasets come from strangers: a link or a name read from a file must never lead outside the dataset.
+    """
+    resolved, resolved_root = Path(path).resolve(), Path(root).resolve()
+    if resolved != resolved_root and resolved_root not in resolved.parents:
+        raise DatasetError(f"{path} points outside the dataset root {root} (to {resolved})")
+    return resolved
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
+    """Write a file through ``write(binary_file)`` into a temp file of the same folder, then rename it
+    over ``path``: a reader (or a resumed export) sees the whole file or none of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}")
+    try:
+        # os.open with mode 0o666 honours the umask, unlike tempfile's private 0o600 files.
+        with os.fdopen(os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb") as handle:
+            write(handle)
+        os.replace(temp, path)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def remove_temporaries(folder: str | os.PathLike) -> int:
+    """Delete the temp files :func:`atomic_write` leaves behind when a process is killed mid-write, in
+    ``folder`` and below; returns how many were removed."""
+    removed = 0
+    for temp in Path(folder).rglob(f".*{TEMP_SUFFIX}"):
+        if temp.is_file():
+            temp.unlink()
+            removed += 1
+    return removed
+
+
+def finite_points(points: np.ndarray, source) -> np.ndarray:
+    """``points`` without the rows holding NaN or infinite values; warns with their number and ``source``."""
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        warnings.warn(f"{source}: dropped {int((~finite).sum())} of {len(points)} points with NaN or infinite "
+                      "values", DatasetWarning, stacklevel=3)
+        points = points[finite]
+    return points
+
+
+def count_points_in_boxes(points, boxes) -> np.ndarray:
+    """(M,) number of ``points`` (N, >=3) inside each of ``boxes`` (M, 7), both in the same frame.
+
+    Boxes turn only about z. Points are bucketed by whole metres of x (a linear-time radix sort of int16
+    keys); each box takes the run of points in the buckets its x-extent covers (``searchsorted``) and
+    only those candidate pairs are tested, in bounded chunks.
+    """
+    keep_float32 = isinstance(points, np.ndarray) and points.dtype == np.float32  # no copy of a large cloud
+    points = as_float_array(points, "points", (None,), dtype=np.float32 if keep_float32 else np.float64)
+    boxes = as_float_array(boxes, "boxes", (7,))
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must have shape (N, >=3), got {points.shape}")
+    if boxes.ndim != 2:
+        raise ValueError(f"boxes must have shape (M, 7), got {boxes.shape}")
+    counts = np.zeros(len(boxes), np.int64)
+    if len(points) == 0 or len(boxes) == 0:
+        return counts
+    limits = np.iinfo(np.int16)
+    keys = np.clip(np.floor(points[:, 0]), limits.min, limits.max).astype(np.int16)
+    order = np.argsort(keys, kind="stable")  # radix sort for 16-bit keys
+    sorted_keys = keys[order]
+    cos, sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    x_extent = 0.5 * (np.abs(cos) * boxes[:, 3] + np.abs(sin) * boxes[:, 4])
+    first_key = np.clip(np.floor(boxes[:, 0] - x_extent), limits.min, limits.max)
+    last_key = np.clip(np.floor(boxes[:, 0] + x_extent), limits.min, limits.max)
+    start = np.searchsorted(sorted_keys, first_key.astype(np.int16), side="left")
+    stop = np.searchsorted(sorted_keys, last_key.astype(np.int16), side="right")
+    candidates = stop - start
+    group_of_box = np.cumsum(candidates) // _CHUNK_PAIRS
+    for group in np.unique(group_of_box):
+        members = np.flatnonzero(group_of_box == group)
+        runs = candidates[members]
+        box = np.repeat(members, runs)
+        offsets = np.arange(runs.sum()) - np.repeat(np.cumsum(runs) - runs, runs)
+        delta = points[order[np.repeat(start[members], runs) + offsets], :3] - boxes[box, :3]
+        along = cos[box] * delta[:, 0] + sin[box] * delta[:, 1]
+        across = cos[box] * delta[:, 1] - sin[box] * delta[:, 0]
+        inside = ((np.abs(along) <= boxes[box, 3] / 2) & (np.abs(across) <= boxes[box, 4] / 2)
+                  & (np.abs(delta[:, 2]) <= boxes[box, 5] / 2))
+        counts += np.bincount(box[inside], minlength=len(boxes))
+    return counts
+
+
+def __getattr__(name: str):
+    # The readers import the helpers above, so they are loaded on first use rather than here.
+    if name in ("OPV2V", "write_frame"):
+        from perception.datasets import opv2v
+
+        return getattr(opv2v, name)
+    if name == "CODD":
+        from perception.datasets.codd import CODD
+
+        return CODD
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
