@@ -26,11 +26,10 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from perception.boxes import _pair_indices, as_box_tensor  # noqa: E402
 from perception.config import load_preset  # noqa: E402
 from perception.detector import CooperativeDetector  # noqa: E402
 from perception.geometry import invert_pose, pose_matrix, relative  # noqa: E402
-from perception.head import decode_detections  # noqa: E402
+from perception.head import assign_targets, decode_detections  # noqa: E402
 from perception.pillars import PillarGrid, pillarize  # noqa: E402
 from perception.synthetic import synthetic_cloud, synthetic_scene  # noqa: E402
 from perception.warp import bev_affine, warp  # noqa: E402
@@ -61,12 +60,14 @@ def make_frame(rng: np.random.Generator, n: int, points: int, extent: float):
 
 
 def planted_logits(detector: CooperativeDetector, logits: torch.Tensor, boxes_in_frame: np.ndarray) -> torch.Tensor:
-    """Scores of about 0.5-0.9 on anchors whose circles touch an object's, -5 elsewhere (a trained head's
-    candidate count)."""
-    anchors, _ = detector.anchors.on(logits.device)
-    near, _ = _pair_indices(anchors, as_box_tensor(boxes_in_frame, dtype=anchors.dtype).to(logits.device))
+    """Scores of 0.5-0.9 on the anchors a trained head fires on (those that would be positive in training,
+    IoU above the class's threshold with an object), -5 elsewhere: a trained head's candidate count."""
+    objects = torch.as_tensor(boxes_in_frame, dtype=torch.float32, device=logits.device)
+    labels, _ = assign_targets(detector.anchors, objects, torch.zeros(len(objects), dtype=torch.long,
+                                                                      device=logits.device))
+    positive = torch.nonzero(labels == 1).flatten()
     planted = torch.full_like(logits, -5.0)
-    planted[near] = torch.linspace(0.0, 2.0, len(near), device=logits.device)
+    planted[positive] = torch.linspace(0.0, 2.0, len(positive), device=logits.device)
     return planted
 
 
@@ -106,9 +107,9 @@ def frame_row(detector: CooperativeDetector, rng: np.random.Generator, n: int, p
                               repeats, device)
     # Every vehicle also decodes its own detections once (its own head, then one NMS each).
     t_own = t_solo_head + n * t_nms
-    total = t_encode + t_own + t_warp + t_fuse + t_head + t_nms
-    return (config.name, detector.fusion_name, n, len(clouds[0]), t_encode, t_own, t_warp, t_fuse, t_head, t_nms,
-            total, len(detections))
+    receiver = t_encode + t_warp + t_fuse + t_head + t_nms
+    return (config.name, detector.fusion_name, n, len(clouds[0]), t_encode, t_warp, t_fuse, t_head, t_nms, receiver,
+            t_own, receiver + t_own, len(detections))
 
 
 def pillar_rows(preset: str, points: int, repeats: int, device: torch.device):
@@ -151,17 +152,18 @@ def main() -> None:
     print(f"torch {torch.__version__}, device {device}"
           f"{' (' + torch.cuda.get_device_name() + ')' if device.type == 'cuda' else ''}, "
           f"{torch.get_num_threads()} threads, median of {args.repeats}\n")
-    print(f"Milliseconds per frame for one receiver, fusion {args.fusion!r}; 'own detections' is every vehicle's"
-          " own head and NMS, which the environment needs as the ego-only baseline.\n")
-    print("| preset | vehicles | points each | encode all | own detections | warp | fuse | head | NMS "
-          "| total | boxes |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print(f"Milliseconds per frame, fusion {args.fusion!r}. 'one receiver' = encode every vehicle + warp + fuse"
+          " + head + NMS for one receiver; 'own detections' = every vehicle's own head and NMS, which the"
+          " environment also needs (its ego-only baseline).\n")
+    print("| preset | vehicles | points each | encode all | warp | fuse | head | NMS | one receiver "
+          "| own detections | both | boxes |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for preset in args.presets:
         vehicles = [n for n in args.vehicles if n <= load_preset(preset).max_cav]
         for row in frame_rows(preset, args.fusion, vehicles, args.points, args.repeats, device):
-            p, _, n, pts, enc, solo, wrp, fus, head, nms_t, total, boxes = row
-            print(f"| {p} | {n} | {pts} | {1e3 * enc:.1f} | {1e3 * solo:.1f} | {1e3 * wrp:.1f} | {1e3 * fus:.1f} "
-                  f"| {1e3 * head:.1f} | {1e3 * nms_t:.1f} | {1e3 * total:.1f} | {boxes} |")
+            p, _, n, pts, *times, boxes = row
+            cells = " | ".join(f"{1e3 * t:.1f}" for t in times)
+            print(f"| {p} | {n} | {pts} | {cells} | {boxes} |")
     print("\nPillarisation (range crop, own-vehicle removal, pillar assignment and limits) of one cloud:\n")
     print("| preset | points | pillars | ours (ms) | ours (M points/s) | spconv PointToVoxel (ms) | ratio |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")

@@ -74,7 +74,7 @@ def pillarize(clouds: list[torch.Tensor], grid: PillarGrid, max_points_per_pilla
     On the CPU one compiled pass over the points does it all (as spconv's voxeliser does); elsewhere the
     same result comes from batched torch operations."""
     device = clouds[0].device if clouds else torch.device("cpu")
-    points = torch.cat([c.reshape(-1, 4) for c in clouds]) if clouds else torch.zeros(0, 4, device=device)
+    points = torch.cat([c.reshape(-1, 4) for c in clouds]) if len(clouds) != 1 else clouds[0].reshape(-1, 4)
     if device.type == "cpu":
         return _pillarize_cpu(points, [len(c) for c in clouds], grid, max_points_per_pillar, max_pillars,
                               own_vehicle)
@@ -89,23 +89,24 @@ def _pillarize_cpu(points: torch.Tensor, sizes: list[int], grid: PillarGrid, max
     # Bounds in float32, as the torch path compares them with float32 points.
     bounds = np.array([grid.x_min, grid.y_min, grid.z_min, grid.x_max, grid.y_max, grid.z_max, grid.size_x,
                        grid.size_y, *own], dtype=np.float32)
-    keep, cell, counts = _assign_points(array.astype(np.float32, copy=False), np.asarray(sizes, np.int64), *bounds,
-                                        grid.rows, grid.cols, max_points_per_pillar, max_pillars)
-    chosen = torch.from_numpy(keep)
-    return Pillarized(points[chosen], torch.from_numpy(cell[keep]), torch.from_numpy(counts), len(sizes))
+    kept, cell, counts, n = _assign_points(array.astype(np.float32, copy=False), np.asarray(sizes, np.int64),
+                                           *bounds, grid.rows, grid.cols, max_points_per_pillar, max_pillars)
+    return Pillarized(torch.from_numpy(kept[:n]), torch.from_numpy(cell[:n]), torch.from_numpy(counts), len(sizes))
 
 
 @numba.njit(cache=True, nogil=True)
 def _assign_points(points, sizes, x_min, y_min, z_min, x_max, y_max, z_max, size_x, size_y, own_x0, own_y0, own_x1,
                    own_y1, rows, cols, max_points, max_pillars):  # pragma: no cover - compiled
     """One pass in input order: a point is kept if it is in range and off the own vehicle, its pillar
-    exists or its cloud has fewer than ``max_pillars`` pillars, and the pillar has room."""
-    n = points.shape[0]
+    exists or its cloud has fewer than ``max_pillars`` pillars, and the pillar has room. Returns the kept
+    points and their cells (the first ``n`` rows), the count per cell, and ``n``."""
+    total = points.shape[0]
     cells = rows * cols
-    keep = np.zeros(n, np.bool_)
-    cell_of = np.zeros(n, np.int64)
+    kept = np.empty((total, 4), np.float32)
+    cell_of = np.empty(total, np.int64)
     counts = np.zeros(len(sizes) * cells, np.int64)
     i = 0
+    n = 0
     for cloud in range(len(sizes)):
         pillars = 0
         for _ in range(sizes[cloud]):
@@ -115,17 +116,20 @@ def _assign_points(points, sizes, x_min, y_min, z_min, x_max, y_max, z_max, size
                 col = min(int((x - x_min) / size_x), cols - 1)
                 row = min(int((y - y_min) / size_y), rows - 1)
                 c = cloud * cells + row * cols + col
+                take = False
                 if counts[c] == 0:
                     if pillars < max_pillars:
                         pillars += 1
-                        counts[c] = 1
-                        keep[i] = True
+                        take = True
                 elif counts[c] < max_points:
+                    take = True
+                if take:
                     counts[c] += 1
-                    keep[i] = True
-                cell_of[i] = c
+                    kept[n, 0], kept[n, 1], kept[n, 2], kept[n, 3] = x, y, z, points[i, 3]
+                    cell_of[n] = c
+                    n += 1
             i += 1
-    return keep, cell_of, counts
+    return kept, cell_of, counts, n
 
 
 def _pillarize_torch(points: torch.Tensor, sizes: list[int], grid: PillarGrid, max_points_per_pillar: int,
@@ -213,4 +217,5 @@ class PillarEncoder(nn.Module):
         canvas = torch.zeros(p.batch_size * g.cells, self.channels, dtype=embedded.dtype, device=embedded.device)
         # ReLU outputs are >= 0, so max-pooling onto a zero canvas is the max over each pillar's points.
         canvas = canvas.scatter_reduce(0, p.cell[:, None].expand(-1, self.channels), embedded, "amax")
-        return canvas.view(p.batch_size, g.rows, g.cols, self.channels).permute(0, 3, 1, 2).contiguous()
+        # (B, C, H, W) in channels-last memory, which the CPU convolutions of the backbone run fastest on.
+        return canvas.view(p.batch_size, g.rows, g.cols, self.channels).permute(0, 3, 1, 2)

@@ -109,3 +109,18 @@ def test_gradients_flow():
     fusion = build_fusion("sada", 4, 5)
     fusion(features, mask).sum().backward()
     assert features.grad.abs().sum() > 0 and fusion.conv.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("in_channels, kernel_size", [(2, 3), (5, 3), (2, 1), (3, 5)])
+def test_depth_tap_conv3d_equals_conv3d(in_channels, kernel_size):
+    import torch.nn.functional as F
+
+    from perception.fusion._conv3d import SingleOutputConv3d
+
+    torch.manual_seed(0)
+    conv = SingleOutputConv3d(in_channels, kernel_size)
+    x = torch.randn(2, in_channels, 6, 5, 7, requires_grad=True)
+    expected = F.conv3d(x, conv.weight, conv.bias, padding=kernel_size // 2)
+    torch.testing.assert_close(conv(x), expected, atol=1e-5, rtol=1e-5)
+    conv(x).sum().backward()
+    assert conv.weight.grad.abs().sum() > 0 and x.grad.abs().sum() > 0

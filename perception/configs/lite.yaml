@@ -11,9 +11,9 @@ pfn_channels: 32
 backbone:
   layer_nums: [1, 2, 2]
   layer_strides: [2, 2, 2]
-  num_filters: [32, 64, 128]
+  num_filters: [32, 64, 96]
   upsample_strides: [1, 2, 4]
-  num_upsample_filters: [64, 64, 64]
+  num_upsample_filters: [48, 48, 48]
 shrink_channels: 64
 compression_ratio: 4
 max_cav: 5

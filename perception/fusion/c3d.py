@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from perception.fusion import register
+from perception.fusion._conv3d import SingleOutputConv3d
 
 __all__ = ["Channel3DFusion", "pad_slots"]
 
@@ -31,10 +32,8 @@ class Channel3DFusion(nn.Module):
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()
-        if kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
         self.max_cav = max_cav
-        self.conv = nn.Conv3d(max_cav, 1, kernel_size, padding=kernel_size // 2)
+        self.conv = SingleOutputConv3d(max_cav, kernel_size)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return torch.relu(self.conv(pad_slots(features, mask, self.max_cav)))[:, 0]

@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from perception.fusion import register
+from perception.fusion._conv3d import SingleOutputConv3d
 from perception.fusion.c3d import pad_slots
 
 __all__ = ["ChannelAdaFusion"]
@@ -24,7 +25,7 @@ class ChannelAdaFusion(nn.Module):
         self.max_cav = max_cav
         self.excite = nn.Sequential(nn.Linear(2 * max_cav, max_cav, bias=False), nn.Sigmoid(),
                                     nn.Linear(max_cav, max_cav, bias=False), nn.ReLU())
-        self.conv = nn.Conv3d(max_cav, 1, 1)
+        self.conv = SingleOutputConv3d(max_cav, 1)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         x = pad_slots(features, mask, self.max_cav)  # (B, M, C, H, W)

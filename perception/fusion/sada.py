@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from perception.fusion import register
+from perception.fusion._conv3d import SingleOutputConv3d
 from perception.fusion.pooling import masked_max, masked_mean
 
 __all__ = ["SpatialAdaFusion"]
@@ -20,9 +21,7 @@ class SpatialAdaFusion(nn.Module):
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()
-        if kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
-        self.conv = nn.Conv3d(2, 1, kernel_size, padding=kernel_size // 2)
+        self.conv = SingleOutputConv3d(2, kernel_size)
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         pooled = torch.stack([masked_max(features, mask), masked_mean(features, mask)], dim=1)
