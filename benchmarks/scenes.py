@@ -13,7 +13,8 @@ Rows:
 - Traffic: ``HighwaySource`` frames (intersection, 4 CAVs, 32-channel preset, 10 Hz) beside
   ``env.step`` of highway-env's intersection-v0 with 4 controlled vehicles at the same simulation rate
   (10 Hz simulation, one simulation step per step).
-Each row gives the median of several runs and the ratio baseline / ours.
+Each row gives the median of several runs and the ratio baseline / ours. Then the read speed of OPV2V and CODD
+frames (benchmarks/readers.py).
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from coopenv.lidar import LidarSimulator  # noqa: E402
 from coopenv.sources.highway import HighwaySource  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import readers  # noqa: E402  (dataset read speeds, benchmarks/readers.py)
 
 
 def median_time(function, repeats: int, warmup: int = 2) -> tuple[float, object]:
@@ -172,6 +176,8 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- |")
     for row in rows:
         print(row)
+    print()
+    readers.main(["--repeats", "2"] if args.quick else [])
 
 
 if __name__ == "__main__":

@@ -144,7 +144,7 @@ class CooperativeDetector(nn.Module):
     def _clouds(self, clouds: Sequence) -> list[torch.Tensor]:
         out = []
         for k, cloud in enumerate(clouds):
-            tensor = torch.as_tensor(np.asarray(cloud) if not isinstance(cloud, torch.Tensor) else cloud)
+            tensor = cloud if isinstance(cloud, torch.Tensor) else torch.from_numpy(np.array(cloud, np.float32))
             if tensor.ndim != 2 or tensor.shape[1] != 4:
                 raise ValueError(f"clouds[{k}] must have shape (N, 4), got {tuple(tensor.shape)}")
             tensor = tensor.to(self.device, torch.float32)
