@@ -7,10 +7,12 @@ writes (temp file in the same folder, then ``os.replace``) and a vectorised coun
 
 from __future__ import annotations
 
+import bisect
+import functools
 import os
 import secrets
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -21,6 +23,7 @@ from perception._validate import as_float_array
 __all__ = [
     "DatasetError",
     "DatasetWarning",
+    "EpisodeSequence",
     "inside_root",
     "atomic_write",
     "remove_temporaries",
@@ -42,6 +45,45 @@ class DatasetError(ValueError):
 
 class DatasetWarning(UserWarning):
     """Something in a dataset was skipped or dropped (the message says what and where)."""
+
+
+class EpisodeSequence(Sequence):
+    """Frames of recorded episodes (scenarios, snippets) as one sequence, episode after episode. Subclasses
+    give :attr:`episodes`, :meth:`episode_length` and :meth:`frame`; indexing and iteration come from them."""
+
+    kind = "recording"
+
+    @property
+    def episodes(self) -> list[str]:
+        raise NotImplementedError
+
+    def episode_length(self, episode: str) -> int:
+        raise NotImplementedError
+
+    def frame(self, episode: str, index: int):
+        raise NotImplementedError
+
+    @functools.cached_property
+    def _starts(self) -> list[int]:
+        return np.cumsum([0] + [self.episode_length(e) for e in self.episodes]).tolist()
+
+    def __len__(self) -> int:
+        return self._starts[-1]
+
+    def __getitem__(self, index: int):
+        if not isinstance(index, int | np.integer):
+            raise TypeError(f"{self.kind} indices must be integers, got {type(index).__name__}")
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range for {len(self)} frames")
+        position = bisect.bisect_right(self._starts, index) - 1
+        return self.frame(self.episodes[position], int(index - self._starts[position]))
+
+    def __iter__(self) -> Iterator:
+        for episode in self.episodes:
+            for index in range(self.episode_length(episode)):
+                yield self.frame(episode, index)
 
 
 def inside_root(path: str | os.PathLike, root: str | os.PathLike) -> Path:

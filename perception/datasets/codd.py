@@ -22,17 +22,21 @@ a NaN pose or box raises.
 
 from __future__ import annotations
 
-import bisect
 import os
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from perception.datasets import DatasetError, count_points_in_boxes, finite_points, inside_root
+from perception.datasets import (
+    DatasetError,
+    EpisodeSequence,
+    count_points_in_boxes,
+    finite_points,
+    inside_root,
+)
 from perception.geometry import (
     boxes_from_left_handed,
     invert_pose,
@@ -59,10 +63,12 @@ class _Snippet:
     pedestrians: int
 
 
-class CODD(Sequence):
+class CODD(EpisodeSequence):
     """CODD frames of one snippet file or of every ``*.hdf5`` / ``*.h5`` file in a folder, in file then time
     order. :attr:`episodes` lists the snippets (file stems); :meth:`frame` reads one frame of one snippet.
     ``fps`` is the snippet frame rate (5 in the official release)."""
+
+    kind = "CODD"
 
     def __init__(self, path: str | os.PathLike, *, fps: float = FPS):
         path = Path(path)
@@ -86,7 +92,6 @@ class CODD(Sequence):
                 self._snippets[file.stem] = snippet
         if not self._snippets:
             raise DatasetError(f"{path}: the CODD snippets hold no frames")
-        self._starts = np.cumsum([0] + [s.frames for s in self._snippets.values()]).tolist()
 
     # -------------------------------------------------------------------------------------------- files
 
@@ -198,24 +203,6 @@ class CODD(Sequence):
             cavs[str(vehicle)] = CAV(str(vehicle), poses[vehicle], points, float(speeds[vehicle]), vehicle)
             num_points[:, column] = count_points_in_boxes(points, transform_boxes(boxes, invert_pose(poses[vehicle])))
         return Frame(index / self.fps, cavs, Objects(boxes, classes, ids, num_points))
-
-    def __len__(self) -> int:
-        return self._starts[-1]
-
-    def __getitem__(self, index: int) -> Frame:
-        if not isinstance(index, int | np.integer):
-            raise TypeError(f"CODD indices must be integers, got {type(index).__name__}")
-        if index < 0:
-            index += len(self)
-        if not 0 <= index < len(self):
-            raise IndexError(f"frame {index} out of range for {len(self)} frames")
-        position = bisect.bisect_right(self._starts, index) - 1
-        return self.frame(self.episodes[position], int(index - self._starts[position]))
-
-    def __iter__(self) -> Iterator[Frame]:
-        for snippet, info in self._snippets.items():
-            for index in range(info.frames):
-                yield self.frame(snippet, index)
 
     def _snippet(self, snippet: str) -> _Snippet:
         if snippet not in self._snippets:

@@ -31,11 +31,10 @@ resolves outside the root (a symbolic link) is refused.
 
 from __future__ import annotations
 
-import bisect
 import os
 import re
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +45,7 @@ from pypcd4 import Encoding, PointCloud
 from perception.datasets import (
     DatasetError,
     DatasetWarning,
+    EpisodeSequence,
     atomic_write,
     count_points_in_boxes,
     finite_points,
@@ -336,12 +336,14 @@ class _CAVRecord:
     yaml_path: Path
 
 
-class OPV2V(Sequence):
+class OPV2V(EpisodeSequence):
     """OPV2V frames under ``root`` (a split folder or one scenario), in scenario then time order.
 
     ``len`` / indexing / iteration give :class:`~perception.scene.Frame` objects; :attr:`episodes` lists the
     scenarios and :meth:`frame` reads one frame of one scenario.
     """
+
+    kind = "OPV2V"
 
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
@@ -358,7 +360,6 @@ class OPV2V(Sequence):
                 self._scenarios[path.name] = scenario
         if not self._scenarios:
             raise DatasetError(f"{self.root}: no OPV2V scenario (<scenario>/<cav>/<tick>.yaml) found")
-        self._starts = np.cumsum([0] + [len(s.stamps) for s in self._scenarios.values()]).tolist()
 
     def _index_scenario(self, path: Path) -> _Scenario:
         inside_root(path, self.root)
@@ -404,24 +405,6 @@ class OPV2V(Sequence):
         if not records:
             raise KeyError(f"scenario {scenario!r} has no frame {stamp!r}")
         return _assemble(records, int(stamp) / TICKS_PER_SECOND)
-
-    def __len__(self) -> int:
-        return self._starts[-1]
-
-    def __getitem__(self, index: int) -> Frame:
-        if not isinstance(index, int | np.integer):
-            raise TypeError(f"OPV2V indices must be integers, got {type(index).__name__}")
-        if index < 0:
-            index += len(self)
-        if not 0 <= index < len(self):
-            raise IndexError(f"frame {index} out of range for {len(self)} frames")
-        position = bisect.bisect_right(self._starts, index) - 1
-        return self.frame(self.episodes[position], int(index - self._starts[position]))
-
-    def __iter__(self) -> Iterator[Frame]:
-        for scenario, info in self._scenarios.items():
-            for stamp in info.stamps:
-                yield self.read_frame(scenario, stamp)
 
     def _scenario(self, scenario: str) -> _Scenario:
         if scenario not in self._scenarios:
