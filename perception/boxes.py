@@ -180,65 +180,98 @@ def _intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 @numba.njit(cache=True, nogil=True)
-def _rectangle(box, cx, cy):  # pragma: no cover - compiled
-    """The 4 counter-clockwise BEV corners of a box, relative to (cx, cy)."""
-    corners = np.empty((4, 2))
+def _rectangle(box, cx, cy, corners):  # pragma: no cover - compiled
+    """Write the 4 counter-clockwise BEV corners of a box, relative to (cx, cy), into ``corners`` (4, 2)."""
     c, s = np.cos(box[6]), np.sin(box[6])
     hl, hw = box[3] / 2, box[4] / 2
     x, y = box[0] - cx, box[1] - cy
-    signs = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
     for k in range(4):
-        dx, dy = signs[k][0] * hl, signs[k][1] * hw
+        dx = hl if k == 0 or k == 3 else -hl
+        dy = hw if k < 2 else -hw
         corners[k, 0] = x + c * dx - s * dy
         corners[k, 1] = y + s * dx + c * dy
-    return corners
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_area(a, b, polygon, clipped, pb):  # pragma: no cover - compiled
+    """Intersection area of two float64 boxes (7,): box a clipped by each edge of box b (Sutherland-Hodgman;
+    both convex and counter-clockwise), then the shoelace area. ``polygon``, ``clipped`` (16, 2) and ``pb``
+    (4, 2) are scratch arrays."""
+    cx, cy = a[0], a[1]  # work around a's centre: large coordinates cost no precision
+    _rectangle(a, cx, cy, polygon)
+    _rectangle(b, cx, cy, pb)
+    n = 4
+    scale = max(a[3], a[4], b[3], b[4], 1e-12)
+    eps = 1e-12 * scale * scale
+    for e in range(4):
+        x1, y1 = pb[e, 0], pb[e, 1]
+        x2, y2 = pb[(e + 1) % 4, 0], pb[(e + 1) % 4, 1]
+        m = 0
+        for v in range(n):
+            u = (v + n - 1) % n  # the previous vertex
+            px, py = polygon[u, 0], polygon[u, 1]
+            qx, qy = polygon[v, 0], polygon[v, 1]
+            side_p = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
+            side_q = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)
+            if side_q >= -eps:
+                if side_p < -eps:
+                    t = side_p / (side_p - side_q)
+                    clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
+                    m += 1
+                clipped[m, 0], clipped[m, 1] = qx, qy
+                m += 1
+            elif side_p >= -eps:
+                t = side_p / (side_p - side_q)
+                clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
+                m += 1
+        n = m
+        polygon[:n] = clipped[:n]
+        if n == 0:
+            return 0.0
+    twice = 0.0
+    for v in range(n):
+        u = (v + n - 1) % n
+        twice += polygon[u, 0] * polygon[v, 1] - polygon[v, 0] * polygon[u, 1]
+    return 0.5 * abs(twice) if n >= 3 else 0.0
 
 
 @numba.njit(cache=True, nogil=True)
 def _clipped_areas(a, b):  # pragma: no cover - compiled
-    """Intersection areas of (K, 7) float64 box pairs: box a clipped by each edge of box b
-    (Sutherland-Hodgman; both convex and counter-clockwise), then the shoelace area."""
+    """Intersection areas of (K, 7) float64 box pairs, elementwise."""
     out = np.zeros(a.shape[0])
     polygon = np.empty((16, 2))
     clipped = np.empty((16, 2))
+    corners = np.empty((4, 2))
     for k in range(a.shape[0]):
-        cx, cy = a[k, 0], a[k, 1]  # work around a's centre: large coordinates cost no precision
-        pa, pb = _rectangle(a[k], cx, cy), _rectangle(b[k], cx, cy)
-        n = 4
-        polygon[:4] = pa
-        scale = max(a[k, 3], a[k, 4], b[k, 3], b[k, 4], 1e-12)
-        eps = 1e-12 * scale * scale
-        for e in range(4):
-            x1, y1 = pb[e, 0], pb[e, 1]
-            x2, y2 = pb[(e + 1) % 4, 0], pb[(e + 1) % 4, 1]
-            m = 0
-            for v in range(n):
-                u = (v + n - 1) % n  # the previous vertex
-                px, py = polygon[u, 0], polygon[u, 1]
-                qx, qy = polygon[v, 0], polygon[v, 1]
-                side_p = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
-                side_q = (x2 - x1) * (qy - y1) - (y2 - y1) * (qx - x1)
-                if side_q >= -eps:
-                    if side_p < -eps:
-                        t = side_p / (side_p - side_q)
-                        clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
-                        m += 1
-                    clipped[m, 0], clipped[m, 1] = qx, qy
-                    m += 1
-                elif side_p >= -eps:
-                    t = side_p / (side_p - side_q)
-                    clipped[m, 0], clipped[m, 1] = px + t * (qx - px), py + t * (qy - py)
-                    m += 1
-            n = m
-            polygon[:n] = clipped[:n]
-            if n == 0:
-                break
-        twice = 0.0
-        for v in range(n):
-            u = (v + n - 1) % n
-            twice += polygon[u, 0] * polygon[v, 1] - polygon[v, 0] * polygon[u, 1]
-        out[k] = 0.5 * abs(twice) if n >= 3 else 0.0
+        out[k] = _pair_area(a[k], b[k], polygon, clipped, corners)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _greedy_nms(boxes, labels, starts, neighbours, threshold):  # pragma: no cover - compiled
+    """Greedy NMS over score-sorted float64 boxes; ``neighbours[starts[i]:starts[i + 1]]`` are the later
+    boxes whose circles meet box i's. IoU is computed only for the pairs a kept box needs. Returns the
+    keep mask."""
+    n = boxes.shape[0]
+    suppressed = np.zeros(n, np.bool_)
+    keep = np.zeros(n, np.bool_)
+    polygon = np.empty((16, 2))
+    clipped = np.empty((16, 2))
+    corners = np.empty((4, 2))
+    for i in range(n):
+        if suppressed[i]:
+            continue
+        keep[i] = True
+        area_i = boxes[i, 3] * boxes[i, 4]
+        for p in range(starts[i], starts[i + 1]):
+            j = neighbours[p]
+            if suppressed[j] or labels[j] != labels[i]:
+                continue
+            inter = _pair_area(boxes[i], boxes[j], polygon, clipped, corners)
+            union = area_i + boxes[j, 3] * boxes[j, 4] - inter
+            if union > 0 and inter / union > threshold:
+                suppressed[j] = True
+    return keep
 
 
 def _pair_indices(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -357,15 +390,27 @@ def nms(boxes, scores, iou_threshold: float, labels=None, top_k: int | None = No
         empty = torch.zeros(0, dtype=torch.long, device=device)
         return _answer(empty, as_numpy)
     sorted_boxes = tboxes[order]
-    i, j = _pair_indices(sorted_boxes, sorted_boxes)
-    pair = i < j
-    if tlabels is not None:
-        sorted_labels = tlabels[order]
-        pair &= sorted_labels[i] == sorted_labels[j]
-    i, j = i[pair], j[pair]
-    overlap = _bev_iou_pairs(sorted_boxes[i], sorted_boxes[j]) > iou_threshold
-    kept = _greedy_keep(order.numel(), i[overlap].cpu().numpy(), j[overlap].cpu().numpy())
+    sorted_labels = tlabels[order] if tlabels is not None else torch.zeros(len(order), dtype=torch.long,
+                                                                            device=device)
+    kept = _nms_sorted(sorted_boxes, sorted_labels, float(iou_threshold), compiled=device.type == "cpu")
     return _answer(order[torch.from_numpy(kept).to(device)], as_numpy)
+
+
+def _nms_sorted(boxes: torch.Tensor, labels: torch.Tensor, threshold: float, compiled: bool) -> np.ndarray:
+    """Positions kept by greedy NMS over score-sorted boxes. ``compiled`` (the CPU): one compiled pass that
+    computes IoU only for the pairs a kept box needs; otherwise every candidate pair's IoU in a batch (the
+    GPU's strength), then the greedy pass."""
+    i, j = _pair_indices(boxes, boxes)
+    pair = (i < j) & (labels[i] == labels[j])
+    i, j = i[pair], j[pair]
+    if compiled:
+        by_first = torch.argsort(i, stable=True)
+        starts = torch.searchsorted(i[by_first], torch.arange(len(boxes) + 1))
+        mask = _greedy_nms(boxes.detach().to(torch.float64).numpy(), labels.numpy().astype(np.int64),
+                           starts.numpy(), j[by_first].numpy(), threshold)
+        return np.flatnonzero(mask)
+    overlap = _bev_iou_pairs(boxes[i], boxes[j]) > threshold
+    return _greedy_keep(len(boxes), i[overlap].cpu().numpy(), j[overlap].cpu().numpy())
 
 
 def _greedy_keep(n: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:

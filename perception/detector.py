@@ -343,13 +343,20 @@ class CooperativeDetector(nn.Module):
         return torch.cat(parts)
 
     def _merge_boxes(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
-        """Late fusion: the partners' own boxes asked for, moved into the receiver's frame, merged by NMS."""
+        """Late fusion: the partners' own boxes asked for, moved into the receiver's frame (less any on the
+        receiver's own footprint), merged by NMS."""
         partners = [p for p, k in request.partners.items() if k == "boxes"]
         if not partners:
             return own
-        parts = [own] + [Detections(transform_boxes(encoding.solo[p].boxes,
-                                                    relative(encoding.poses[request.receiver], encoding.poses[p])),
-                                    encoding.solo[p].scores, encoding.solo[p].labels) for p in partners]
+        parts = [own]
+        for p in partners:
+            receiver_from_partner = relative(encoding.poses[request.receiver], encoding.poses[p])
+            boxes = transform_boxes(encoding.solo[p].boxes, receiver_from_partner)
+            keep = np.ones(len(boxes), dtype=bool)
+            if self.config.own_vehicle is not None:  # the receiver itself, as its partners see it
+                x0, y0, x1, y1 = self.config.own_vehicle
+                keep = ~((boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1))
+            parts.append(Detections(boxes[keep], encoding.solo[p].scores[keep], encoding.solo[p].labels[keep]))
         boxes = np.concatenate([d.boxes for d in parts])
         scores = np.concatenate([d.scores for d in parts])
         labels = np.concatenate([d.labels for d in parts])
@@ -429,6 +436,14 @@ class CooperativeDetector(nn.Module):
             os.replace(temporary, path)
         finally:
             temporary.unlink(missing_ok=True)
+
+    @classmethod
+    def from_pretrained(cls, name: str, device: str | None = None) -> CooperativeDetector:
+        """A shipped detector by name (``perception.pretrained_names()`` lists them, e.g. ``"lite-sada"``),
+        its checksum verified."""
+        from perception.pretrained import load_pretrained
+
+        return load_pretrained(name, device=device)
 
     @classmethod
     def load(cls, path: str | Path, device: str | None = None) -> CooperativeDetector:

@@ -20,7 +20,7 @@ import torch
 
 from perception.boxes import _bev_iou_pairs, as_box_tensor
 
-__all__ = ["APEvaluator", "FrameQuality", "frame_quality", "voc_ap", "format_ap_table"]
+__all__ = ["APEvaluator", "FrameQuality", "frame_quality", "frame_qualities", "voc_ap", "format_ap_table"]
 
 _PADDED_ELEMENTS = 1 << 22
 
@@ -43,9 +43,28 @@ class _Frame:
     gt_labels: np.ndarray  # (G,) int64
 
 
+def _boxes(value, name: str) -> np.ndarray:
+    """(N, 7) float64 boxes, validated (shape, finiteness, non-negative sizes)."""
+    if isinstance(value, torch.Tensor):
+        return as_box_tensor(value, name, torch.float64).cpu().numpy()
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name} must be a numeric array, got {type(value).__name__}") from error
+    if array.size == 0:
+        return array.reshape(0, 7)
+    if array.ndim != 2 or array.shape[1] != 7:
+        raise ValueError(f"{name} must have shape (N, 7), got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} contains NaN or infinite values")
+    if (array[:, 3:6] < 0).any():
+        raise ValueError(f"{name} has negative sizes (l, w, h must be >= 0)")
+    return array
+
+
 def _validated_frame(pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels) -> _Frame:
-    boxes = as_box_tensor(pred_boxes, "pred_boxes", torch.float64).cpu().numpy()
-    gts = as_box_tensor(gt_boxes, "gt_boxes", torch.float64).cpu().numpy()
+    boxes = _boxes(pred_boxes, "pred_boxes")
+    gts = _boxes(gt_boxes, "gt_boxes")
     scores = _vector(pred_scores, "pred_scores", len(boxes), np.float64)
     if not np.all(np.isfinite(scores)):
         raise ValueError("pred_scores contains NaN or infinite values")
@@ -71,6 +90,11 @@ def _vector(value, name: str, length: int, dtype) -> np.ndarray:
 
 
 def _labels(value, name: str, length: int) -> np.ndarray:
+    raw = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+    if raw.dtype.kind in "iu" and raw.shape == (length,):
+        if (raw < 0).any():
+            raise ValueError(f"{name} must hold non-negative integer class ids")
+        return raw.astype(np.int64, copy=False)
     array = _vector(value, name, length, np.float64)
     if not np.all(np.isfinite(array)) or np.any(array != np.round(array)) or np.any(array < 0):
         raise ValueError(f"{name} must hold non-negative integer class ids")
@@ -285,14 +309,28 @@ def frame_quality(pred_boxes, gt_boxes, iou_threshold: float = 0.5, pred_scores=
                   gt_labels=None) -> FrameQuality:
     """Match one frame's detections to ground truth (same rule as :class:`APEvaluator`; detections in
     score order when scores are given, else in the order given) and count TP, FP and FN."""
+    return frame_qualities([(pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels)], iou_threshold)[0]
+
+
+def frame_qualities(frames: Sequence[tuple], iou_threshold: float = 0.5) -> list[FrameQuality]:
+    """:func:`frame_quality` of many frames at once, each ``(pred_boxes, pred_scores, gt_boxes, pred_labels,
+    gt_labels)`` (scores and labels may be None); one batched IoU computation for all of them."""
     threshold = _check_threshold(iou_threshold, "iou_threshold")
-    n = len(pred_boxes) if hasattr(pred_boxes, "__len__") else 0
-    scores = np.zeros(n) if pred_scores is None else pred_scores
-    frame = _validated_frame(pred_boxes, scores, gt_boxes, pred_labels, gt_labels)
-    labels = set(frame.pred_labels.tolist()) | set(frame.gt_labels.tolist())
-    tp = _match_frames([frame], {label: (threshold,) for label in labels}, 1)[0]
-    n_tp = int(tp.sum())
-    return FrameQuality(tp=n_tp, fp=len(frame.pred_scores) - n_tp, fn=len(frame.gt_labels) - n_tp)
+    validated = []
+    for pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels in frames:
+        n = len(pred_boxes) if hasattr(pred_boxes, "__len__") else 0
+        scores = np.zeros(n) if pred_scores is None else pred_scores
+        validated.append(_validated_frame(pred_boxes, scores, gt_boxes, pred_labels, gt_labels))
+    labels = set()
+    for f in validated:
+        labels.update(f.pred_labels.tolist())
+        labels.update(f.gt_labels.tolist())
+    tps = _match_frames(validated, {label: (threshold,) for label in labels}, 1)
+    out = []
+    for f, tp in zip(validated, tps, strict=True):
+        n_tp = int(tp.sum())
+        out.append(FrameQuality(tp=n_tp, fp=len(f.pred_scores) - n_tp, fn=len(f.gt_labels) - n_tp))
+    return out
 
 
 def format_ap_table(result: Mapping[int, Mapping[float, float]], class_names: Mapping[int, str] | None = None,

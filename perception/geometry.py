@@ -30,16 +30,22 @@ __all__ = [
 
 _FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
 _ROTATION_TOLERANCE = 1e-5
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_IDENTITY = np.eye(3)
 
 
 def as_pose(pose, name: str = "pose") -> np.ndarray:
     """Validate a (..., 4, 4) rigid transform and return it as float64."""
     pose = as_float_array(pose, name, (4, 4))
-    if not np.allclose(pose[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=_ROTATION_TOLERANCE):
+    if np.abs(pose[..., 3, :] - _LAST_ROW).max(initial=0.0) > _ROTATION_TOLERANCE:
         raise ValueError(f"{name} must have a last row of [0, 0, 0, 1]")
-    rotation = pose[..., :3, :3]
-    gram = rotation @ np.swapaxes(rotation, -1, -2)
-    if not np.allclose(gram, np.eye(3), atol=_ROTATION_TOLERANCE) or np.any(np.linalg.det(rotation) <= 0):
+    r = pose[..., :3, :3]
+    gram = r @ np.swapaxes(r, -1, -2)
+    # det(R) by cofactors: cheaper than linalg.det or cross for small stacks of 3x3 matrices.
+    det = (r[..., 0, 0] * (r[..., 1, 1] * r[..., 2, 2] - r[..., 1, 2] * r[..., 2, 1])
+           - r[..., 0, 1] * (r[..., 1, 0] * r[..., 2, 2] - r[..., 1, 2] * r[..., 2, 0])
+           + r[..., 0, 2] * (r[..., 1, 0] * r[..., 2, 1] - r[..., 1, 1] * r[..., 2, 0]))
+    if np.abs(gram - _IDENTITY).max(initial=0.0) > _ROTATION_TOLERANCE or np.any(det <= 0):
         raise ValueError(f"{name} must hold a proper rotation (orthonormal, determinant +1)")
     return pose
 

@@ -224,3 +224,15 @@ def test_compiled_clipper_and_torch_path_agree():
     a, b = np.concatenate([a, random_boxes(rng, 500)]), np.concatenate([b, random_boxes(rng, 500)])
     torch_path = _intersection_area_chunk(torch.from_numpy(a), torch.from_numpy(b)).numpy()
     np.testing.assert_allclose(_clipped_areas(a, b), torch_path, atol=1e-8)
+
+
+def test_compiled_and_batched_nms_agree():
+    from perception.boxes import _nms_sorted
+
+    rng = np.random.default_rng(9)
+    centres = random_boxes(rng, 40, spread=30)
+    boxes = torch.from_numpy(np.repeat(centres, 15, axis=0) + rng.normal(0, 0.4, (600, 7)) * [1, 1, 0, 0, 0, 0, 0.2])
+    labels = torch.from_numpy(rng.integers(0, 2, 600))
+    for threshold in (0.05, 0.15, 0.5):
+        np.testing.assert_array_equal(_nms_sorted(boxes, labels, threshold, compiled=True),
+                                      _nms_sorted(boxes, labels, threshold, compiled=False))

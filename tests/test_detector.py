@@ -198,3 +198,13 @@ def test_cuda_matches_cpu(frame):
     b = gpu.detect(gpu.encode(frame, POSES), 0)
     assert len(a) == len(b)
     np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-3)
+
+
+def test_late_fusion_drops_partner_boxes_of_the_receiver_itself(frame):
+    detector = CooperativeDetector(TINY, "late").eval()
+    encoding = detector.encode(frame, POSES)
+    receiver_in_partner = transform_boxes(np.array([[0.5, 0.0, -1.0, 4.0, 1.7, 1.5, 0.0]]),
+                                          relative(POSES[1], POSES[0]))
+    encoding.solo[0] = Detections.empty()
+    encoding.solo[1] = Detections(receiver_in_partner, np.array([0.9]), np.array([0]))
+    assert len(detector.detect(encoding, 0, {1: "boxes"})) == 0

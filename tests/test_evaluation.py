@@ -192,3 +192,14 @@ def test_bad_input_names_the_argument(call, name):
 def test_bad_settings(kwargs, name):
     with pytest.raises(ValueError, match=name):
         APEvaluator(**kwargs)
+
+
+def test_frame_qualities_batch_equals_one_at_a_time():
+    from perception.evaluation import frame_qualities
+
+    rng = np.random.default_rng(5)
+    frames = [(p, s, g, pl, gl) for p, s, g, pl, gl in random_frames(rng, 30, labels=True)]
+    frames.append((np.zeros((0, 7)), None, np.zeros((0, 7)), None, None))
+    batched = frame_qualities(frames, 0.5)
+    assert batched == [frame_quality(p, g, 0.5, s, pl, gl) for p, s, g, pl, gl in frames]
+    assert sum(q.tp for q in batched) > 10

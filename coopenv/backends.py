@@ -1,0 +1,134 @@
+"""The detectors the environment runs, behind one small interface.
+
+``prepare(frame, key)`` does the once-per-frame work -- every vehicle encoded in its own frame and its own
+detections decoded -- and ``detect(state, requests)`` fuses for a batch of receivers. ``payload`` sizes the
+messages. :class:`LearnedBackend` wraps a :class:`~perception.detector.CooperativeDetector` (a shipped name,
+a checkpoint path or an instance); :class:`OracleBackend` is the visibility detector of :mod:`coopenv.oracle`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coopenv.comm import PayloadSizes
+from coopenv.oracle import OracleDetector
+from perception.config import DetectorConfig, load_preset
+from perception.detector import CooperativeDetector, Request
+from perception.head import Detections
+from perception.scene import Frame
+
+__all__ = ["Backend", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
+
+# The environment's default detector. The shipped lite S-AdaFusion takes this place once trained weights
+# exist (the training issue); until then the oracle serves.
+DEFAULT_DETECTOR = "oracle"
+
+
+class Backend:
+    """What the environment needs of a detector."""
+
+    name: str
+    payload: PayloadSizes
+    extent: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max of a vehicle's detection range
+
+    def prepare(self, frame: Frame, key: int) -> tuple[object, list[Detections]]:
+        """Per-frame state and every vehicle's own detections (in its own frame)."""
+        raise NotImplementedError
+
+    def detect(self, state: object, requests: Sequence[Request]) -> list[Detections]:
+        """Detections of each request, in its receiver's frame."""
+        raise NotImplementedError
+
+
+def _extent(config: DetectorConfig) -> tuple[float, float, float, float]:
+    x0, y0, _, x1, y1, _ = config.point_range
+    return x0, y0, x1, y1
+
+
+class OracleBackend(Backend):
+    """The visibility detector, with messages sized as ``preset``'s learned detector would send them."""
+
+    name = "oracle"
+
+    def __init__(self, preset: str = "lite", bytes_per_value: int = 2, sparse_fraction: float = 0.1, seed: int = 0,
+                 **oracle_options):
+        config = load_preset(preset)
+        rows, cols = config.feature_size
+        channels = config.shrink_channels // max(config.compression_ratio, 1)
+        self.payload = PayloadSizes(rows * cols, channels, bytes_per_value, sparse_fraction)
+        self.extent = _extent(config)
+        x0, y0, x1, y1 = self.extent
+        self.oracle = OracleDetector(self.extent, (x1 - x0) * (y1 - y0) / (rows * cols), self.payload.sparse_cells,
+                                     seed=seed, **oracle_options)
+
+    def prepare(self, frame: Frame, key: int):
+        state = self.oracle.prepare(frame, key)
+        return state, self.oracle.solo(state)
+
+    def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
+        return self.oracle.detect(state, requests)
+
+
+class LearnedBackend(Backend):
+    """A learned cooperative detector; messages are its transmitted maps (after the channel compressor)."""
+
+    def __init__(self, detector: CooperativeDetector, bytes_per_value: int = 2, sparse_fraction: float = 0.1):
+        self.detector = detector.eval()
+        self.name = f"{detector.config.name}-{detector.fusion_name}"
+        rows, cols = detector.feature_size
+        self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value, sparse_fraction)
+        self.extent = _extent(detector.config)
+        self.sparse_fraction = sparse_fraction
+
+    @torch.no_grad()
+    def prepare(self, frame: Frame, key: int):
+        cavs = list(frame.cavs.values())
+        encoding = self.detector.encode([c.points for c in cavs], np.stack([c.pose for c in cavs]).reshape(-1, 4, 4))
+        speeds = np.array([c.speed for c in cavs])
+        return (encoding, speeds), list(encoding.solo)
+
+    def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
+        encoding, speeds = state
+        return self.detector.detect_batch(encoding, requests, speeds=speeds if self.detector.intermediate else None)
+
+
+def _values_per_cell(detector: CooperativeDetector) -> float:
+    """Values a full message carries per cell of the output map (all stage maps, for stage-fusing models)."""
+    c = detector.config
+    if detector.fuses_stages:
+        rows, cols = detector.feature_size
+        h, w = c.grid_size
+        values, stride = 0, 1
+        for s, channels in zip(c.backbone.layer_strides, c.backbone.num_filters, strict=True):
+            stride *= s
+            values += channels * (h // stride) * (w // stride)
+        return values / (rows * cols)
+    if detector.compressor is not None:
+        return detector.compressor.sent_channels
+    return detector.head.cls.in_channels if detector.intermediate else 1
+
+
+def make_backend(detector: str | CooperativeDetector | Backend, device: str | None = None, bytes_per_value: int = 2,
+                 sparse_fraction: float = 0.1, seed: int = 0) -> Backend:
+    """``"oracle"``, a shipped detector name (``perception.pretrained_names()``), a checkpoint path, a
+    :class:`CooperativeDetector` or a ready :class:`Backend`."""
+    if isinstance(detector, Backend):
+        return detector
+    if isinstance(detector, CooperativeDetector):
+        return LearnedBackend(detector.to(device) if device else detector, bytes_per_value, sparse_fraction)
+    if detector == "oracle":
+        return OracleBackend(bytes_per_value=bytes_per_value, sparse_fraction=sparse_fraction, seed=seed)
+    if not isinstance(detector, str):
+        raise ValueError(f"detector must be 'oracle', a shipped name, a checkpoint path or a CooperativeDetector, "
+                         f"got {type(detector).__name__}")
+    path = Path(detector)
+    if path.suffix in (".pt", ".pth") or path.exists():
+        if not path.is_file():
+            raise FileNotFoundError(f"detector checkpoint {path} does not exist")
+        return LearnedBackend(CooperativeDetector.load(path, device=device), bytes_per_value, sparse_fraction)
+    return LearnedBackend(CooperativeDetector.from_pretrained(detector, device=device), bytes_per_value,
+                          sparse_fraction)

@@ -1,0 +1,129 @@
+"""What crosses the V2X link: request levels, the bytes of each payload, per-frame budgets from real link
+rates, and which requests a budget serves.
+
+Levels: 0 nothing, 1 the partner's boxes (late fusion), 2 a sparse part of its feature map (the cells where
+its own confidence is highest, Where2comm-style), 3 its whole map (after the channel compressor). Bytes
+are counted from what is actually sent: a header per message, then boxes (7 float32 values, a float32
+score and a uint8 class each), or feature cells x channels x bytes per value plus, for a sparse map, the
+cell indices (a list of uint32 or a bitmap of the grid, whichever is smaller). Every partner in range also
+sends a small handshake (pose, point count, box count, confidence summary and its box centres as float16),
+which feeds the receiver's observation and counts against its budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "NOTHING", "BOXES", "SPARSE", "FULL", "LEVELS", "LEVEL_NAMES", "LINK_PRESETS", "FRAME_RATE",
+    "budget_bytes", "PayloadSizes", "Allocation", "allocate",
+]
+
+NOTHING, BOXES, SPARSE, FULL = 0, 1, 2, 3
+LEVELS = (NOTHING, BOXES, SPARSE, FULL)
+LEVEL_NAMES = {NOTHING: "nothing", BOXES: "boxes", SPARSE: "sparse", FULL: "full"}
+FRAME_RATE = 10  # Hz: a link's budget per frame is its rate / 10
+
+# Effective V2X link rates (bits/s): DSRC 802.11p at 27 Mbit/s (V2X-ViT's assumption), LTE-V2X / C-V2X
+# 7.2 Mbit/s and DSRC at 3.6 Mbit/s (the rates simulators use), 3GPP's extended-sensor 25 Mbit/s.
+LINK_PRESETS = {"dsrc-27": 27_000_000, "3gpp-25": 25_000_000, "cv2x-7.2": 7_200_000, "dsrc-3.6": 3_600_000}
+
+HEADER_BYTES = 32  # sender id, timestamp, pose (6 x float32), payload kind and length
+BOX_BYTES = 7 * 4 + 4 + 1  # box, score, class
+HANDSHAKE_BYTES = 48  # header + point count, box count, mean and max score
+CENTRE_BYTES = 4  # a box centre as two float16
+
+
+def budget_bytes(budget: str | int | float) -> int:
+    """Bytes per frame a receiver may take in: a link preset's rate over 10 frames per second (``dsrc-27``
+    337,500; ``cv2x-7.2`` 90,000; ``dsrc-3.6`` 45,000) or a byte count."""
+    if isinstance(budget, str):
+        if budget not in LINK_PRESETS:
+            raise ValueError(f"budget must be a byte count or one of {sorted(LINK_PRESETS)}, got {budget!r}")
+        return LINK_PRESETS[budget] // 8 // FRAME_RATE
+    if isinstance(budget, bool) or not isinstance(budget, int | float | np.integer | np.floating) \
+            or not np.isfinite(budget) or budget <= 0:
+        raise ValueError(f"budget must be a positive byte count or a link preset name, got {budget!r}")
+    return int(budget)
+
+
+@dataclass(frozen=True)
+class PayloadSizes:
+    """Sizes of a detector's feature messages: the cells of its map, the values a full message carries per
+    cell (its transmitted channels; for models that send every backbone stage, their total over the cells of
+    the output map), the bytes per value (2: float16), and the fraction of cells a sparse message carries."""
+
+    cells: int
+    values_per_cell: float
+    bytes_per_value: int = 2
+    sparse_fraction: float = 0.1
+
+    def __post_init__(self):
+        if self.cells < 1 or self.values_per_cell <= 0 or self.bytes_per_value < 1:
+            raise ValueError(f"cells, values_per_cell and bytes_per_value must be positive, got {self}")
+        if not 0 < self.sparse_fraction <= 1:
+            raise ValueError(f"sparse_fraction must be in (0, 1], got {self.sparse_fraction}")
+
+    @property
+    def sparse_cells(self) -> int:
+        return max(1, int(round(self.sparse_fraction * self.cells)))
+
+    def handshake(self, n_boxes) -> np.ndarray:
+        """Bytes of the handshakes of senders with ``n_boxes`` boxes each."""
+        return HANDSHAKE_BYTES + CENTRE_BYTES * np.asarray(n_boxes, dtype=np.int64)
+
+    def cost(self, n_boxes) -> np.ndarray:
+        """(..., 4) bytes of each level for senders with ``n_boxes`` boxes: nothing, boxes, sparse, full."""
+        n_boxes = np.asarray(n_boxes, dtype=np.int64)
+        index_bytes = min(4 * self.sparse_cells, (self.cells + 7) // 8)
+        sparse = HEADER_BYTES + round(self.sparse_cells * self.values_per_cell) * self.bytes_per_value + index_bytes
+        full = HEADER_BYTES + round(self.cells * self.values_per_cell) * self.bytes_per_value
+        out = np.zeros(n_boxes.shape + (4,), dtype=np.int64)
+        out[..., BOXES] = HEADER_BYTES + BOX_BYTES * n_boxes
+        out[..., SPARSE] = sparse
+        out[..., FULL] = full
+        return out
+
+
+@dataclass
+class Allocation:
+    """Which requests a budget served: ``served`` (R,) bool per request, and per receiver the bytes taken
+    in (handshakes plus served payloads) and the number of requests dropped."""
+
+    served: np.ndarray
+    bytes: np.ndarray
+    dropped: np.ndarray
+
+
+def allocate(receivers: np.ndarray, costs: np.ndarray, handshake: np.ndarray, budget: int,
+             shared_channel: bool = False) -> Allocation:
+    """Serve requests cheapest first within the budget; drop the rest.
+
+    ``receivers`` (R,) is the receiver of each request, ``costs`` (R,) its bytes, ``handshake`` (A,) the
+    handshake bytes each of the A receivers takes in first. Per receiver (default) each has ``budget`` bytes;
+    with ``shared_channel`` all transmissions share one ``budget`` for the frame. Ties keep request order.
+    """
+    receivers = np.asarray(receivers, dtype=np.int64)
+    costs = np.asarray(costs, dtype=np.int64)
+    handshake = np.asarray(handshake, dtype=np.int64)
+    n_agents = len(handshake)
+    served = np.zeros(len(costs), dtype=bool)
+    order = np.argsort(costs, kind="stable")
+    if shared_channel:
+        left = budget - int(handshake.sum())
+        cumulative = np.cumsum(costs[order])
+        served[order[cumulative <= left]] = True
+    else:
+        # Per receiver: sort by (receiver, cost), cumulative cost within each receiver.
+        order = np.lexsort((np.arange(len(costs)), costs, receivers))
+        sorted_receivers, sorted_costs = receivers[order], costs[order]
+        cumulative = np.cumsum(sorted_costs)
+        starts = np.searchsorted(sorted_receivers, np.arange(n_agents))
+        before = np.concatenate([[0], cumulative])[starts]
+        within = cumulative - before[sorted_receivers]
+        served[order[within <= (budget - handshake)[sorted_receivers]]] = True
+    taken = handshake + np.bincount(receivers[served], weights=costs[served], minlength=n_agents).astype(np.int64)
+    dropped = np.bincount(receivers[~served], minlength=n_agents)
+    return Allocation(served, taken, dropped)

@@ -1,0 +1,350 @@
+"""coop_perception_v0: connected vehicles choose, every frame, what to request from each neighbour.
+
+Agents are the CAV ids of the scene. Each frame every agent sees its own state and detections and, per
+partner slot (the nearest partners within the communication range first), the partner's handshake; it
+answers with a request level per slot. Requests are served cheapest first within the receiver's byte
+budget, the receiver fuses what it got, and is rewarded for the detection quality that bought minus the
+bytes (:mod:`coopenv.rewards`). A CAV that leaves a replayed scene terminates; every agent is truncated
+after ``max_cycles`` frames or at the end of a recording.
+
+    action_space(agent)       MultiDiscrete([4] * partners): 0 nothing, 1 boxes, 2 sparse map, 3 full map
+                              (MultiBinary(partners) with action_mode="whom": 1 = full map)
+    observation_space(agent)  Box(len(OWN) + partners * len(SLOT)) (see coopenv.observation), or
+                              Dict(vector=Box, bev=Box(0, 1, (3, S, S))) with observation="dict"
+
+Configuration is by keyword (see :class:`CoopPerceptionEnv`). ``parallel_env(**config)`` builds the
+parallel API, ``env(**config)`` the AEC one.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils import parallel_to_aec
+
+from coopenv import comm
+from coopenv.backends import DEFAULT_DETECTOR, make_backend
+from coopenv.comm import LEVEL_NAMES, NOTHING, allocate, budget_bytes
+from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
+from coopenv.rewards import QUALITIES, qualities, rewards
+from perception.detector import Request
+
+__all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
+
+_KINDS = {comm.BOXES: "boxes", comm.SPARSE: "sparse", comm.FULL: "full"}
+
+
+class CoopPerceptionEnv(ParallelEnv):
+    """The parallel environment.
+
+    Scene: ``scenario`` (intersection, highway, roundabout, merge) with ``n_cavs`` LiDAR vehicles
+    (``lidar``: a preset "16" / "32" / "64" or a LidarSimulator), or a recording in ``data_dir`` (OPV2V
+    folders, CODD files, ``coopenv export`` output). ``detector``: "oracle", a shipped name, a checkpoint path or a
+    CooperativeDetector. ``partners``: slots per agent (default n_cavs - 1). ``budget``: bytes per frame or a
+    link preset ("dsrc-27", "cv2x-7.2", "dsrc-3.6"), per receiver, or for all links at once with
+    ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``;
+    ``cost_weight`` (lambda) and ``drop_penalty`` shape the reward; ``team_reward`` gives every agent the
+    mean. ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
+    so that revisiting a seed costs no simulation; cached and live runs agree exactly.
+    """
+
+    metadata = {"name": "coop_perception_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+                "is_parallelizable": True}
+
+    def __init__(self, scenario: str = "intersection", n_cavs: int = 4, partners: int | None = None,
+                 detector=DEFAULT_DETECTOR, budget: str | int = "cv2x-7.2", shared_channel: bool = False,
+                 action_mode: str = "levels", sparse_fraction: float = 0.1, bytes_per_value: int = 2,
+                 quality: str = "f1", iou_threshold: float = 0.5, cost_weight: float = 1.0,
+                 drop_penalty: float = 0.1, team_reward: bool = False, observation: str = "flat", bev_size: int = 32,
+                 max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
+                 lidar="32", cache: int = 0, device: str | None = None, render_mode: str | None = None):
+        if action_mode not in ("levels", "whom"):
+            raise ValueError(f"action_mode must be 'levels' or 'whom', got {action_mode!r}")
+        if observation not in ("flat", "dict"):
+            raise ValueError(f"observation must be 'flat' or 'dict', got {observation!r}")
+        if quality not in QUALITIES:
+            raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        for name, value in (("max_cycles", max_cycles), ("bev_size", bev_size)):
+            if not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(cache, int | np.integer) or cache < 0:
+            raise ValueError(f"cache must be a non-negative integer, got {cache!r}")
+        self.budget = budget_bytes(budget)
+        self.shared_channel = bool(shared_channel)
+        self.action_mode, self.observation_mode, self.bev_size = action_mode, observation, int(bev_size)
+        self.quality, self.iou_threshold = quality, float(iou_threshold)
+        self.cost_weight, self.drop_penalty, self.team_reward = float(cost_weight), float(drop_penalty), team_reward
+        self.max_cycles, self.communication_range = int(max_cycles), float(communication_range)
+        self.render_mode = render_mode
+        self.backend = make_backend(detector, device=device, bytes_per_value=bytes_per_value,
+                                    sparse_fraction=sparse_fraction)
+        self.sparse_fraction = float(sparse_fraction)
+        self._make_source, self.possible_agents = _scene(scenario, n_cavs, data_dir, lidar, self.max_cycles)
+        self._replay = data_dir is not None
+        self.partners = len(self.possible_agents) - 1 if partners is None else int(partners)
+        if self.partners < 1:
+            raise ValueError(f"partners must be >= 1 (the scene has {len(self.possible_agents)} CAVs)")
+        vector = flat_space(self.partners)
+        self._observation_space = spaces.Dict({"vector": vector, "bev": bev_space(self.bev_size)}) \
+            if observation == "dict" else vector
+        self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
+            spaces.MultiDiscrete([4] * self.partners)
+        self._source = None
+        self._cache_size = int(cache)
+        self._cache: OrderedDict[tuple, list[FrameView]] = OrderedDict()
+        self._episode: list[FrameView] | None = None
+        self._current: FrameView | None = None
+        self._rng: np.random.Generator | None = None
+        self._seed: int | None = None
+        self._t = 0
+        self.agents: list[str] = []
+        self._renderer = None
+        self._last: dict = {}
+
+    # ------------------------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._observation_space
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._action_space
+
+    # ------------------------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode. ``seed`` picks the traffic (or the recorded episode) and seeds the draws of
+        later unseeded resets; None continues them (or draws from the OS at first). With a recording,
+        ``options={"episode": name}`` replays that episode."""
+        if seed is not None:
+            self._rng = np.random.default_rng(int(seed))
+        elif self._rng is None:
+            self._rng = np.random.default_rng()
+        self._seed = int(seed) if seed is not None else int(self._rng.integers(2 ** 31))
+        episode = (options or {}).get("episode")
+        if episode is not None and not self._replay:
+            raise ValueError("options['episode'] names a recorded episode; this scene is live traffic")
+        self._t = 0
+        if self._cache_size:
+            key = (self._seed, episode)
+            if key not in self._cache:
+                self._cache[key] = self._roll_episode(episode)
+                while len(self._cache) > self._cache_size:
+                    self._cache.popitem(last=False)
+            self._cache.move_to_end(key)
+            self._episode = self._cache[key]
+        else:
+            self._episode = None
+            self._current = self._view(self._first_frame(episode), 0)
+        view = self._now()
+        self.agents = list(view.ids)
+        self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
+        self._last = {}
+        observations = {agent: self._observe(view, agent) for agent in self.agents}
+        infos = {agent: {"frame": 0} for agent in self.agents}
+        if self.render_mode == "human":
+            self.render()
+        return observations, infos
+
+    def step(self, actions: dict):
+        """Serve every live agent's requests on the current frame, reward, and move to the next frame."""
+        if not self.agents:
+            raise RuntimeError("the episode is over (no live agents); call reset()")
+        view = self._now()
+        index = view.index
+        levels = {agent: self._levels(agent, actions) for agent in self.agents}
+
+        # Requests that ask for something from a partner in a slot, and what they cost.
+        receivers, senders, costs, asked = [], [], [], []
+        for agent in self.agents:
+            i = index[agent]
+            for slot, level in enumerate(levels[agent]):
+                k = view.slots[i, slot]
+                if level != NOTHING and k >= 0:
+                    receivers.append(i)
+                    senders.append(k)
+                    costs.append(view.costs[k, level])
+                    asked.append(level)
+        allocation = allocate(np.array(receivers, dtype=np.int64), np.array(costs, dtype=np.int64),
+                              view.handshake_in, self.budget, self.shared_channel)
+        served_levels: dict[int, dict[int, int]] = {index[a]: {} for a in self.agents}
+        for r, k, level, served in zip(receivers, senders, asked, allocation.served, strict=True):
+            if served:
+                served_levels[r][int(k)] = int(level)
+        partners = {i: {k: _KINDS[level] for k, level in got.items()} for i, got in served_levels.items()}
+
+        live = [index[a] for a in self.agents]
+        to_fuse = [Request(i, partners[i], self.sparse_fraction) for i in live if partners[i]]
+        fused = dict(zip([r.receiver for r in to_fuse], self.backend.detect(view.state, to_fuse), strict=True))
+        detections = [fused.get(i, view.solo[i]) for i in live]
+        quality = qualities(detections, [view.ground_truth[i] for i in live], self.quality, self.iou_threshold)
+        alone = view.alone[live]
+        reward = rewards(quality, alone, allocation.bytes[live], self.budget, allocation.dropped[live],
+                         self.cost_weight, self.drop_penalty, self.team_reward)
+
+        infos = {}
+        for j, (agent, i) in enumerate(zip(self.agents, live, strict=True)):
+            served = {view.ids[k]: LEVEL_NAMES[level] for k, level in served_levels[i].items()}
+            requested = {view.ids[view.slots[i, s]]: LEVEL_NAMES[int(level)]
+                         for s, level in enumerate(levels[agent]) if level != NOTHING and view.slots[i, s] >= 0}
+            gt_boxes, gt_labels = view.ground_truth[i]
+            infos[agent] = {
+                "frame": self._t, "quality": float(quality[j]), "quality_alone": float(alone[j]),
+                "bytes": int(allocation.bytes[i]), "budget": self.budget, "requested": requested, "served": served,
+                "dropped": sorted(set(requested) - set(served)),
+                "detections": {"boxes": detections[j].boxes, "scores": detections[j].scores,
+                               "labels": detections[j].labels},
+                "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
+            }
+            ages = self._ages[agent]
+            ages += 1
+            for slot, k in enumerate(view.slots[i]):
+                if k >= 0 and int(k) in served_levels[i]:
+                    ages[slot] = 0
+        self._last = {"levels": served_levels, "detections": dict(zip(live, detections, strict=True)),
+                      "bytes": allocation.bytes}
+
+        # Advance to the next frame.
+        before = list(self.agents)
+        truncated = self._t + 1 >= self.max_cycles or not self._has_next()
+        next_view = None if truncated else self._advance()
+        terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
+        truncations = {a: truncated for a in before}
+        self.agents = [a for a in before if not terminations[a] and not truncations[a]]
+        shown = next_view if next_view is not None else view
+        observations = {a: self._observe(shown, a) if a in shown.index else self._observe(view, a) for a in before}
+        rewards_out = {a: float(reward[j]) for j, a in enumerate(before)}
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards_out, terminations, truncations, infos
+
+    def render(self, mode: str | None = None):
+        """A bird's-eye view of the current frame (``rgb_array``: an (H, W, 3) uint8 array; ``human``: a
+        window). Accepts an optional mode for RLlib's ``render(None)``."""
+        mode = mode or self.render_mode
+        if mode is None:
+            return None
+        if self._seed is None:
+            raise RuntimeError("call reset() before render()")
+        from coopenv.render import render_view
+
+        image = render_view(self._now(), self._last, self.budget, self.backend.extent)
+        if mode == "human":
+            from coopenv.render import show
+
+            self._renderer = show(image, self._renderer)
+            return None
+        return image
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            from coopenv.render import close
+
+            close(self._renderer)
+            self._renderer = None
+
+    # ------------------------------------------------------------------------------------ internals
+    def _levels(self, agent: str, actions: dict) -> np.ndarray:
+        """The agent's action as request levels per slot, checked against its action space."""
+        if agent not in actions:
+            raise ValueError(f"no action for live agent {agent!r}; got actions for {sorted(actions)}")
+        action = np.asarray(actions[agent])
+        if action.shape != (self.partners,):
+            raise ValueError(f"action of {agent!r} must have shape ({self.partners},), got {action.shape}")
+        if action.dtype.kind not in "biu" and not (action.dtype.kind == "f" and np.all(action == np.round(action))):
+            raise ValueError(f"action of {agent!r} must hold integers, got dtype {action.dtype}")
+        high = 1 if self.action_mode == "whom" else 3
+        if np.any(action < 0) or np.any(action > high):
+            raise ValueError(f"action of {agent!r} must be in [0, {high}] per slot, got {action.tolist()}")
+        action = action.astype(np.int64)
+        return np.where(action > 0, comm.FULL, NOTHING) if self.action_mode == "whom" else action
+
+    def _observe(self, view: FrameView, agent: str):
+        i = view.index[agent]
+        vector = with_ages(view, i, self._ages[agent])
+        if self.observation_mode == "dict":
+            return {"vector": vector, "bev": bev_raster(view, i, self.bev_size, self.backend.extent)}
+        return vector
+
+    def _view(self, frame, t: int) -> FrameView:
+        """The per-frame work, done once: the backend's encoding and own detections, ground truth,
+        ego-only quality, costs, slots and the static observations."""
+        state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
+        x0, y0, x1, y1 = self.backend.extent
+        ground_truth = []
+        for cav_id in frame.cavs:
+            boxes, classes, _ = frame.ground_truth(cav_id, (x0, x1), (y0, y1))
+            ground_truth.append((boxes, classes))
+        alone = qualities(solo, ground_truth, self.quality, self.iou_threshold)
+        return build_view(frame, state, solo, ground_truth, alone, self.backend.payload, self.budget, self.partners,
+                          self.communication_range, self.backend.extent)
+
+    def _now(self) -> FrameView:
+        return self._episode[self._t] if self._episode is not None else self._current
+
+    def _live_source(self):
+        if self._source is None:
+            self._source = self._make_source()
+        return self._source
+
+    def _has_next(self) -> bool:
+        if self._episode is not None:
+            return self._t + 1 < len(self._episode)
+        remaining = self._source.remaining
+        return remaining is None or remaining > 0
+
+    def _advance(self) -> FrameView:
+        self._t += 1
+        if self._episode is None:
+            self._current = self._view(self._source.step(), self._t)
+        return self._now()
+
+    def _first_frame(self, episode: str | None):
+        source = self._live_source()
+        return source.reset(self._seed, episode=episode) if self._replay else source.reset(self._seed)
+
+    def _roll_episode(self, episode: str | None) -> list[FrameView]:
+        """Every frame of the seed's episode (up to ``max_cycles``), prepared, for the cache."""
+        source = self._live_source()
+        views = [self._view(self._first_frame(episode), 0)]
+        while len(views) < self.max_cycles and (source.remaining is None or source.remaining > 0):
+            views.append(self._view(source.step(), len(views)))
+        return views
+
+
+def _scene(scenario: str, n_cavs: int, data_dir, lidar: str, max_cycles: int):
+    """A factory of the frame source and the agents it can hold."""
+    if data_dir is not None:
+        from coopenv.sources.replay import ReplaySource
+
+        probe = ReplaySource(data_dir)
+        agents: list[str] = []
+        for episode in probe.episodes:
+            for cav_id in probe.reset(episode=episode).cavs:
+                if cav_id not in agents:
+                    agents.append(cav_id)
+        return (lambda: ReplaySource(data_dir)), agents
+    from coopenv.lidar import LidarSimulator
+    from coopenv.sources.highway import HighwaySource
+
+    if not isinstance(n_cavs, int | np.integer) or n_cavs < 2:
+        raise ValueError(f"n_cavs must be an integer >= 2, got {n_cavs!r}")
+
+    sensor = lidar if isinstance(lidar, LidarSimulator) else LidarSimulator.preset(str(lidar))
+
+    def make():
+        return HighwaySource(scenario=scenario, n_cavs=int(n_cavs), lidar=sensor, episode_frames=max_cycles)
+
+    return make, [f"cav{k}" for k in range(int(n_cavs))]
+
+
+def parallel_env(**config) -> CoopPerceptionEnv:
+    """The parallel environment (see :class:`CoopPerceptionEnv` for the keywords)."""
+    return CoopPerceptionEnv(**config)
+
+
+def env(**config):
+    """The AEC environment: :func:`parallel_env` through PettingZoo's ``parallel_to_aec`` (order-enforcing)."""
+    return parallel_to_aec(parallel_env(**config))

@@ -1,0 +1,169 @@
+"""What each agent sees before it requests: its own state and detections, and per partner slot (nearest
+first) the partner's handshake -- computed once per frame in a :class:`FrameView` shared by all agents.
+
+Flat observation (``OWN`` then ``SLOT`` x K, float32):
+
+    own:  speed / 30 m/s, log(1 + points) / log(1 + 1e5), boxes / 50, mean score, max score,
+          handshake bytes / budget
+    slot: valid, dx / R, dy / R, cos dyaw, sin dyaw, distance / R (R: communication range),
+          log(1 + partner points) / log(1 + 1e5), partner boxes / 50, partner mean score, novelty (its boxes in
+          the receiver's range that the receiver has not detected, / 10), cost of boxes / sparse / full over the
+          budget left after the handshakes (clipped at 10), age of the last data received (frames / 10, 1 if
+          never or 10 frames ago or more)
+
+A ``Dict`` observation adds ``bev``: a (3, S, S) raster of the receiver's range with its own detections
+(scores), its partners' handshake box centres, and the partners' positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+
+from coopenv.comm import BOXES, FULL, SPARSE, PayloadSizes
+from perception.geometry import invert_pose
+from perception.head import Detections
+from perception.scene import Frame
+
+__all__ = ["OWN", "SLOT", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space", "bev_space"]
+
+OWN = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
+SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
+        "cost_boxes", "cost_sparse", "cost_full", "age")
+AGE_CAP = 10
+_POINTS_SCALE = np.log1p(1e5)
+_COST_CAP = 10.0
+_NEW_BOX_RADIUS = 2.0
+
+
+def flat_space(partners: int) -> spaces.Box:
+    """The flat observation space for ``partners`` slots, with each feature's bounds."""
+    own_low, own_high = [0, 0, 0, 0, 0, 0], [2, 1, 1, 1, 1, _COST_CAP]
+    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, _COST_CAP, _COST_CAP, _COST_CAP, 1]
+    low = np.array(own_low + slot_low * partners, dtype=np.float32)
+    high = np.array(own_high + slot_high * partners, dtype=np.float32)
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+def bev_space(size: int) -> spaces.Box:
+    return spaces.Box(0.0, 1.0, (3, size, size), dtype=np.float32)
+
+
+@dataclass
+class FrameView:
+    """One frame as the environment uses it: the backend's per-frame state, every vehicle's own detections,
+    ground truth and ego-only quality, the payload costs, handshakes, partner slots and the static part of
+    every agent's observation. Agents are indexed in the frame's CAV order."""
+
+    frame: Frame
+    ids: list[str]
+    state: object
+    solo: list[Detections]
+    ground_truth: list[tuple[np.ndarray, np.ndarray]]
+    alone: np.ndarray  # (n,) ego-only quality
+    costs: np.ndarray  # (n, 4) bytes per level of each vehicle as a sender
+    handshake_in: np.ndarray  # (n,) handshake bytes each takes in from its partners in range
+    slots: np.ndarray  # (n, K) partner index per slot, -1 where empty
+    static: np.ndarray  # (n, len(OWN) + K len(SLOT)) observation without the ages
+    relative: np.ndarray  # (n, n, 4, 4) receiver_from_sender
+
+    @property
+    def index(self) -> dict[str, int]:
+        return {cav_id: k for k, cav_id in enumerate(self.ids)}
+
+
+def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth: list, alone: np.ndarray,
+               payload: PayloadSizes, budget: int, partners: int, communication_range: float,
+               extent: tuple[float, float, float, float]) -> FrameView:
+    """Everything about a frame that does not depend on the agents' actions."""
+    ids = list(frame.cavs)
+    n = len(ids)
+    poses = np.stack([frame.cavs[i].pose for i in ids]).reshape(n, 4, 4)
+    relative = invert_pose(poses)[:, None] @ poses[None, :]
+    offset = relative[:, :, :2, 3]  # (n, n, 2) sender position in the receiver's frame
+    distance = np.linalg.norm(offset, axis=-1)
+    n_boxes = np.array([len(d) for d in solo])
+    costs = payload.cost(n_boxes)
+    in_range = (distance <= communication_range) & ~np.eye(n, dtype=bool)
+    handshake_in = (in_range * payload.handshake(n_boxes)[None, :]).sum(axis=1)
+
+    slots = np.full((n, partners), -1, dtype=np.int64)
+    for i in range(n):
+        near = np.flatnonzero(in_range[i])
+        near = near[np.argsort(distance[i, near], kind="stable")][:partners]
+        slots[i, :len(near)] = near
+
+    points = np.array([len(frame.cavs[i].points) for i in ids], dtype=float)
+    speed = np.array([frame.cavs[i].speed for i in ids], dtype=float)
+    mean_score = np.array([d.scores.mean() if len(d) else 0.0 for d in solo])
+    max_score = np.array([d.scores.max() if len(d) else 0.0 for d in solo])
+    room = np.maximum(budget - handshake_in, 1)
+    own = np.stack([np.clip(speed / 30.0, 0, 2), np.log1p(points) / _POINTS_SCALE, np.clip(n_boxes / 50.0, 0, 1),
+                    mean_score, max_score, np.clip(handshake_in / budget, 0, _COST_CAP)], axis=1)
+
+    static = np.zeros((n, len(OWN) + partners * len(SLOT)), dtype=np.float32)
+    static[:, :len(OWN)] = own
+    for i in range(n):
+        for s, k in enumerate(slots[i]):
+            if k < 0:
+                continue
+            yaw = np.arctan2(relative[i, k, 1, 0], relative[i, k, 0, 0])
+            row = [1.0, *np.clip(offset[i, k] / communication_range, -1, 1), np.cos(yaw), np.sin(yaw),
+                   min(distance[i, k] / communication_range, 1.0), np.log1p(points[k]) / _POINTS_SCALE,
+                   min(n_boxes[k] / 50.0, 1.0), mean_score[k], _novelty(solo[i], solo[k], relative[i, k], extent),
+                   *np.clip(costs[k, [BOXES, SPARSE, FULL]] / room[i], 0, _COST_CAP), 1.0]
+            start = len(OWN) + s * len(SLOT)
+            static[i, start:start + len(SLOT)] = row
+    return FrameView(frame, ids, state, solo, ground_truth, alone, costs, handshake_in, slots, static, relative)
+
+
+def _novelty(own: Detections, theirs: Detections, receiver_from_sender: np.ndarray,
+             extent: tuple[float, float, float, float]) -> float:
+    """Boxes of the partner, moved into the receiver's range, with no box of the receiver's within 2 m, / 10."""
+    if len(theirs) == 0:
+        return 0.0
+    centres = theirs.boxes[:, :2] @ receiver_from_sender[:2, :2].T + receiver_from_sender[:2, 3]
+    x0, y0, x1, y1 = extent
+    inside = (centres[:, 0] >= x0) & (centres[:, 0] <= x1) & (centres[:, 1] >= y0) & (centres[:, 1] <= y1)
+    centres = centres[inside]
+    if len(own) and len(centres):
+        gap = np.linalg.norm(centres[:, None, :] - own.boxes[None, :, :2], axis=-1).min(axis=1)
+        centres = centres[gap > _NEW_BOX_RADIUS]
+    return min(len(centres) / 10.0, 1.0)
+
+
+def with_ages(view: FrameView, agent: int, ages: np.ndarray) -> np.ndarray:
+    """The agent's flat observation with the ages of its slots' last data filled in."""
+    obs = view.static[agent].copy()
+    column = len(OWN) + SLOT.index("age")
+    valid = view.slots[agent] >= 0
+    obs[column::len(SLOT)] = np.where(valid, np.minimum(ages, AGE_CAP) / AGE_CAP, 0.0)
+    return obs
+
+
+def bev_raster(view: FrameView, agent: int, size: int, extent: tuple[float, float, float, float]) -> np.ndarray:
+    """(3, S, S): the agent's own detections (score), its partners' handshake box centres, their positions."""
+    x0, y0, x1, y1 = extent
+    raster = np.zeros((3, size, size), dtype=np.float32)
+
+    def cells(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        col = np.floor((xy[:, 0] - x0) / (x1 - x0) * size).astype(int)
+        row = np.floor((xy[:, 1] - y0) / (y1 - y0) * size).astype(int)
+        ok = (col >= 0) & (col < size) & (row >= 0) & (row < size)
+        return row[ok], col[ok], ok
+
+    own = view.solo[agent]
+    row, col, ok = cells(own.boxes[:, :2])
+    np.maximum.at(raster[0], (row, col), own.scores[ok].astype(np.float32))
+    for k in view.slots[agent][view.slots[agent] >= 0]:
+        theirs = view.solo[k]
+        moved = theirs.boxes[:, :2] @ view.relative[agent, k, :2, :2].T + view.relative[agent, k, :2, 3]
+        row, col, _ = cells(moved)
+        raster[1, row, col] = 1.0
+        row, col, _ = cells(view.relative[agent, k, None, :2, 3])
+        raster[2, row, col] = 1.0
+    return raster
+

@@ -1,0 +1,269 @@
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test, seed_test
+
+import coopenv
+from coopenv.export import export
+from coopenv.lidar import LidarSimulator
+from coopenv.sources.highway import HighwaySource
+
+FAST = {"lidar": LidarSimulator(8, 256), "max_cycles": 12}
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay")
+
+    def make_source():
+        return HighwaySource("intersection", n_cavs=3, seed=0, lidar=LidarSimulator(8, 256), episode_frames=6)
+
+    export(make_source, out, scenario="intersection", episodes=2, frames=6, seed=0, progress=False)
+    return out
+
+
+@pytest.fixture(params=["default", "replay"])
+def config(request, recording):
+    return dict(FAST) if request.param == "default" else {"data_dir": str(recording), "max_cycles": 12}
+
+
+def test_parallel_api(config):
+    parallel_api_test(coopenv.parallel_env(**config), num_cycles=30)
+
+
+def test_aec_api(config):
+    api_test(coopenv.env(**config), num_cycles=30)
+
+
+def test_parallel_seed(config):
+    parallel_seed_test(lambda: coopenv.parallel_env(**config), num_cycles=10)
+
+
+def test_aec_seed(config):
+    seed_test(lambda: coopenv.env(**config), num_cycles=10)
+
+
+def test_max_cycles():
+    class Module:  # max_cycles_test wants a module with env() and parallel_env()
+        @staticmethod
+        def env(**kw):
+            return coopenv.env(**{**FAST, **kw})
+
+        @staticmethod
+        def parallel_env(**kw):
+            return coopenv.parallel_env(**{**FAST, **kw})
+
+    max_cycles_test(Module)
+
+
+def test_render(config):
+    render_test(lambda render_mode=None: coopenv.env(render_mode=render_mode, **config))
+
+
+def test_metadata_and_spaces():
+    env = coopenv.parallel_env(**FAST)
+    assert env.metadata["name"] == "coop_perception_v0"
+    assert env.observation_space("cav0") is env.observation_space("cav0")
+    assert env.action_space("cav1").nvec.tolist() == [4, 4, 4]
+    whom = coopenv.parallel_env(action_mode="whom", **FAST)
+    assert whom.action_space("cav0").n == 3
+
+
+def test_gymnasium_make_and_checkers(recording):
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    for env_id, kwargs in (("coopenv/CoopPerception-v0", FAST),
+                           ("coopenv/CoopPerceptionReplay-v0", {"data_dir": str(recording), "max_cycles": 12})):
+        env = gymnasium.make(env_id, **kwargs)
+        gym_check(env.unwrapped, skip_render_check=True)
+        sb3_check(env.unwrapped)
+        observation, _ = env.reset(seed=3)
+        assert env.observation_space.contains(observation)
+        observation, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert isinstance(reward, float) and "quality" in info
+    for variant in ("Intersection", "Highway", "Roundabout"):
+        env = gymnasium.make(f"coopenv/CoopPerception{variant}-v0", **FAST)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+
+
+def rollout(env, seed, steps, policy_seed=0):
+    rng = np.random.default_rng(policy_seed)
+    observations, _ = env.reset(seed=seed)
+    record = [{a: o.copy() for a, o in observations.items()}]
+    for _ in range(steps):
+        if not env.agents:
+            break
+        actions = {a: rng.integers(0, 4, env.partners) for a in env.agents}
+        observations, rewards, terminations, truncations, infos = env.step(actions)
+        record.append(({a: o.copy() for a, o in observations.items()}, rewards,
+                       {a: (i["bytes"], i["served"], i["quality"]) for a, i in infos.items()}))
+    return record
+
+
+def same(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, tuple | list):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+def test_deterministic_over_many_steps():
+    a = rollout(coopenv.parallel_env(**FAST), seed=5, steps=10)
+    b = rollout(coopenv.parallel_env(**FAST), seed=5, steps=10)
+    c = rollout(coopenv.parallel_env(**FAST), seed=6, steps=10)
+    assert len(a) == 11 and same(a, b) and not same(a, c)
+
+
+def test_cached_runs_equal_live_runs():
+    live = rollout(coopenv.parallel_env(**FAST), seed=2, steps=11)
+    cached_env = coopenv.parallel_env(cache=2, **FAST)
+    first = rollout(cached_env, seed=2, steps=11)
+    rollout(cached_env, seed=9, steps=3)
+    again = rollout(cached_env, seed=2, steps=11)  # served from the cache
+    assert same(live, first) and same(live, again)
+    assert list(cached_env._cache) == [(9, None), (2, None)]
+
+
+def test_budget_serves_cheapest_first_and_penalises_drops():
+    env = coopenv.parallel_env(budget=30_000, **FAST)  # room for one sparse map, never a full one
+    env.reset(seed=1)
+    actions = {a: np.array([3, 2, 2]) for a in env.agents}
+    _, rewards, _, _, infos = env.step(actions)
+    for agent, info in infos.items():
+        assert info["bytes"] <= 30_000
+        assert "full" not in info["served"].values()
+        assert len(info["dropped"]) >= 1
+        expected = info["quality"] - info["quality_alone"] - info["bytes"] / 30_000 - 0.1 * len(info["dropped"])
+        assert rewards[agent] == pytest.approx(expected)
+
+
+def test_shared_channel_caps_the_total():
+    env = coopenv.parallel_env(budget=50_000, shared_channel=True, **FAST)
+    env.reset(seed=1)
+    _, _, _, _, infos = env.step({a: np.array([2, 2, 2]) for a in env.agents})
+    assert sum(i["bytes"] for i in infos.values()) <= 50_000
+    served = sum(len(i["served"]) for i in infos.values())
+    assert 0 < served < 12
+
+
+def test_more_data_finds_more():
+    env = coopenv.parallel_env(budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0, **FAST)
+    totals = {}
+    for level in (0, 1, 2, 3):
+        env.reset(seed=4)
+        recall = []
+        for _ in range(5):
+            _, _, _, _, infos = env.step({a: np.array([level, 0, 0]) for a in env.agents})
+            recall += [i["quality"] - i["quality_alone"] for i in infos.values()]
+        totals[level] = np.mean(recall)
+    assert totals[0] == 0.0
+    assert totals[3] >= totals[2] >= 0.0 and totals[3] > 0.0
+
+
+def test_infos_carry_detections_and_ground_truth():
+    env = coopenv.parallel_env(**FAST)
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    info = infos["cav0"]
+    assert info["detections"]["boxes"].shape[1] == 7 and info["ground_truth"]["boxes"].shape[1] == 7
+    assert set(info) >= {"quality", "quality_alone", "bytes", "budget", "requested", "served", "dropped", "frame"}
+
+
+def test_dict_observations_and_whom_mode():
+    env = coopenv.parallel_env(observation="dict", action_mode="whom", **FAST)
+    observations, _ = env.reset(seed=0)
+    assert env.observation_space("cav0").contains(observations["cav0"])
+    assert observations["cav0"]["bev"].shape == (3, 32, 32)
+    observations, _, _, _, infos = env.step({a: np.array([1, 0, 0], dtype=np.int8) for a in env.agents})
+    assert all(set(i["requested"].values()) <= {"full"} for i in infos.values())
+
+
+def test_bad_actions_and_stepping_after_the_end():
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 2})
+    env.reset(seed=0)
+    good = {a: np.zeros(3, dtype=np.int64) for a in env.agents}
+    for bad, message in (({**good, "cav0": np.zeros(2)}, "shape"),
+                         ({**good, "cav0": np.array([0, 4, 0])}, r"\[0, 3\]"),
+                         ({**good, "cav0": np.array([0.5, 0, 0])}, "integers"),
+                         ({k: v for k, v in good.items() if k != "cav1"}, "no action for live agent 'cav1'")):
+        with pytest.raises(ValueError, match=message):
+            env.step(bad)
+    env.step(good)
+    _, _, _, truncations, _ = env.step(good)
+    assert all(truncations.values()) and env.agents == []
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(good)
+    env.reset(seed=0)
+    env.step(good)
+
+
+def test_a_cav_that_leaves_a_replay_terminates(recording, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(recording, copy)
+    episode = sorted(p for p in copy.iterdir() if p.is_dir())[0]
+    leaving = sorted(p for p in episode.iterdir() if p.is_dir())[-1]
+    for stale in sorted(leaving.glob("*.yaml"))[2:]:
+        stale.unlink()
+        stale.with_suffix(".pcd").unlink()
+    env = coopenv.parallel_env(data_dir=str(copy), max_cycles=12)
+    env.reset(seed=0, options={"episode": episode.name})
+    assert len(env.agents) == 3
+    for step in range(3):
+        before = list(env.agents)
+        _, _, terminations, _, _ = env.step({a: np.zeros(env.partners, dtype=np.int64) for a in env.agents})
+        left = [a for a, done in terminations.items() if done]
+        assert left == ([] if step < 1 else [a for a in before if a not in env.agents])
+    assert len(env.agents) == 2
+    with pytest.raises(ValueError, match="live traffic"):
+        coopenv.parallel_env(**FAST).reset(seed=0, options={"episode": "x"})
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"budget": "5g"}, "budget"), ({"action_mode": "all"}, "action_mode"), ({"quality": "mAP"}, "quality"),
+    ({"observation": "image"}, "observation"), ({"max_cycles": 0}, "max_cycles"),
+    ({"render_mode": "ansi"}, "render_mode"),
+    ({"n_cavs": 1}, "n_cavs"), ({"detector": 3}, "detector"),
+])
+def test_bad_configuration(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        coopenv.parallel_env(**{**FAST, **kwargs})
+
+
+def tiny_detector():
+    import dataclasses
+
+    import torch
+
+    from perception.config import BackboneConfig, load_preset
+    from perception.detector import CooperativeDetector
+
+    torch.manual_seed(0)
+    config = dataclasses.replace(load_preset("lite"), point_range=(-25.6, -25.6, -3.0, 25.6, 25.6, 1.0),
+                                 pfn_channels=8, shrink_channels=16, compression_ratio=4,
+                                 backbone=BackboneConfig((1, 1, 1), (2, 2, 2), (8, 16, 16), (1, 2, 4), (8, 8, 8)))
+    return CooperativeDetector(config, "sada").eval()
+
+
+def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
+    detector = tiny_detector()
+    short = {**FAST, "max_cycles": 4}
+    live = rollout(coopenv.parallel_env(detector=detector, **short), seed=3, steps=4)
+    cached_env = coopenv.parallel_env(detector=detector, cache=1, **short)
+    assert same(live, rollout(cached_env, seed=3, steps=4)) and same(live, rollout(cached_env, seed=3, steps=4))
+    path = tmp_path / "tiny.pt"
+    detector.save(path)
+    env = coopenv.parallel_env(detector=str(path), **short)
+    env.reset(seed=3)
+    _, _, _, _, infos = env.step({a: np.array([3, 2, 1]) for a in env.agents})
+    assert env.backend.name == "lite-sada" and infos["cav0"]["budget"] == 90_000
+    full = env.backend.payload.cost(0)[3]
+    assert full == 32 + 64 * 64 * 4 * 2  # a 64 x 64 map of 16 / 4 channels in float16
+    with pytest.raises(FileNotFoundError):
+        coopenv.parallel_env(detector=str(tmp_path / "missing.pt"), **FAST)

@@ -1,0 +1,64 @@
+import numpy as np
+
+from coopenv.oracle import OracleDetector
+from perception.detector import Request
+from perception.geometry import pose_matrix
+from perception.scene import CAV, Frame, Objects
+
+
+def frame():
+    cavs = {"a": CAV("a", pose_matrix(0, 0, 1.8), np.zeros((0, 4), np.float32), object_id=0),
+            "b": CAV("b", pose_matrix(20, 0, 1.8, yaw=np.pi), np.zeros((0, 4), np.float32), object_id=1)}
+    boxes = np.array([[0, 0, 0.8, 4, 2, 1.5, 0], [20, 0, 0.8, 4, 2, 1.5, np.pi], [10, 5, 0.8, 4, 2, 1.5, 0],
+                      [10, -5, 0.8, 4, 2, 1.5, 0], [12, 8, 0.85, 0.6, 0.6, 1.7, 0]])
+    # points: object 2 seen by a only, 3 by b only, 4 (a pedestrian) by both a little.
+    num_points = np.array([[0, 30], [30, 0], [40, 0], [0, 40], [2, 2]])
+    return Frame(0.0, cavs, Objects(boxes, [0, 0, 0, 0, 1], [0, 1, 2, 3, 4], num_points))
+
+
+def oracle(**kw):
+    return OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=0.0, **kw)
+
+
+def test_alone_each_finds_what_it_sees():
+    detector = oracle()
+    evidence = detector.prepare(frame(), key=0)
+    solo = detector.solo(evidence)
+    assert len(solo[0]) == 2 and len(solo[1]) == 2  # the other CAV and its own private object
+    assert solo[0].labels.tolist() == [0, 0]
+
+
+def test_full_maps_pool_points_sparse_maps_only_confident_cells():
+    detector = oracle()
+    evidence = detector.prepare(frame(), key=0)
+    full, sparse, boxes, nothing = detector.detect(evidence, [Request(0, {1: "full"}), Request(0, {1: "sparse"}),
+                                                              Request(0, {1: "boxes"}), Request(0, {})])
+    assert len(nothing) == 2
+    assert len(full) == 4  # + b's private car + the pedestrian (2 + 2 points reach 3)
+    assert len(sparse) == 3  # + b's private car; b alone does not detect the pedestrian, so does not send it
+    assert len(boxes) == 3
+    # Late boxes land where the object is in the receiver's frame, within the noise.
+    car = boxes.boxes[np.argmin(np.abs(boxes.boxes[:, 1] - (-5)))]
+    np.testing.assert_allclose(car[:2], [10, -5], atol=0.5)
+
+
+def test_noise_shrinks_with_points_and_is_seeded():
+    detector = oracle()
+    evidence = detector.prepare(frame(), key=7)
+    again = detector.prepare(frame(), key=7)
+    np.testing.assert_array_equal(detector.solo(evidence)[0].boxes, detector.solo(again)[0].boxes)
+    other = detector.prepare(frame(), key=8)
+    assert not np.array_equal(detector.solo(evidence)[0].boxes, detector.solo(other)[0].boxes)
+    few = oracle(min_points=(1, 1), position_noise=1.0).prepare(frame(), key=0)
+    alone, pooled = oracle(min_points=(1, 1), position_noise=1.0).detect(few, [Request(0, {}),
+                                                                               Request(0, {1: "full"})])
+    pedestrian = lambda d: d.boxes[d.labels == 1][0]  # noqa: E731
+    assert np.abs(pedestrian(pooled)[:2] - [12, 8]).sum() < np.abs(pedestrian(alone)[:2] - [12, 8]).sum()
+
+
+def test_false_alarms_reach_receivers_that_ask_for_boxes():
+    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=5.0)
+    evidence = detector.prepare(frame(), key=1)
+    alone, boxes = detector.detect(evidence, [Request(0, {}), Request(0, {1: "boxes"})])
+    assert len(boxes) > len(alone)
+    assert (boxes.scores < 0.5).sum() > (alone.scores < 0.5).sum()
