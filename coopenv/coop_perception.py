@@ -30,6 +30,7 @@ from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.comm import LEVEL_NAMES, NOTHING, allocate, budget_bytes
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
 from coopenv.rewards import QUALITIES, qualities, rewards
+from coopenv.sources.cache import EpisodeCache, FramePrep
 from perception.detector import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
@@ -48,7 +49,10 @@ class CoopPerceptionEnv(ParallelEnv):
     ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``;
     ``cost_weight`` (lambda) and ``drop_penalty`` shape the reward; ``team_reward`` gives every agent the
     mean. ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
-    so that revisiting a seed costs no simulation; cached and live runs agree exactly.
+    so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
+    :class:`~coopenv.sources.cache.EpisodeCache` may be shared by environments with the same detector.
+    ``episode_seeds``: unseeded resets draw their episode seed from ``range(episode_seeds)`` (a fixed pool
+    of scenes, which ``cache`` then holds), instead of from all seeds.
     """
 
     metadata = {"name": "coop_perception_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
@@ -60,7 +64,8 @@ class CoopPerceptionEnv(ParallelEnv):
                  quality: str = "f1", iou_threshold: float = 0.5, cost_weight: float = 1.0,
                  drop_penalty: float = 0.1, team_reward: bool = False, observation: str = "flat", bev_size: int = 32,
                  max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
-                 lidar="32", cache: int = 0, device: str | None = None, render_mode: str | None = None):
+                 lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
+                 render_mode: str | None = None):
         if action_mode not in ("levels", "whom"):
             raise ValueError(f"action_mode must be 'levels' or 'whom', got {action_mode!r}")
         if observation not in ("flat", "dict"):
@@ -72,8 +77,6 @@ class CoopPerceptionEnv(ParallelEnv):
         for name, value in (("max_cycles", max_cycles), ("bev_size", bev_size)):
             if not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(cache, int | np.integer) or cache < 0:
-            raise ValueError(f"cache must be a non-negative integer, got {cache!r}")
         self.budget = budget_bytes(budget)
         self.shared_channel = bool(shared_channel)
         self.action_mode, self.observation_mode, self.bev_size = action_mode, observation, int(bev_size)
@@ -81,6 +84,9 @@ class CoopPerceptionEnv(ParallelEnv):
         self.cost_weight, self.drop_penalty, self.team_reward = float(cost_weight), float(drop_penalty), team_reward
         self.max_cycles, self.communication_range = int(max_cycles), float(communication_range)
         self.render_mode = render_mode
+        if episode_seeds is not None and (not isinstance(episode_seeds, int | np.integer) or episode_seeds < 1):
+            raise ValueError(f"episode_seeds must be a positive integer or None, got {episode_seeds!r}")
+        self.episode_seeds = episode_seeds
         self.backend = make_backend(detector, device=device, bytes_per_value=bytes_per_value,
                                     sparse_fraction=sparse_fraction)
         self.sparse_fraction = float(sparse_fraction)
@@ -95,8 +101,16 @@ class CoopPerceptionEnv(ParallelEnv):
         self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
             spaces.MultiDiscrete([4] * self.partners)
         self._source = None
-        self._cache_size = int(cache)
-        self._cache: OrderedDict[tuple, list[FrameView]] = OrderedDict()
+        if isinstance(cache, EpisodeCache):
+            self._cache = cache
+        elif isinstance(cache, int | np.integer) and not isinstance(cache, bool) and cache >= 0:
+            self._cache = EpisodeCache(int(cache)) if cache else None
+        else:
+            raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
+        if self._cache is not None:
+            self._cache.bind((id(self.backend), self.quality, self.iou_threshold, data_dir, scenario, n_cavs,
+                              self.max_cycles, repr(lidar)))
+        self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
         self._rng: np.random.Generator | None = None
@@ -122,22 +136,23 @@ class CoopPerceptionEnv(ParallelEnv):
             self._rng = np.random.default_rng(int(seed))
         elif self._rng is None:
             self._rng = np.random.default_rng()
-        self._seed = int(seed) if seed is not None else int(self._rng.integers(2 ** 31))
+        pool = self.episode_seeds if self.episode_seeds is not None else 2 ** 31
+        self._seed = int(seed) if seed is not None else int(self._rng.integers(pool))
         episode = (options or {}).get("episode")
         if episode is not None and not self._replay:
             raise ValueError("options['episode'] names a recorded episode; this scene is live traffic")
         self._t = 0
-        if self._cache_size:
+        if self._cache is not None:
             key = (self._seed, episode)
-            if key not in self._cache:
-                self._cache[key] = self._roll_episode(episode)
-                while len(self._cache) > self._cache_size:
-                    self._cache.popitem(last=False)
-            self._cache.move_to_end(key)
-            self._episode = self._cache[key]
+            preps = self._cache.get(key, lambda: self._roll_episode(episode))
+            if key not in self._views:
+                self._views[key] = [self._view(p) for p in preps]
+                while len(self._views) > self._cache.capacity:
+                    self._views.popitem(last=False)
+            self._episode = self._views[key]
         else:
             self._episode = None
-            self._current = self._view(self._first_frame(episode), 0)
+            self._current = self._view(self._prepare(self._first_frame(episode), 0))
         view = self._now()
         self.agents = list(view.ids)
         self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
@@ -193,7 +208,8 @@ class CoopPerceptionEnv(ParallelEnv):
             infos[agent] = {
                 "frame": self._t, "quality": float(quality[j]), "quality_alone": float(alone[j]),
                 "bytes": int(allocation.bytes[i]), "budget": self.budget, "requested": requested, "served": served,
-                "dropped": sorted(set(requested) - set(served)),
+                "link_bytes": {view.ids[k]: int(view.costs[k, level]) for k, level in served_levels[i].items()},
+                "handshake_bytes": int(view.handshake_in[i]), "dropped": sorted(set(requested) - set(served)),
                 "detections": {"boxes": detections[j].boxes, "scores": detections[j].scores,
                                "labels": detections[j].labels},
                 "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
@@ -268,9 +284,9 @@ class CoopPerceptionEnv(ParallelEnv):
             return {"vector": vector, "bev": bev_raster(view, i, self.bev_size, self.backend.extent)}
         return vector
 
-    def _view(self, frame, t: int) -> FrameView:
-        """The per-frame work, done once: the backend's encoding and own detections, ground truth,
-        ego-only quality, costs, slots and the static observations."""
+    def _prepare(self, frame, t: int) -> FramePrep:
+        """The per-frame work, done once: the backend's encoding and own detections, the ground truth and
+        the ego-only quality."""
         state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
         x0, y0, x1, y1 = self.backend.extent
         ground_truth = []
@@ -278,8 +294,12 @@ class CoopPerceptionEnv(ParallelEnv):
             boxes, classes, _ = frame.ground_truth(cav_id, (x0, x1), (y0, y1))
             ground_truth.append((boxes, classes))
         alone = qualities(solo, ground_truth, self.quality, self.iou_threshold)
-        return build_view(frame, state, solo, ground_truth, alone, self.backend.payload, self.budget, self.partners,
-                          self.communication_range, self.backend.extent)
+        return FramePrep(frame, state, solo, ground_truth, alone)
+
+    def _view(self, prep: FramePrep) -> FrameView:
+        """A prepared frame as this environment sees it (costs against its budget, its slots)."""
+        return build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
+                          self.budget, self.partners, self.communication_range, self.backend.extent)
 
     def _now(self) -> FrameView:
         return self._episode[self._t] if self._episode is not None else self._current
@@ -298,20 +318,20 @@ class CoopPerceptionEnv(ParallelEnv):
     def _advance(self) -> FrameView:
         self._t += 1
         if self._episode is None:
-            self._current = self._view(self._source.step(), self._t)
+            self._current = self._view(self._prepare(self._source.step(), self._t))
         return self._now()
 
     def _first_frame(self, episode: str | None):
         source = self._live_source()
         return source.reset(self._seed, episode=episode) if self._replay else source.reset(self._seed)
 
-    def _roll_episode(self, episode: str | None) -> list[FrameView]:
+    def _roll_episode(self, episode: str | None) -> list[FramePrep]:
         """Every frame of the seed's episode (up to ``max_cycles``), prepared, for the cache."""
         source = self._live_source()
-        views = [self._view(self._first_frame(episode), 0)]
-        while len(views) < self.max_cycles and (source.remaining is None or source.remaining > 0):
-            views.append(self._view(source.step(), len(views)))
-        return views
+        preps = [self._prepare(self._first_frame(episode), 0)]
+        while len(preps) < self.max_cycles and (source.remaining is None or source.remaining > 0):
+            preps.append(self._prepare(source.step(), len(preps)))
+        return preps
 
 
 def _scene(scenario: str, n_cavs: int, data_dir, lidar: str, max_cycles: int):

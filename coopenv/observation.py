@@ -27,7 +27,8 @@ from perception.geometry import invert_pose
 from perception.head import Detections
 from perception.scene import Frame
 
-__all__ = ["OWN", "SLOT", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space", "bev_space"]
+__all__ = ["OWN", "SLOT", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space", "bev_space",
+           "slot_features"]
 
 OWN = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
 SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
@@ -133,6 +134,15 @@ def _novelty(own: Detections, theirs: Detections, receiver_from_sender: np.ndarr
         gap = np.linalg.norm(centres[:, None, :] - own.boxes[None, :, :2], axis=-1).min(axis=1)
         centres = centres[gap > _NEW_BOX_RADIUS]
     return min(len(centres) / 10.0, 1.0)
+
+
+def slot_features(observation) -> np.ndarray:
+    """(K, len(SLOT)) per-slot features of a flat observation (or of a Dict observation's ``vector``)."""
+    vector = np.asarray(observation["vector"] if isinstance(observation, dict) else observation)
+    partners, extra = divmod(vector.shape[-1] - len(OWN), len(SLOT))
+    if extra or partners < 1:
+        raise ValueError(f"observation of length {vector.shape[-1]} is not {len(OWN)} + K x {len(SLOT)} features")
+    return vector[..., len(OWN):].reshape(*vector.shape[:-1], partners, len(SLOT))
 
 
 def with_ages(view: FrameView, agent: int, ages: np.ndarray) -> np.ndarray:

@@ -126,7 +126,7 @@ def test_cached_runs_equal_live_runs():
     rollout(cached_env, seed=9, steps=3)
     again = rollout(cached_env, seed=2, steps=11)  # served from the cache
     assert same(live, first) and same(live, again)
-    assert list(cached_env._cache) == [(9, None), (2, None)]
+    assert cached_env._cache.keys() == [(9, None), (2, None)]
 
 
 def test_budget_serves_cheapest_first_and_penalises_drops():
@@ -267,3 +267,18 @@ def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
     assert full == 32 + 64 * 64 * 4 * 2  # a 64 x 64 map of 16 / 4 channels in float16
     with pytest.raises(FileNotFoundError):
         coopenv.parallel_env(detector=str(tmp_path / "missing.pt"), **FAST)
+
+
+def test_environments_with_one_detector_share_a_cache():
+    from coopenv.backends import OracleBackend
+    from coopenv.sources.cache import EpisodeCache
+
+    backend, cache = OracleBackend(), EpisodeCache(2)
+    tight = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-3.6", **FAST)
+    loose = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-27", **FAST)
+    a, _ = tight.reset(seed=1)
+    b, _ = loose.reset(seed=1)
+    assert len(cache) == 1  # rolled once, seen through two budgets
+    assert not np.array_equal(a["cav0"], b["cav0"])  # costs are fractions of each one's budget
+    with pytest.raises(ValueError, match="episode cache holds work of"):
+        coopenv.parallel_env(detector=OracleBackend(), cache=cache, **FAST)

@@ -1,0 +1,70 @@
+"""Pre-rolled episodes: the per-frame work of whole episodes (traffic, LiDAR, the detector's encoding and
+every vehicle's own detections), kept by seed so that revisiting an episode costs no simulation.
+
+Traffic is exogenous to communication -- what a CAV requests never changes where vehicles drive -- so an
+episode's frames and per-frame detector work are a function of its seed alone, and serving them from here
+gives exactly what a live run would. One cache may be shared by several environments that use the same
+detector (e.g. a budget sweep), as what it holds does not depend on the budget or the policy.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.head import Detections
+from perception.scene import Frame
+
+__all__ = ["FramePrep", "EpisodeCache"]
+
+
+@dataclass(frozen=True, eq=False)
+class FramePrep:
+    """A frame and the detector's work on it: per-frame state, every vehicle's own detections, ground truth
+    (boxes, labels) in each vehicle's frame, and each one's ego-only quality."""
+
+    frame: Frame
+    state: object
+    solo: list[Detections]
+    ground_truth: list[tuple[np.ndarray, np.ndarray]]
+    alone: np.ndarray
+
+
+class EpisodeCache:
+    """At most ``capacity`` episodes of :class:`FramePrep`, least recently used out, for one ``owner`` (the
+    detector and scoring they were computed with; a cache refuses to serve another)."""
+
+    def __init__(self, capacity: int):
+        if not isinstance(capacity, int | np.integer) or capacity < 1:
+            raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+        self.capacity = int(capacity)
+        self._episodes: OrderedDict[Hashable, list[FramePrep]] = OrderedDict()
+        self.owner: Hashable | None = None
+
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._episodes
+
+    def keys(self) -> list:
+        return list(self._episodes)
+
+    def bind(self, owner: Hashable) -> None:
+        """Tie the cache to what computed its contents; another owner is an error."""
+        if self.owner is None:
+            self.owner = owner
+        elif self.owner != owner:
+            raise ValueError(f"this episode cache holds work of {self.owner!r}, not {owner!r}")
+
+    def get(self, key: Hashable, roll: Callable[[], list[FramePrep]]) -> list[FramePrep]:
+        """The episode ``key``, rolled with ``roll()`` if not held yet."""
+        if key not in self._episodes:
+            self._episodes[key] = roll()
+            while len(self._episodes) > self.capacity:
+                self._episodes.popitem(last=False)
+        self._episodes.move_to_end(key)
+        return self._episodes[key]

@@ -1,0 +1,231 @@
+"""Stable-Baselines3 with parameter sharing: one policy acts for every CAV, each agent of each environment
+copy being one of the vector environment's slots (SuperSuit's ``pettingzoo_env_to_vec_env_v1`` and
+``concat_vec_envs_v1``).
+
+SuperSuit 3.11 and SB3 2.9 do not work together out of the box; the thin layers here mend it:
+
+- :class:`PaddedAgents` keeps every possible agent in the game: an agent that has left (a CAV leaving a
+  replayed scene) gets zero observations and rewards and stays terminated, and the episode ends when every
+  agent is done (SuperSuit's ``black_death_v3`` combines the flags with AND instead of OR);
+- :class:`SB3VecEnv` is the SB3 side of SuperSuit's vector env: ``seed()`` works (``PPO(seed=...)``) and
+  gives every copy its own seed (SuperSuit's copies are clones with one random state), actions are cast
+  to the action space's dtype (MultiDiscrete and MultiBinary otherwise fail to concatenate), and time-limit
+  truncation is reported as such (``TimeLimit.truncated``), so that SB3 bootstraps instead of treating it as
+  termination.
+
+    vec_env = make_vec_env(n_envs=2, detector="oracle")
+    model = train("ppo", total_timesteps=20_000, env_config={"detector": "oracle"}, log_dir="runs/ppo")
+    policy = SB3Policy(model)            # acts in the PettingZoo env: policy.act(observation)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import supersuit as ss
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.vec_env import VecEnv
+
+from coopenv.coop_perception import CoopPerceptionEnv
+
+__all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "load_policy", "SB3Policy", "ALGORITHMS"]
+
+
+class PaddedAgents(ParallelEnv):
+    """Every possible agent, always: agents that are absent or gone get zero observations, zero rewards and
+    stay terminated; the episode is over when every agent is terminated or truncated."""
+
+    def __init__(self, env: ParallelEnv):
+        self.env = env
+        self.metadata = env.metadata
+        self.possible_agents = list(env.possible_agents)
+        self.render_mode = getattr(env, "render_mode", None)
+        self.agents: list[str] = []
+        self._gone: set[str] = set()
+
+    @property
+    def unwrapped(self):
+        return self.env.unwrapped
+
+    def observation_space(self, agent):
+        return self.env.observation_space(agent)
+
+    def action_space(self, agent):
+        return self.env.action_space(agent)
+
+    def _zeros(self, agent):
+        space = self.observation_space(agent)
+        if isinstance(space, spaces.Dict):
+            return {k: np.zeros(s.shape, s.dtype) for k, s in space.spaces.items()}
+        return np.zeros(space.shape, space.dtype)
+
+    def reset(self, seed=None, options=None):
+        observations, infos = self.env.reset(seed=seed, options=options)
+        self.agents = list(self.possible_agents)
+        self._gone = set(self.possible_agents) - set(self.env.agents)
+        return ({a: observations.get(a, self._zeros(a)) for a in self.agents},
+                {a: infos.get(a, {}) for a in self.agents})
+
+    def step(self, actions):
+        live = {a: actions[a] for a in self.env.agents}
+        observations, rewards, terminations, truncations, infos = self.env.step(live)
+        out = ({}, {}, {}, {}, {})
+        for a in self.possible_agents:
+            if a in observations:
+                values = (observations[a], rewards[a], terminations[a], truncations[a], infos[a])
+                if terminations[a]:
+                    self._gone.add(a)
+            else:
+                values = (self._zeros(a), 0.0, True, False, {})
+            for store, value in zip(out, values, strict=True):
+                store[a] = value
+        if not self.env.agents:  # every agent done: the episode is over for all
+            self.agents = []
+        return out
+
+    def render(self):
+        return self.env.render()
+
+    def close(self):
+        self.env.close()
+
+
+class SB3VecEnv(VecEnv):
+    """SuperSuit's concatenated vector env (the gymnasium-style one) as an SB3 ``VecEnv``."""
+
+    def __init__(self, venv):
+        super().__init__(venv.num_envs, venv.observation_space, venv.action_space)
+        self.venv = venv
+        self.render_mode = getattr(venv, "render_mode", None)
+        self._actions = None
+
+    def reset(self):
+        seed = self._seeds[0] if self._seeds and self._seeds[0] is not None else None
+        observations, infos = self.venv.reset(seed=seed)  # copy k is reset with seed + k
+        self._reset_seeds()
+        self.reset_infos = list(infos)
+        return observations
+
+    def step_async(self, actions) -> None:
+        self._actions = np.asarray(actions).astype(self.action_space.dtype, copy=False)
+
+    def step_wait(self):
+        observations, rewards, terminations, truncations, infos = self.venv.step(self._actions)
+        terminations, truncations = np.asarray(terminations, bool), np.asarray(truncations, bool)
+        infos = [dict(info) for info in infos]
+        for k, info in enumerate(infos):
+            info["TimeLimit.truncated"] = bool(truncations[k] and not terminations[k])
+        return observations, np.asarray(rewards, np.float32), terminations | truncations, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name, None)] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+        raise AttributeError(f"{method_name}: the agents of a parameter-sharing vector env share one environment")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def _indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        return [indices] if isinstance(indices, int) else list(indices)
+
+    def render(self, mode: str | None = None):
+        return self.venv.render()
+
+
+def make_vec_env(n_envs: int = 1, **env_config) -> SB3VecEnv:
+    """``n_envs`` copies of the environment, every agent a slot of one SB3 vector env (parameter sharing)."""
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+
+    def one():
+        return PaddedAgents(CoopPerceptionEnv(**env_config))
+
+    vec = ss.pettingzoo_env_to_vec_env_v1(one())
+    if n_envs == 1:
+        return SB3VecEnv(vec)
+    copies = ss.concat_vec_envs_v1(vec, n_envs, num_cpus=0, base_class="gymnasium")
+    # concat_vec_envs_v1 deep-copies one env; build fresh ones instead so that no state is shared.
+    copies.vec_envs = [ss.pettingzoo_env_to_vec_env_v1(one()) for _ in range(n_envs)]
+    return SB3VecEnv(copies)
+
+
+def _algorithms():
+    from stable_baselines3 import A2C, DQN, PPO
+
+    return {"ppo": PPO, "a2c": A2C, "dqn": DQN}
+
+
+ALGORITHMS = ("ppo", "a2c")
+
+
+def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping | None = None, n_envs: int = 1,
+          seed: int = 0, log_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
+          eval_every: int = 0, eval_episodes: int = 3, progress_bar: bool = True, algo_kwargs: Mapping | None = None,
+          save_path: str | os.PathLike | None = None):
+    """Train one shared policy for every CAV. TensorBoard logs and checkpoints (every ``checkpoint_every``
+    steps) go to ``log_dir``; ``eval_every`` steps, an evaluation on separate episodes keeps the best model
+    there. Dict observations get ``MultiInputPolicy``. Returns the model (also saved to ``save_path``)."""
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+
+    algorithms = _algorithms()
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}")
+    env_config = dict(env_config or {})
+    env = make_vec_env(n_envs, **env_config)
+    policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
+    tensorboard = None
+    callbacks = []
+    if log_dir is not None:
+        log_dir = Path(log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        tensorboard = str(log_dir / "tensorboard")
+        if checkpoint_every:
+            callbacks.append(CheckpointCallback(max(checkpoint_every // env.num_envs, 1), str(log_dir / "checkpoints"),
+                                                name_prefix=algo))
+        if eval_every:
+            evaluation = make_vec_env(1, **env_config)
+            evaluation.seed(seed + 10_000)
+            callbacks.append(EvalCallback(evaluation, n_eval_episodes=eval_episodes * evaluation.num_envs,
+                                          eval_freq=max(eval_every // env.num_envs, 1),
+                                          best_model_save_path=str(log_dir / "best"), log_path=str(log_dir / "eval"),
+                                          deterministic=True, verbose=0))
+    model = algorithms[algo](policy, env, seed=seed, tensorboard_log=tensorboard, verbose=0, **dict(algo_kwargs or {}))
+    model.learn(total_timesteps=total_timesteps, callback=callbacks or None, progress_bar=progress_bar)
+    if save_path is not None:
+        model.save(save_path)
+    env.close()
+    return model
+
+
+def load_policy(path: str | os.PathLike, algo: str = "ppo", device: str = "cpu"):
+    """A saved SB3 model as a policy for the PettingZoo env (SB3's own zip format, loaded without pickled
+    custom objects)."""
+    return SB3Policy(_algorithms()[algo].load(path, device=device, custom_objects={}))
+
+
+class SB3Policy:
+    """An SB3 model acting for one agent at a time: ``act(observation) -> action`` (deterministic)."""
+
+    def __init__(self, model, name: str = "ppo"):
+        self.model, self.name = model, name
+
+    def act(self, observation):
+        action, _ = self.model.predict(observation, deterministic=True)
+        return action
+
+    def __call__(self, observation, action_space=None):
+        return self.act(observation)

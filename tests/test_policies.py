@@ -1,0 +1,121 @@
+import numpy as np
+import pytest
+
+import coopenv
+from coopenv.lidar import LidarSimulator
+from policies.evaluate import evaluate, markdown_table, pareto_front, pareto_plot, sweep, write_csv
+from policies.heuristics import make_policy, policy_names
+from policies.sb3 import PaddedAgents, SB3Policy, make_vec_env, train
+
+FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 15}
+
+
+@pytest.mark.parametrize("mode", ["levels", "whom"])
+def test_baselines_fit_the_action_spaces(mode):
+    env = coopenv.parallel_env(action_mode=mode, **FAST)
+    observations, _ = env.reset(seed=0)
+    for name in policy_names():
+        policy = make_policy(name, action_mode=mode)
+        for agent, observation in observations.items():
+            assert env.action_space(agent).contains(policy.act(observation)), name
+
+
+@pytest.mark.parametrize("name", ["where2comm", "when2com", "knapsack"])
+@pytest.mark.parametrize("budget", ["dsrc-3.6", "cv2x-7.2", 25_000])
+def test_budget_aware_baselines_never_get_dropped(name, budget):
+    env = coopenv.parallel_env(budget=budget, **FAST)
+    policy = make_policy(name)
+    observations, _ = env.reset(seed=2)
+    for _ in range(8):
+        observations, _, _, _, infos = env.step({a: policy.act(o) for a, o in observations.items()})
+        for info in infos.values():
+            assert info["dropped"] == [] and info["bytes"] <= info["budget"]
+
+
+def test_unbounded_baselines_ask_and_get_dropped():
+    env = coopenv.parallel_env(budget="cv2x-7.2", **FAST)
+    policy = make_policy("all-full")
+    observations, _ = env.reset(seed=2)
+    _, _, _, _, infos = env.step({a: policy.act(o) for a, o in observations.items()})
+    assert all(set(i["requested"].values()) <= {"full"} for i in infos.values())
+    assert any(i["dropped"] for i in infos.values())  # a 205 kB map never fits 90 kB
+
+
+def test_evaluation_is_reproducible_and_tabulated(tmp_path):
+    a = evaluate(make_policy("knapsack"), episodes=2, seed=5, **FAST)
+    b = evaluate(make_policy("knapsack"), episodes=2, seed=5, **FAST)
+    assert a == b and a.agent_frames == 2 * 15 * 4 and a.episodes == 2
+    assert 0 <= a.ap_vehicle_50 <= 100 and a.mbit_per_s == pytest.approx(a.bytes_per_frame * 8 * 10 / 1e6)
+    results = sweep({"none": make_policy("none"), "boxes": make_policy("boxes")}, budgets=("dsrc-3.6", "dsrc-27"),
+                    episodes=1, **{k: v for k, v in FAST.items() if k != "detector"})
+    assert [(r.policy, r.budget) for r in results] == [("none", "dsrc-3.6"), ("boxes", "dsrc-3.6"),
+                                                       ("none", "dsrc-27"), ("boxes", "dsrc-27")]
+    assert results[0].bytes_per_frame < results[1].bytes_per_frame
+    assert "| boxes | dsrc-27 |" in markdown_table(results)
+    write_csv(results, tmp_path / "r.csv")
+    assert (tmp_path / "r.csv").read_text().count("\n") == 5
+    pareto_plot(results, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_pareto_front():
+    assert pareto_front([(1, 5), (2, 4), (0.5, 1), (3, 9), (3, 2)]) == [(0.5, 1), (1, 5), (3, 9)]
+
+
+def test_vector_env_fixes_seeding_casts_and_truncation():
+    env = make_vec_env(2, action_mode="whom", **{**FAST, "max_cycles": 3})
+    env.seed(7)
+    first = env.reset()
+    env.seed(7)
+    assert np.array_equal(first, env.reset())
+    assert not np.array_equal(first[:4], first[4:])  # the two copies got different seeds
+    actions = np.ones((env.num_envs, 3), dtype=np.float32)  # what PPO's Bernoulli gives MultiBinary
+    for _ in range(3):
+        _, rewards, dones, infos = env.step(actions)
+    assert dones.all() and all(i["TimeLimit.truncated"] for i in infos) and "terminal_observation" in infos[0]
+
+
+def test_padded_agents_keep_a_leaving_cav(tmp_path):
+    from coopenv.export import export
+    from coopenv.sources.highway import HighwaySource
+
+    out = tmp_path / "rec"
+    export(lambda: HighwaySource("intersection", n_cavs=3, seed=0, lidar=LidarSimulator(8, 256), episode_frames=5),
+           out, scenario="intersection", episodes=1, frames=5, seed=0, progress=False)
+    episode = next(p for p in out.iterdir() if p.is_dir())
+    leaving = sorted(p for p in episode.iterdir() if p.is_dir())[-1]
+    for stale in sorted(leaving.glob("*.yaml"))[1:]:
+        stale.unlink()
+        stale.with_suffix(".pcd").unlink()
+    padded = PaddedAgents(coopenv.parallel_env(data_dir=str(out), max_cycles=5))
+    observations, _ = padded.reset(seed=0)
+    assert set(observations) == set(padded.possible_agents)
+    _, rewards, terminations, _, _ = padded.step({a: np.zeros(2, dtype=np.int64) for a in padded.agents})
+    gone = [a for a in padded.possible_agents if a not in padded.env.agents]
+    assert gone and all(terminations[a] for a in gone)
+    observations, rewards, terminations, _, _ = padded.step({a: np.zeros(2, dtype=np.int64) for a in padded.agents})
+    assert all(rewards[a] == 0.0 and terminations[a] and not observations[a].any() for a in gone)
+
+
+def test_ppo_with_parameter_sharing_beats_random():
+    config = {**FAST, "max_cycles": 20, "cache": 4, "episode_seeds": 4}
+    model = train("ppo", total_timesteps=4096, env_config=config, n_envs=2, seed=0, progress_bar=False,
+                  algo_kwargs={"n_steps": 256, "batch_size": 256})
+    evaluation = {k: v for k, v in config.items() if k not in ("cache", "episode_seeds")}
+    ppo = evaluate(SB3Policy(model), "ppo", episodes=2, seed=100, **evaluation)
+    random = evaluate(make_policy("random"), "random", episodes=2, seed=100, **evaluation)
+    assert ppo.mean_reward > random.mean_reward + 0.05
+
+
+def test_dict_observations_train_with_multi_input_policy(tmp_path):
+    config = {**FAST, "observation": "dict", "max_cycles": 8}
+    model = train("ppo", total_timesteps=256, env_config=config, seed=0, progress_bar=False, log_dir=tmp_path,
+                  checkpoint_every=128, algo_kwargs={"n_steps": 64, "batch_size": 64}, save_path=tmp_path / "m.zip")
+    assert type(model.policy).__name__ == "MultiInputActorCriticPolicy"
+    assert (tmp_path / "m.zip").exists() and list((tmp_path / "checkpoints").glob("*.zip"))
+    from policies.sb3 import load_policy
+
+    policy = load_policy(tmp_path / "m.zip")
+    env = coopenv.parallel_env(**config)
+    observations, _ = env.reset(seed=0)
+    assert env.action_space("cav0").contains(policy.act(observations["cav0"]))
