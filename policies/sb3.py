@@ -16,6 +16,7 @@ SuperSuit 3.11 and SB3 2.9 do not work together out of the box; the thin layers 
     vec_env = make_vec_env(n_envs=2, detector="oracle")
     model = train("ppo", total_timesteps=20_000, env_config={"detector": "oracle"}, log_dir="runs/ppo")
     policy = SB3Policy(model)            # acts in the PettingZoo env: policy.act(observation)
+    save_policy(model, "ppo.pt", env_config); load_policy("ppo.pt")   # plain tensors, no pickle
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from coopenv.coop_perception import CoopPerceptionEnv
 
-__all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "load_policy", "SB3Policy", "ALGORITHMS"]
+__all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "save_policy", "load_policy", "SB3Policy",
+           "ALGORITHMS"]
 
 
 class PaddedAgents(ParallelEnv):
@@ -164,9 +166,9 @@ def make_vec_env(n_envs: int = 1, **env_config) -> SB3VecEnv:
 
 
 def _algorithms():
-    from stable_baselines3 import A2C, DQN, PPO
+    from stable_baselines3 import A2C, PPO
 
-    return {"ppo": PPO, "a2c": A2C, "dqn": DQN}
+    return {"ppo": PPO, "a2c": A2C}
 
 
 ALGORITHMS = ("ppo", "a2c")
@@ -211,14 +213,76 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     return model
 
 
-def load_policy(path: str | os.PathLike, algo: str = "ppo", device: str = "cpu"):
-    """A saved SB3 model as a policy for the PettingZoo env (SB3's own zip format, loaded without pickled
-    custom objects)."""
-    return SB3Policy(_algorithms()[algo].load(path, device=device, custom_objects={}))
+POLICY_FORMAT = "coopenv-policy/1"
+
+
+def _spaces(meta: Mapping) -> tuple[spaces.Space, spaces.Space]:
+    """The observation and action spaces a saved policy was trained for, rebuilt from its description."""
+    from coopenv.observation import bev_space, flat_space
+
+    vector = flat_space(meta["partners"])
+    observation = spaces.Dict({"vector": vector, "bev": bev_space(meta["bev_size"])}) \
+        if meta["observation"] == "dict" else vector
+    action = spaces.MultiBinary(meta["partners"]) if meta["action_mode"] == "whom" else \
+        spaces.MultiDiscrete([4] * meta["partners"])
+    return observation, action
+
+
+def save_policy(model, path: str | os.PathLike, env: CoopPerceptionEnv | Mapping, **extra) -> None:
+    """The model's policy network as plain tensors plus a description of its spaces (no pickled objects), so
+    that :func:`load_policy` reads it with ``torch.load(weights_only=True)``. ``env``: the environment (or
+    its config) it acts in. Written atomically."""
+    import torch
+
+    config = env if isinstance(env, Mapping) else {"partners": env.partners, "action_mode": env.action_mode,
+                                                    "observation": env.observation_mode, "bev_size": env.bev_size}
+    partners = config.get("partners")
+    if partners is None:
+        partners = CoopPerceptionEnv(**config).partners
+    meta = {"format": POLICY_FORMAT, "partners": int(partners), "action_mode": config.get("action_mode", "levels"),
+            "observation": config.get("observation", "flat"), "bev_size": int(config.get("bev_size", 32)),
+            "net_arch": _net_arch(model.policy), "extra": extra}
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save({**meta, "state_dict": model.policy.state_dict()}, temporary)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def _net_arch(policy) -> dict:
+    arch = policy.net_arch
+    return dict(arch) if isinstance(arch, dict) else {"pi": list(arch), "vf": list(arch)}
+
+
+def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
+    """A policy saved by :func:`save_policy`, ready to act in the PettingZoo or Gymnasium environment."""
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy, MultiInputActorCriticPolicy
+
+    try:
+        saved = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as error:
+        raise ValueError(f"{path}: not a readable policy file ({error})") from error
+    if not isinstance(saved, dict) or saved.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a coopenv policy (format {POLICY_FORMAT!r} expected)")
+    observation, action = _spaces(saved)
+    cls = MultiInputActorCriticPolicy if isinstance(observation, spaces.Dict) else ActorCriticPolicy
+    policy = cls(observation, action, lr_schedule=lambda _: 0.0, net_arch=saved["net_arch"]).to(device)
+    try:
+        policy.load_state_dict(saved["state_dict"])
+    except RuntimeError as error:
+        raise ValueError(f"{path}: weights do not fit the described policy: {error}") from error
+    policy.set_training_mode(False)
+    return SB3Policy(policy, name=saved.get("extra", {}).get("name", "ppo"))
 
 
 class SB3Policy:
-    """An SB3 model acting for one agent at a time: ``act(observation) -> action`` (deterministic)."""
+    """An SB3 model or policy network acting for one agent at a time: ``act(observation) -> action``
+    (deterministic)."""
 
     def __init__(self, model, name: str = "ppo"):
         self.model, self.name = model, name

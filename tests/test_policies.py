@@ -110,12 +110,18 @@ def test_ppo_with_parameter_sharing_beats_random():
 def test_dict_observations_train_with_multi_input_policy(tmp_path):
     config = {**FAST, "observation": "dict", "max_cycles": 8}
     model = train("ppo", total_timesteps=256, env_config=config, seed=0, progress_bar=False, log_dir=tmp_path,
-                  checkpoint_every=128, algo_kwargs={"n_steps": 64, "batch_size": 64}, save_path=tmp_path / "m.zip")
+                  checkpoint_every=128, algo_kwargs={"n_steps": 64, "batch_size": 64})
     assert type(model.policy).__name__ == "MultiInputActorCriticPolicy"
-    assert (tmp_path / "m.zip").exists() and list((tmp_path / "checkpoints").glob("*.zip"))
-    from policies.sb3 import load_policy
+    assert list((tmp_path / "checkpoints").glob("*.zip"))
+    from policies.sb3 import load_policy, save_policy
 
-    policy = load_policy(tmp_path / "m.zip")
     env = coopenv.parallel_env(**config)
+    save_policy(model, tmp_path / "m.pt", env, name="tiny")
+    policy = load_policy(tmp_path / "m.pt")
     observations, _ = env.reset(seed=0)
-    assert env.action_space("cav0").contains(policy.act(observations["cav0"]))
+    for agent, observation in observations.items():
+        np.testing.assert_array_equal(policy.act(observation), SB3Policy(model).act(observation))
+        assert env.action_space(agent).contains(policy.act(observation))
+    (tmp_path / "bad.pt").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="bad.pt"):
+        load_policy(tmp_path / "bad.pt")
