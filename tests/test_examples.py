@@ -9,3 +9,23 @@ def test_cooperative_detection_example_runs():
     result = subprocess.run([sys.executable, str(ROOT / "examples" / "cooperative_detection.py"), "--frames", "2"],
                             capture_output=True, text=True, timeout=300, check=True, cwd=ROOT)
     assert "frame 1:" in result.stdout and "| vehicle | 0.5 |" in result.stdout
+
+
+def run(script, *args):
+    return subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], capture_output=True, text=True,
+                          timeout=600, check=True, cwd=ROOT)
+
+
+def test_quickstart_runs():
+    out = run("quickstart.py", "--steps", "3").stdout
+    assert "gymnasium:" in out and "pettingzoo:" in out
+
+
+def test_train_ppo_runs(tmp_path):
+    out = run("train_ppo.py", "--timesteps", "512", "--episodes", "1", "--frames", "8", "--out", str(tmp_path)).stdout
+    assert "| ppo |" in out and (tmp_path / "policy.pt").exists()
+
+
+def test_ap_vs_bandwidth_runs(tmp_path):
+    out = run("ap_vs_bandwidth.py", "--episodes", "1", "--frames", "5", "--out", str(tmp_path)).stdout
+    assert "| knapsack | dsrc-27 |" in out and (tmp_path / "pareto.png").exists()
