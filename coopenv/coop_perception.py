@@ -289,10 +289,7 @@ class CoopPerceptionEnv(ParallelEnv):
         the ego-only quality."""
         state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
         x0, y0, x1, y1 = self.backend.extent
-        ground_truth = []
-        for cav_id in frame.cavs:
-            boxes, classes, _ = frame.ground_truth(cav_id, (x0, x1), (y0, y1))
-            ground_truth.append((boxes, classes))
+        ground_truth = [(boxes, classes) for boxes, classes, _ in frame.ground_truths((x0, x1), (y0, y1))]
         alone = qualities(solo, ground_truth, self.quality, self.iou_threshold)
         return FramePrep(frame, state, solo, ground_truth, alone)
 

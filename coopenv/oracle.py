@@ -64,8 +64,7 @@ class OracleDetector:
         cavs = list(frame.cavs.values())
         objects = frame.objects
         poses = np.stack([c.pose for c in cavs]).reshape(-1, 4, 4)
-        boxes = np.stack([transform_boxes(objects.boxes, invert_pose(p)) for p in poses]).reshape(
-            len(cavs), len(objects), 7)
+        boxes = transform_boxes(objects.boxes, invert_pose(poses)).reshape(len(cavs), len(objects), 7)
         x0, y0, x1, y1 = self.extent
         inside = (boxes[..., 0] >= x0) & (boxes[..., 0] <= x1) & (boxes[..., 1] >= y0) & (boxes[..., 1] <= y1)
         own = np.array([c.object_id if c.object_id is not None else -1 for c in cavs])[:, None] == objects.ids

@@ -129,20 +129,22 @@ def transform_points(points, a_from_b) -> np.ndarray:
 
 
 def transform_boxes(boxes, a_from_b) -> np.ndarray:
-    """Move ``(M, 7)`` boxes ``(x, y, z, l, w, h, yaw)`` from frame b into frame a.
+    """Move ``(M, 7)`` boxes ``(x, y, z, l, w, h, yaw)`` from frame b into frame a; with a stack of
+    ``(..., 4, 4)`` transforms, into each of them at once: ``(..., M, 7)``.
 
     The centre is transformed exactly; the new yaw is the heading of the rotated forward axis in the xy
     plane (exact when the transform only turns about z, which is the case between vehicles on flat ground).
     """
     boxes = as_float_array(boxes, "boxes", (7,))
     transform = as_pose(a_from_b, "a_from_b")
-    if boxes.ndim != 2 or transform.ndim != 2:
-        raise ValueError("boxes must have shape (M, 7) and a_from_b shape (4, 4)")
-    moved = boxes.copy()
-    moved[:, :3] = boxes[:, :3] @ transform[:3, :3].T + transform[:3, 3]
-    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1)
-    heading = heading @ transform[:3, :3].T
-    moved[:, 6] = wrap_angle(np.arctan2(heading[:, 1], heading[:, 0]))
+    if boxes.ndim != 2:
+        raise ValueError(f"boxes must have shape (M, 7), got {boxes.shape}")
+    rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
+    moved = np.empty(transform.shape[:-2] + boxes.shape)
+    moved[...] = boxes
+    moved[..., :3] = boxes[:, :3] @ rotation_t + transform[..., None, :3, 3]
+    heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6]), np.zeros(len(boxes))], axis=1) @ rotation_t
+    moved[..., 6] = wrap_angle(np.arctan2(heading[..., 1], heading[..., 0]))
     return moved
 
 

@@ -132,6 +132,23 @@ class Frame:
     def cav_ids(self) -> list[str]:
         return list(self.cavs)
 
+    def ground_truths(self, x_range: tuple[float, float] = (-140.8, 140.8),
+                      y_range: tuple[float, float] = (-40.0, 40.0)) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`ground_truth` of every CAV, in the order of :attr:`cavs`, with one batched transform."""
+        if not self.cavs:
+            return []
+        poses = np.stack([cav.pose for cav in self.cavs.values()])
+        in_frames = transform_boxes(self.objects.boxes, invert_pose(poses))  # (n, M, 7)
+        out = []
+        for cav, boxes in zip(self.cavs.values(), in_frames, strict=True):
+            keep = (self.objects.visible
+                    & (boxes[:, 0] >= x_range[0]) & (boxes[:, 0] <= x_range[1])
+                    & (boxes[:, 1] >= y_range[0]) & (boxes[:, 1] <= y_range[1]))
+            if cav.object_id is not None:
+                keep &= self.objects.ids != cav.object_id
+            out.append((boxes[keep], self.objects.classes[keep], self.objects.ids[keep]))
+        return out
+
     def ground_truth(self, cav_id: str, x_range: tuple[float, float] = (-140.8, 140.8),
                      y_range: tuple[float, float] = (-40.0, 40.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The objects a receiver is scored on, in its sensor frame: centre inside its evaluation range, at

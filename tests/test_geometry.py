@@ -146,3 +146,13 @@ def test_empty_inputs():
     assert g.transform_points(np.zeros((0, 4), np.float32), np.eye(4)).shape == (0, 4)
     assert g.transform_boxes(np.zeros((0, 7)), np.eye(4)).shape == (0, 7)
     assert g.boxes_from_left_handed(np.zeros((0, 7))).shape == (0, 7)
+
+
+def test_boxes_into_many_frames_at_once():
+    boxes = np.array([[1.0, 2.0, 0.5, 4.0, 2.0, 1.5, 0.3], [-3.0, 0.0, 0.8, 0.6, 0.6, 1.7, -2.0]])
+    transforms = g.pose_matrix(np.array([0.0, 5.0, -2.0]), np.array([1.0, 0.0, 3.0]), 0.0, 0.0, 0.0,
+                               np.array([0.0, 1.0, -2.5]))
+    many = g.transform_boxes(boxes, transforms)
+    assert many.shape == (3, 2, 7)
+    for k in range(3):
+        np.testing.assert_allclose(many[k], g.transform_boxes(boxes, transforms[k]))

@@ -59,3 +59,12 @@ def test_arrays_are_canonical_and_read_only():
 def test_bad_fields_are_named(build, name):
     with pytest.raises(ValueError, match=name):
         build()
+
+
+def test_ground_truths_of_all_cavs_at_once():
+    frame = make_frame()
+    together = frame.ground_truths()
+    for cav_id, (boxes, classes, ids) in zip(frame.cavs, together, strict=True):
+        one = frame.ground_truth(cav_id)
+        np.testing.assert_allclose(boxes, one[0])
+        assert classes.tolist() == one[1].tolist() and ids.tolist() == one[2].tolist()
