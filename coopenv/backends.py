@@ -9,6 +9,7 @@ a checkpoint path or an instance); :class:`OracleBackend` is the visibility dete
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ import torch
 from coopenv.comm import PayloadSizes
 from coopenv.oracle import OracleDetector
 from perception.config import DetectorConfig, load_preset
-from perception.detector import CooperativeDetector, Request
+from perception.detector import CooperativeDetector, Encoding, Request
 from perception.head import Detections
 from perception.scene import Frame
 
@@ -86,14 +87,49 @@ class LearnedBackend(Backend):
 
     @torch.no_grad()
     def prepare(self, frame: Frame, key: int):
+        """Encode every vehicle once; keep its map in float16 (a frame's state may be cached for a whole
+        episode) and what it detects alone."""
         cavs = list(frame.cavs.values())
         encoding = self.detector.encode([c.points for c in cavs], np.stack([c.pose for c in cavs]).reshape(-1, 4, 4))
-        speeds = np.array([c.speed for c in cavs])
-        return (encoding, speeds), list(encoding.solo)
+        state = _Stored(
+            clouds=encoding.clouds if self.detector.fusion_name == "early" else [],
+            poses=encoding.poses, local=None if encoding.local is None else encoding.local.half(),
+            stages=None if encoding.stages is None else [s.half() for s in encoding.stages],
+            confidence=encoding.confidence.half(), speeds=np.array([c.speed for c in cavs]))
+        state.solo = list(encoding.solo)
+        return state, state.solo
 
+    @torch.no_grad()
     def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
-        encoding, speeds = state
-        return self.detector.detect_batch(encoding, requests, speeds=speeds if self.detector.intermediate else None)
+        return self.detector.detect_batch(self._encoding(state, requests), requests,
+                                          speeds=state.speeds if self.detector.intermediate else None)
+
+    def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
+        """The detector's encoding back from the stored state; the transmitted and received maps (the channel
+        compressor's output, decoded) are recomputed only when a request needs a map."""
+        encoding = Encoding(state.clouds, state.poses, solo=state.solo)
+        encoding.confidence = state.confidence.float()
+        if any(kind in ("full", "sparse") for r in requests for kind in r.partners.values()):
+            encoding.local = state.local.float()
+            encoding.stages = None if state.stages is None else [s.float() for s in state.stages]
+            encoding.sent = encoding.received = encoding.local
+            if self.detector.compressor is not None:
+                encoding.sent = self.detector.compressor.encoder(encoding.local)
+                encoding.received = self.detector.compressor.decoder(encoding.sent)
+        return encoding
+
+
+@dataclass
+class _Stored:
+    """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion."""
+
+    clouds: list
+    poses: np.ndarray
+    local: torch.Tensor | None
+    stages: list[torch.Tensor] | None
+    confidence: torch.Tensor
+    speeds: np.ndarray
+    solo: list[Detections] = field(default_factory=list)
 
 
 def _values_per_cell(detector: CooperativeDetector) -> float:

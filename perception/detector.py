@@ -82,7 +82,7 @@ class Encoding:
     solo: list[Detections] = field(default_factory=list)
 
     def __len__(self) -> int:
-        return len(self.clouds)
+        return len(self.poses)
 
 
 class CooperativeDetector(nn.Module):
