@@ -1,0 +1,43 @@
+"""The main job (``coopenv demo``): every baseline and the shipped PPO policy on the embedded default scene
+(highway-env intersection, four CAVs, the shipped lite detector) at the three V2X link rates, on fixed-seed
+episodes; a table, a CSV and a Pareto plot of AP against bytes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tqdm import tqdm
+
+from policies.evaluate import Evaluation, markdown_table, pareto_plot, sweep, write_csv
+from policies.heuristics import make_policy
+from policies.pretrained import DEFAULT_POLICY, load_pretrained_policy
+
+__all__ = ["BASELINES", "BUDGETS", "run_demo"]
+
+BASELINES = ("none", "boxes", "all-full", "random", "nearest-1", "where2comm", "when2com", "knapsack")
+BUDGETS = ("dsrc-3.6", "cv2x-7.2", "dsrc-27")
+
+
+def run_demo(detector: str, policy: str | None = DEFAULT_POLICY, episodes: int = 3, frames: int = 60,
+             seed: int = 1000, out: str | Path = "coopenv-demo", progress: bool = True) -> list[Evaluation]:
+    """Evaluate the baselines (and ``policy``: a shipped name or a saved policy file) at :data:`BUDGETS`;
+    write ``results.csv``, ``results.md`` and ``pareto.png`` to ``out``."""
+    policies = {name: make_policy(name) for name in BASELINES}
+    if policy is not None:
+        policies["ppo"] = load_pretrained_policy(policy)
+    bar = tqdm(total=len(policies) * len(BUDGETS), desc="demo", unit="run", disable=not progress)
+
+    def advance(done, total):
+        bar.update(done - bar.n)
+
+    try:
+        results = sweep(policies, budgets=BUDGETS, episodes=episodes, seed=seed, detector=detector,
+                        max_cycles=frames, progress=advance)
+    finally:
+        bar.close()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(results, out / "results.csv")
+    (out / "results.md").write_text(markdown_table(results) + "\n")
+    pareto_plot(results, out / "pareto.png")
+    return results

@@ -1,0 +1,78 @@
+"""Shipped request policies: trained PPO policies as package data in ``policies/pretrained/`` (plain tensors,
+see :func:`policies.sb3.save_policy`), listed with their sha256 checksums and the command that trained them
+in ``manifest.json``. Every load verifies the checksum first.
+
+    load_pretrained_policy("ppo-lite-sada")      # or a path to any saved policy file
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib import resources
+from pathlib import Path
+
+__all__ = ["DEFAULT_POLICY", "policy_names", "load_pretrained_policy", "register_policy"]
+
+PRETRAINED_DIR = Path(str(resources.files("policies"))) / "pretrained"
+MANIFEST = "manifest.json"
+FORMAT = "coopenv-policies/1"
+DEFAULT_POLICY = "ppo-lite-sada"
+
+
+def _manifest() -> dict:
+    path = PRETRAINED_DIR / MANIFEST
+    if not path.is_file():
+        return {"format": FORMAT, "policies": {}}
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a manifest of shipped policies (format {FORMAT!r} expected)")
+    return manifest
+
+
+def policy_names() -> list[str]:
+    """Names of the shipped policies."""
+    return sorted(_manifest()["policies"])
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def load_pretrained_policy(name_or_path: str, device: str = "cpu"):
+    """A shipped policy by name (checksum verified) or a policy file saved by ``save_policy``."""
+    from policies.sb3 import load_policy
+
+    path = Path(name_or_path)
+    if path.suffix == ".pt" and path.exists():
+        return load_policy(path, device=device)
+    policies = _manifest()["policies"]
+    if name_or_path not in policies:
+        raise ValueError(f"no shipped policy {name_or_path!r} (shipped: {', '.join(sorted(policies)) or 'none'}); "
+                         "give a policy file saved by policies.sb3.save_policy instead")
+    entry = policies[name_or_path]
+    file = PRETRAINED_DIR / entry["file"]
+    if not file.is_file():
+        raise FileNotFoundError(f"missing shipped policy file {file}")
+    if _sha256(file) != entry["sha256"]:
+        raise ValueError(f"{file}: sha256 differs from the manifest's; the file is corrupt or was replaced")
+    policy = load_policy(file, device=device)
+    policy.name = entry.get("label", "ppo")
+    return policy
+
+
+def register_policy(name: str, file: str | Path, command: str, **details) -> None:
+    """Copy a saved policy into the package and record it (name, checksum, training command) in the
+    manifest; used when shipping a newly trained policy."""
+    import shutil
+
+    source = Path(file)
+    PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
+    target = PRETRAINED_DIR / f"{name}.pt"
+    if source.resolve() != target.resolve():
+        shutil.copyfile(source, target)
+    manifest = _manifest()
+    manifest["policies"][name] = {"file": target.name, "sha256": _sha256(target), "command": command, **details}
+    temporary = PRETRAINED_DIR / f".{MANIFEST}.tmp"
+    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    temporary.replace(PRETRAINED_DIR / MANIFEST)

@@ -1,0 +1,46 @@
+import json
+
+import pytest
+
+from coopenv.lidar import LidarSimulator
+from policies import pretrained
+from policies.demo import BASELINES, BUDGETS, run_demo
+
+
+def test_demo_writes_its_table_and_plot(tmp_path, monkeypatch):
+    import coopenv.coop_perception as env_module
+
+    original = env_module._scene
+
+    def small_scene(scenario, n_cavs, data_dir, lidar, max_cycles):  # a cheap LiDAR keeps the test short
+        return original(scenario, n_cavs, data_dir, LidarSimulator(8, 256), max_cycles)
+
+    monkeypatch.setattr(env_module, "_scene", small_scene)
+    results = run_demo("oracle", policy=None, episodes=1, frames=4, out=tmp_path, progress=False)
+    assert [(r.policy, r.budget) for r in results] == [(p, b) for b in BUDGETS for p in BASELINES]
+    assert (tmp_path / "pareto.png").stat().st_size > 1000
+    assert "| knapsack | dsrc-27 |" in (tmp_path / "results.md").read_text()
+
+
+def test_shipped_policies_verify_their_checksums(tmp_path, monkeypatch):
+    import coopenv
+    from policies.sb3 import save_policy, train
+
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "shipped")
+    config = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 4}
+    model = train("ppo", total_timesteps=64, env_config=config, seed=0, progress_bar=False,
+                  algo_kwargs={"n_steps": 32, "batch_size": 32})
+    save_policy(model, tmp_path / "p.pt", config)
+    pretrained.register_policy("tiny", tmp_path / "p.pt", command="coopenv train-policy ...", label="ppo")
+    assert pretrained.policy_names() == ["tiny"]
+    policy = pretrained.load_pretrained_policy("tiny")
+    env = coopenv.parallel_env(**config)
+    observations, _ = env.reset(seed=0)
+    assert env.action_space("cav0").contains(policy.act(observations["cav0"]))
+    manifest = json.loads((tmp_path / "shipped" / "manifest.json").read_text())
+    assert manifest["policies"]["tiny"]["command"].startswith("coopenv")
+    (tmp_path / "shipped" / "tiny.pt").write_bytes(b"tampered")
+    with pytest.raises(ValueError, match="sha256"):
+        pretrained.load_pretrained_policy("tiny")
+    with pytest.raises(ValueError, match="no shipped policy 'other'"):
+        pretrained.load_pretrained_policy("other")
