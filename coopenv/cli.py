@@ -1,45 +1,18 @@
-"""The ``coopenv`` command line."""
+"""The scene commands of the ``coopenv`` command line (the command itself is :mod:`policies.cli`, which adds
+the demo, training and evaluation): ``export`` records live scenes as OPV2V folders, ``coop-synth``
+regenerates the benchmark the shipped detectors were trained on."""
 
 from __future__ import annotations
 
 import argparse
-import sys
+import json
 import time
-from collections.abc import Sequence
 
-from perception.synthetic import DetectorProfile, evaluate_profile
-
-DEMO_PROFILES = (
-    DetectorProfile("occluded view", recall=(0.55, 0.25), position_noise=0.35, false_alarms=3.0),
-    DetectorProfile("clear view", recall=(0.8, 0.5), position_noise=0.2, false_alarms=2.0),
-    DetectorProfile("shared views", recall=(0.95, 0.8), position_noise=0.1, false_alarms=1.0),
-)
+__all__ = ["add_commands", "run", "run_export", "main"]
 
 
-def demo(frames: int, seed: int) -> str:
-    """AP of simulated detectors of three quality levels on synthetic frames: the evaluation the
-    environment will reward on, until the environment itself exists."""
-    header = ("| detector | recall veh / ped | centre noise (m) | AP@0.3 veh | AP@0.5 veh | AP@0.7 veh "
-              "| AP@0.7 veh, frame order | AP@0.1 ped |")
-    lines = [f"Synthetic detections on {frames} frames (seed {seed}), AP in percent:", "", header,
-             "|" + " --- |" * 8]
-    for profile in DEMO_PROFILES:
-        ap = evaluate_profile(profile, frames=frames, seed=seed)
-        ap_frame = evaluate_profile(profile, frames=frames, seed=seed, sort="frame")
-        lines.append(
-            f"| {profile.name} | {profile.recall[0]:.2f} / {profile.recall[1]:.2f} "
-            f"| {profile.position_noise} "
-            f"| {100 * ap[0][0.3]:.1f} | {100 * ap[0][0.5]:.1f} | {100 * ap[0][0.7]:.1f} "
-            f"| {100 * ap_frame[0][0.7]:.1f} | {100 * ap[1][0.1]:.1f} |")
-    return "\n".join(lines)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="coopenv", description=__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-    demo_parser = commands.add_parser("demo", help="evaluate simulated detectors on synthetic frames")
-    demo_parser.add_argument("--frames", type=int, default=300, help="frames per detector (default 300)")
-    demo_parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+def add_commands(commands) -> None:
+    """Add ``export`` and ``coop-synth`` to an argparse subparsers object."""
     export_parser = commands.add_parser("export", help="record highway-env episodes as OPV2V folders (resumable)")
     export_parser.add_argument("--scenario", default="intersection", help="highway-env scenario (default intersection)")
     export_parser.add_argument("--episodes", type=int, default=1, help="episodes to record (default 1)")
@@ -50,19 +23,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     export_parser.add_argument("--lidar", type=int, default=32, choices=(16, 32, 64), help="LiDAR channels preset")
     export_parser.add_argument("--encoding", default="binary_compressed",
                                help="PCD encoding: binary_compressed (default), binary or ascii")
-    args = parser.parse_args(argv)
+    export_parser.add_argument("--frame-rate", type=int, default=10, help="frames per second (default 10)")
+    export_parser.add_argument("--substeps", type=int, default=1,
+                               help="simulation steps per frame (default 1); e.g. --frame-rate 2 --substeps 5 "
+                                    "keeps highway-env at 10 Hz and records every fifth step")
+    export_parser.add_argument("--pedestrians", type=int, help="pedestrians (default: the scenario's)")
+    export_parser.add_argument("--env-config", type=json.loads, default=None,
+                               help='JSON merged into highway-env\'s config, e.g. \'{"vehicles_density": 2}\'')
+    synth_parser = commands.add_parser("coop-synth", help="generate the coop-synth benchmark (resumable)")
+    synth_parser.add_argument("--out", required=True, help="benchmark folder; re-run the same command to resume")
+    synth_parser.add_argument("--splits", nargs="*", help="splits to generate (default all)")
 
-    if args.command == "demo":
-        if args.frames < 1:
-            parser.error("--frames must be at least 1")
-        start = time.perf_counter()
-        print(demo(args.frames, args.seed))
-        print(f"\n({time.perf_counter() - start:.1f} s)")
-    elif args.command == "export":
-        if args.episodes < 1 or args.frames < 1 or args.cavs < 1:
-            parser.error("--episodes, --frames and --cavs must be at least 1")
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run ``export`` or ``coop-synth`` from parsed arguments."""
+    if args.command == "export":
+        if args.episodes < 1 or args.frames < 1 or args.cavs < 1 or args.frame_rate < 1 or args.substeps < 1:
+            parser.error("--episodes, --frames, --cavs, --frame-rate and --substeps must be at least 1")
+        if args.env_config is not None and not isinstance(args.env_config, dict):
+            parser.error("--env-config must be a JSON object")
         return run_export(args)
-    return 0
+    if args.command == "coop-synth":
+        from coopenv.coop_synth import SPLITS, generate
+
+        unknown = sorted(set(args.splits or ()) - set(SPLITS))
+        if unknown:
+            parser.error(f"unknown splits {unknown}; coop-synth has {', '.join(SPLITS)}")
+        generate(args.out, args.splits)
+        return 0
+    parser.error(f"unknown command {args.command!r}")
+    return 2
+
+
+def main(argv=None) -> int:
+    """The scene commands on their own (``coopenv.coop_synth`` regenerates its splits through this)."""
+    parser = argparse.ArgumentParser(prog="coopenv")
+    add_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return run(args, parser)
 
 
 def run_export(args: argparse.Namespace) -> int:
@@ -76,11 +74,17 @@ def run_export(args: argparse.Namespace) -> int:
 
     def make_source():
         return HighwaySource(scenario=args.scenario, n_cavs=args.cavs, seed=args.seed, episode_frames=args.frames,
-                             lidar=LidarSimulator.preset(str(args.lidar)))
+                             lidar=LidarSimulator.preset(str(args.lidar)), frame_rate=args.frame_rate,
+                             substeps=args.substeps, n_pedestrians=args.pedestrians, env_config=args.env_config)
 
     start = time.perf_counter()
-    preset = {"source": "coopenv.sources.highway.HighwaySource", "cavs": args.cavs, "frame_rate": 10,
+    preset = {"source": "coopenv.sources.highway.HighwaySource", "cavs": args.cavs, "frame_rate": args.frame_rate,
               "lidar": {"preset": str(args.lidar), **PRESETS[str(args.lidar)]}}
+    # Recorded only when set, so that the manifests of earlier exports (10 Hz, scenario defaults) still match.
+    for key in ("substeps", "pedestrians", "env_config"):
+        value = getattr(args, key)
+        if value is not None and not (key == "substeps" and value == 1):
+            preset[key] = value
     try:
         manifest = export(make_source, args.out, scenario=args.scenario, episodes=args.episodes, frames=args.frames,
                           seed=args.seed, preset=preset, encoding=args.encoding)
@@ -91,6 +95,3 @@ def run_export(args: argparse.Namespace) -> int:
     print(f"{args.episodes} episode(s), {frames} frames in {args.out} ({time.perf_counter() - start:.1f} s)")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -195,8 +195,8 @@ def test_conflicting_settings_and_foreign_folders_are_refused(tmp_path):
 
 def test_export_command_end_to_end(tmp_path, capsys):
     pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
-    from coopenv.cli import main
     from coopenv.sources.replay import ReplaySource
+    from policies.cli import main
 
     out = tmp_path / "out"
     arguments = ["export", "--scenario", "intersection", "--episodes", "1", "--frames", "2", "--out", str(out),

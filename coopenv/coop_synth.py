@@ -1,0 +1,75 @@
+"""coop-synth: the cooperative-perception benchmark this project generates, ``coopenv coop-synth --out DIR``.
+
+Every split is a set of ``coopenv export`` runs from fixed seeds (listed in :data:`SPLITS`), written to
+``DIR/<split>/<scenario>/`` as OPV2V folders with their manifests; ``perception.data.open_frames(DIR/<split>)``
+reads a split as one sequence. Re-running the command resumes (finished episodes are skipped).
+
+- ``train``, ``validate``, ``test``: intersections (buildings and street furniture at the corners,
+  pedestrians on the sidewalks and crosswalks, denser traffic than highway-env's default) and highways
+  (noise barriers and trees, denser traffic), 5 CAVs each;
+- ``heldout``: roundabouts, a scenario type no training frame shows (the analogue of OPV2V's Culver City
+  for domain adaptation): another road layout and other occluders, vehicles only, 4 CAVs.
+
+Frames are 0.5 s apart (highway-env simulates at 10 Hz and every fifth step is recorded), so neighbouring
+frames differ more than at OPV2V's 10 Hz; episodes are 30 frames (15 s), short enough that the CAVs, which
+start near each other, mostly stay within communication range. A 32-channel LiDAR (OPV2V's).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Part", "SPLITS", "generate"]
+
+_INTERSECTION = {"initial_vehicle_count": 25, "spawn_probability": 0.9}
+_HIGHWAY = {"vehicles_density": 2.0, "vehicles_count": 40}
+
+
+@dataclass(frozen=True)
+class Part:
+    """One ``coopenv export`` run of a split: ``episodes`` episodes of ``scenario`` from ``seed`` on."""
+
+    scenario: str
+    episodes: int
+    seed: int
+    cavs: int = 5
+    frames: int = 30
+    env_config: dict | None = None
+
+    def argv(self, split_folder: str | os.PathLike) -> list[str]:
+        """The ``coopenv export`` arguments that write this part under ``split_folder``."""
+        argv = ["export", "--scenario", self.scenario, "--episodes", str(self.episodes), "--frames",
+                str(self.frames), "--seed", str(self.seed), "--cavs", str(self.cavs), "--lidar", "32",
+                "--frame-rate", "2", "--substeps", "5", "--out", str(Path(split_folder) / self.scenario)]
+        if self.env_config:
+            argv += ["--env-config", json.dumps(self.env_config, sort_keys=True)]
+        return argv
+
+
+SPLITS: dict[str, tuple[Part, ...]] = {
+    "train": (Part("intersection", 40, 0, env_config=_INTERSECTION), Part("highway", 16, 1000, env_config=_HIGHWAY)),
+    "validate": (Part("intersection", 4, 10000, env_config=_INTERSECTION),
+                 Part("highway", 2, 11000, env_config=_HIGHWAY)),
+    "test": (Part("intersection", 10, 20000, env_config=_INTERSECTION),
+             Part("highway", 4, 21000, env_config=_HIGHWAY)),
+    "heldout": (Part("roundabout", 10, 30000, cavs=4),),
+}
+
+
+def generate(out: str | os.PathLike, splits: Sequence[str] | None = None) -> None:
+    """Write (or resume) the given splits (default all) of coop-synth under ``out``."""
+    from coopenv.cli import main as cli
+
+    start = time.perf_counter()
+    for split in splits or SPLITS:
+        for part in SPLITS[split]:
+            print(f"coop-synth {split}: coopenv {shlex.join(part.argv(Path(out) / split))}", flush=True)
+            if cli(part.argv(Path(out) / split)) != 0:
+                raise SystemExit(f"coop-synth: the export of {split} / {part.scenario} failed")
+    print(f"coop-synth in {out} ({time.perf_counter() - start:.0f} s)")

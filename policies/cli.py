@@ -1,0 +1,134 @@
+"""The ``coopenv`` command line.
+
+    coopenv demo                    the main job: baselines and the shipped PPO policy at three link rates
+    coopenv evaluate --policy P     one policy (or --all baselines) over fixed-seed episodes
+    coopenv train-policy --out DIR  PPO with parameter sharing; saves DIR/policy.pt
+    coopenv export ...              record live scenes as OPV2V folders (coopenv.cli)
+    coopenv coop-synth ...          regenerate the coop-synth benchmark (coopenv.cli)
+
+It lives here, at the top of the package stack (policies -> coopenv -> perception), because its demo,
+training and evaluation use the policies; the scene commands come from :mod:`coopenv.cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+
+from coopenv import cli as scene_commands
+from coopenv.backends import DEFAULT_DETECTOR
+
+__all__ = ["main"]
+
+
+def _add_policy_commands(commands) -> None:
+    demo = commands.add_parser("demo", help="baselines and the shipped PPO policy at three link rates (main job)")
+    demo.add_argument("--detector", default=DEFAULT_DETECTOR, help=f"detector backend (default {DEFAULT_DETECTOR})")
+    demo.add_argument("--policy", default=None, help="a shipped policy name or a policy file (default: shipped)")
+    demo.add_argument("--no-policy", action="store_true", help="baselines only")
+    demo.add_argument("--episodes", type=int, default=3, help="fixed-seed episodes (default 3)")
+    demo.add_argument("--frames", type=int, default=60, help="frames per episode (default 60)")
+    demo.add_argument("--out", default="coopenv-demo", help="folder for results.csv / results.md / pareto.png")
+
+    evaluate = commands.add_parser("evaluate", help="AP, bytes and drops of a policy over fixed-seed episodes")
+    evaluate.add_argument("--policy", default="knapsack", help="a baseline name, a shipped policy or a policy file")
+    evaluate.add_argument("--all", action="store_true", help="every baseline instead of --policy")
+    evaluate.add_argument("--budget", nargs="+", default=["cv2x-7.2"], help="link presets or byte counts")
+    evaluate.add_argument("--detector", default=DEFAULT_DETECTOR)
+    evaluate.add_argument("--scenario", default="intersection")
+    evaluate.add_argument("--data-dir", default=None, help="a recording to replay instead of live traffic")
+    evaluate.add_argument("--episodes", type=int, default=3)
+    evaluate.add_argument("--frames", type=int, default=60)
+    evaluate.add_argument("--seed", type=int, default=1000)
+    evaluate.add_argument("--csv", default=None, help="also write the table as CSV here")
+    evaluate.add_argument("--plot", default=None, help="also write a Pareto plot (PNG) here")
+
+    train = commands.add_parser("train-policy", help="train a PPO policy shared by every CAV (SB3 + SuperSuit)")
+    train.add_argument("--out", required=True, help="folder for policy.pt, TensorBoard logs and checkpoints")
+    train.add_argument("--timesteps", type=int, default=100_000)
+    train.add_argument("--detector", default=DEFAULT_DETECTOR)
+    train.add_argument("--budget", default="cv2x-7.2")
+    train.add_argument("--scenario", default="intersection")
+    train.add_argument("--frames", type=int, default=60, help="frames per training episode")
+    train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
+    train.add_argument("--envs", type=int, default=2, help="environment copies")
+    train.add_argument("--seed", type=int, default=0)
+
+
+def _policy(name: str):
+    from policies.heuristics import make_policy, policy_names
+    from policies.pretrained import load_pretrained_policy
+
+    return make_policy(name) if name in policy_names() else load_pretrained_policy(name)
+
+
+def _run_demo(args) -> int:
+    from policies.demo import run_demo
+    from policies.evaluate import markdown_table
+    from policies.pretrained import DEFAULT_POLICY, policy_names
+
+    start = time.perf_counter()
+    policy = None if args.no_policy else (args.policy or DEFAULT_POLICY)
+    if policy == DEFAULT_POLICY and DEFAULT_POLICY not in policy_names():
+        print(f"No PPO policy is shipped yet ({DEFAULT_POLICY!r}); comparing the baselines only.")
+        policy = None
+    results = run_demo(args.detector, policy, episodes=args.episodes, frames=args.frames, out=args.out)
+    print(f"\nDetector {args.detector}, intersection, 4 CAVs, {args.episodes} episodes x {args.frames} frames "
+          f"(seeds 1000-{999 + args.episodes}); AP in percent, kB and Mbit/s received per vehicle per frame:\n")
+    print(markdown_table(results))
+    print(f"\nWrote {args.out}/results.csv, results.md, pareto.png ({time.perf_counter() - start:.0f} s)")
+    return 0
+
+
+def _run_evaluate(args) -> int:
+    from policies.evaluate import markdown_table, pareto_plot, sweep, write_csv
+    from policies.heuristics import make_policy, policy_names
+
+    budgets = [int(b) if b.isdigit() else b for b in args.budget]
+    policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}
+    scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
+    results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
+                    max_cycles=args.frames, **scene)
+    print(markdown_table(results))
+    if args.csv:
+        write_csv(results, args.csv)
+    if args.plot:
+        pareto_plot(results, args.plot)
+    return 0
+
+
+def _run_train(args) -> int:
+    from pathlib import Path
+
+    from policies.sb3 import save_policy, train
+
+    config = {"detector": args.detector, "budget": args.budget, "scenario": args.scenario,
+              "max_cycles": args.frames, "cache": args.scenes, "episode_seeds": args.scenes}
+    model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs, seed=args.seed,
+                  log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000))
+    path = Path(args.out) / "policy.pt"
+    save_policy(model, path, config, name="ppo", command=" ".join(["coopenv", *sys.argv[1:]]))
+    print(f"saved {path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="coopenv", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    _add_policy_commands(commands)
+    scene_commands.add_commands(commands)
+    args = parser.parse_args(argv)
+    for name in ("episodes", "frames", "timesteps", "envs", "scenes"):
+        if getattr(args, name, 1) < 1:
+            parser.error(f"--{name} must be at least 1")
+    handlers = {"demo": _run_demo, "evaluate": _run_evaluate, "train-policy": _run_train}
+    if args.command in handlers:
+        return handlers[args.command](args)
+    return scene_commands.run(args, parser)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
