@@ -43,12 +43,13 @@ class OracleFrame:
 
 class OracleDetector:
     """``min_points`` per class (vehicle, pedestrian) make an object detectable; the centre error is
-    ``position_noise / sqrt(points)`` metres; ``false_alarms`` per vehicle and frame on average. ``extent``
+    ``position_noise / sqrt(points)`` metres (the defaults leave a vehicle seen by 15 points often below IoU
+    0.7 and one seen by 60 mostly above, so that partners' points help both finding and placing); ``false_alarms`` per vehicle and frame on average. ``extent``
     (x_min, y_min, x_max, y_max) is each vehicle's detection range; ``cell_area`` and ``sparse_cells``
     size a sparse message as the learned detector's feature map would."""
 
     def __init__(self, extent: tuple[float, float, float, float], cell_area: float, sparse_cells: int,
-                 min_points: tuple[int, int] = (5, 3), position_noise: float = 0.5, yaw_noise: float = 0.15,
+                 min_points: tuple[int, int] = (15, 8), position_noise: float = 1.5, yaw_noise: float = 0.15,
                  size_noise: float = 0.1, false_alarms: float = 0.3, seed: int = 0):
         self.extent = tuple(float(v) for v in extent)
         self.cell_area = float(cell_area)

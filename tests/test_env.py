@@ -152,12 +152,13 @@ def test_shared_channel_caps_the_total():
 
 
 def test_more_data_finds_more():
-    env = coopenv.parallel_env(budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0, **FAST)
+    env = coopenv.parallel_env(budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0, quality="recall", cache=1,
+                               max_cycles=12)  # the full 32-channel LiDAR: enough points to detect by
     totals = {}
     for level in (0, 1, 2, 3):
         env.reset(seed=4)
         recall = []
-        for _ in range(5):
+        for _ in range(10):
             _, _, _, _, infos = env.step({a: np.array([level, 0, 0]) for a in env.agents})
             recall += [i["quality"] - i["quality_alone"] for i in infos.values()]
         totals[level] = np.mean(recall)

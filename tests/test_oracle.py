@@ -17,6 +17,7 @@ def frame():
 
 
 def oracle(**kw):
+    kw = {"min_points": (5, 3), "position_noise": 0.5, **kw}
     return OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=0.0, **kw)
 
 
@@ -57,7 +58,7 @@ def test_noise_shrinks_with_points_and_is_seeded():
 
 
 def test_false_alarms_reach_receivers_that_ask_for_boxes():
-    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=5.0)
+    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=5.0, min_points=(5, 3))
     evidence = detector.prepare(frame(), key=1)
     alone, boxes = detector.detect(evidence, [Request(0, {}), Request(0, {1: "boxes"})])
     assert len(boxes) > len(alone)
