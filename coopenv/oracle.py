@@ -44,7 +44,8 @@ class OracleFrame:
 class OracleDetector:
     """``min_points`` per class (vehicle, pedestrian) make an object detectable; the centre error is
     ``position_noise / sqrt(points)`` metres (the defaults leave a vehicle seen by 15 points often below IoU
-    0.7 and one seen by 60 mostly above, so that partners' points help both finding and placing); ``false_alarms`` per vehicle and frame on average. ``extent``
+    0.7 and one seen by 60 mostly above, so that partners' points help both finding and placing);
+    ``false_alarms`` per vehicle and frame on average. ``extent``
     (x_min, y_min, x_max, y_max) is each vehicle's detection range; ``cell_area`` and ``sparse_cells``
     size a sparse message as the learned detector's feature map would."""
 

@@ -49,11 +49,12 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--out", required=True, help="folder for policy.pt, TensorBoard logs and checkpoints")
     train.add_argument("--timesteps", type=int, default=100_000)
     train.add_argument("--detector", default=DEFAULT_DETECTOR)
-    train.add_argument("--budget", default="cv2x-7.2")
+    train.add_argument("--budget", nargs="+", default=["cv2x-7.2"],
+                       help="link presets or byte counts; with several, the environment copies cycle through them")
     train.add_argument("--scenario", default="intersection")
     train.add_argument("--frames", type=int, default=60, help="frames per training episode")
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
-    train.add_argument("--envs", type=int, default=2, help="environment copies")
+    train.add_argument("--envs", type=int, default=None, help="environment copies (default: one per budget, >= 2)")
     train.add_argument("--seed", type=int, default=0)
 
 
@@ -104,10 +105,12 @@ def _run_train(args) -> int:
 
     from policies.sb3 import save_policy, train
 
-    config = {"detector": args.detector, "budget": args.budget, "scenario": args.scenario,
-              "max_cycles": args.frames, "cache": args.scenes, "episode_seeds": args.scenes}
-    model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs, seed=args.seed,
-                  log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000))
+    budgets = [int(b) if b.isdigit() else b for b in args.budget]
+    config = {"detector": args.detector, "scenario": args.scenario, "max_cycles": args.frames, "cache": args.scenes,
+              "episode_seeds": args.scenes}
+    model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs or max(len(budgets), 2),
+                  env_configs=[{"budget": b} for b in budgets], seed=args.seed, log_dir=args.out,
+                  checkpoint_every=max(args.timesteps // 10, 1000))
     path = Path(args.out) / "policy.pt"
     save_policy(model, path, config, name="ppo", command=" ".join(["coopenv", *sys.argv[1:]]))
     print(f"saved {path}")
@@ -122,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     scene_commands.add_commands(commands)
     args = parser.parse_args(argv)
     for name in ("episodes", "frames", "timesteps", "envs", "scenes"):
-        if getattr(args, name, 1) < 1:
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
             parser.error(f"--{name} must be at least 1")
     handlers = {"demo": _run_demo, "evaluate": _run_evaluate, "train-policy": _run_train}
     if args.command in handlers:

@@ -22,7 +22,7 @@ SuperSuit 3.11 and SB3 2.9 do not work together out of the box; the thin layers 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +31,11 @@ import supersuit as ss
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env import VecEnv
+from supersuit.vector import ConcatVecEnv
 
+from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.coop_perception import CoopPerceptionEnv
+from coopenv.sources.cache import EpisodeCache
 
 __all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "save_policy", "load_policy", "SB3Policy",
            "ALGORITHMS"]
@@ -148,21 +151,29 @@ class SB3VecEnv(VecEnv):
         return self.venv.render()
 
 
-def make_vec_env(n_envs: int = 1, **env_config) -> SB3VecEnv:
-    """``n_envs`` copies of the environment, every agent a slot of one SB3 vector env (parameter sharing)."""
+def make_vec_env(n_envs: int = 1, env_configs: Sequence[Mapping] | None = None, **env_config) -> SB3VecEnv:
+    """``n_envs`` copies of the environment, every agent a slot of one SB3 vector env (parameter sharing).
+    With ``env_configs``, copy k uses ``{**env_config, **env_configs[k % len(env_configs)]}`` (e.g. one
+    budget per copy, so that one policy learns them all). A detector given as a name or path is loaded once
+    and shared by the copies, and so is the episode cache (``cache=N`` episodes in all)."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    variants = [dict(c) for c in (env_configs or [{}])]
+    shared = dict(env_config)
+    detector = shared.pop("detector", DEFAULT_DETECTOR)
+    shared["detector"] = make_backend(detector, device=shared.get("device"))
+    if isinstance(shared.get("cache"), int) and shared["cache"]:
+        shared["cache"] = EpisodeCache(shared["cache"])
 
-    def one():
-        return PaddedAgents(CoopPerceptionEnv(**env_config))
+    def one(k: int):
+        return PaddedAgents(CoopPerceptionEnv(**{**shared, **variants[k % len(variants)]}))
 
-    vec = ss.pettingzoo_env_to_vec_env_v1(one())
+    vecs = [ss.pettingzoo_env_to_vec_env_v1(one(k)) for k in range(n_envs)]
     if n_envs == 1:
-        return SB3VecEnv(vec)
-    copies = ss.concat_vec_envs_v1(vec, n_envs, num_cpus=0, base_class="gymnasium")
-    # concat_vec_envs_v1 deep-copies one env; build fresh ones instead so that no state is shared.
-    copies.vec_envs = [ss.pettingzoo_env_to_vec_env_v1(one()) for _ in range(n_envs)]
-    return SB3VecEnv(copies)
+        return SB3VecEnv(vecs[0])
+    # SuperSuit's concatenation (what concat_vec_envs_v1 builds, without its deep copies of one env: each copy
+    # has its own config and they share the detector).
+    return SB3VecEnv(ConcatVecEnv([lambda v=v: v for v in vecs]))
 
 
 def _algorithms():
@@ -177,17 +188,18 @@ ALGORITHMS = ("ppo", "a2c")
 def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping | None = None, n_envs: int = 1,
           seed: int = 0, log_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
           eval_every: int = 0, eval_episodes: int = 3, progress_bar: bool = True, algo_kwargs: Mapping | None = None,
-          save_path: str | os.PathLike | None = None):
-    """Train one shared policy for every CAV. TensorBoard logs and checkpoints (every ``checkpoint_every``
-    steps) go to ``log_dir``; ``eval_every`` steps, an evaluation on separate episodes keeps the best model
-    there. Dict observations get ``MultiInputPolicy``. Returns the model (also saved to ``save_path``)."""
+          save_path: str | os.PathLike | None = None, env_configs: Sequence[Mapping] | None = None):
+    """Train one shared policy for every CAV (``env_configs``: per-copy overrides, see :func:`make_vec_env`).
+    TensorBoard logs and checkpoints (every ``checkpoint_every`` steps) go to ``log_dir``; ``eval_every``
+    steps, an evaluation on separate episodes keeps the best model there. Dict observations get
+    ``MultiInputPolicy``. Returns the model (also saved to ``save_path``)."""
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
     algorithms = _algorithms()
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}")
     env_config = dict(env_config or {})
-    env = make_vec_env(n_envs, **env_config)
+    env = make_vec_env(n_envs, env_configs, **env_config)
     policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
     tensorboard = None
     callbacks = []
@@ -199,7 +211,7 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
             callbacks.append(CheckpointCallback(max(checkpoint_every // env.num_envs, 1), str(log_dir / "checkpoints"),
                                                 name_prefix=algo))
         if eval_every:
-            evaluation = make_vec_env(1, **env_config)
+            evaluation = make_vec_env(1, env_configs, **{**env_config, "cache": 0, "episode_seeds": None})
             evaluation.seed(seed + 10_000)
             callbacks.append(EvalCallback(evaluation, n_eval_episodes=eval_episodes * evaluation.num_envs,
                                           eval_freq=max(eval_every // env.num_envs, 1),

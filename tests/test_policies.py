@@ -125,3 +125,14 @@ def test_dict_observations_train_with_multi_input_policy(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"nope")
     with pytest.raises(ValueError, match="bad.pt"):
         load_policy(tmp_path / "bad.pt")
+
+
+def test_copies_with_their_own_budgets_share_one_detector_and_cache():
+    env = make_vec_env(3, env_configs=[{"budget": "dsrc-3.6"}, {"budget": "cv2x-7.2"}, {"budget": "dsrc-27"}],
+                       cache=2, episode_seeds=2, **FAST)
+    inner = [v.par_env.env for v in env.venv.vec_envs]
+    assert [e.budget for e in inner] == [45_000, 90_000, 337_500]
+    assert len({id(e.backend) for e in inner}) == 1 and len({id(e._cache) for e in inner}) == 1
+    env.seed(0)
+    env.reset()
+    assert len(inner[0]._cache) <= 2
