@@ -182,7 +182,7 @@ class CooperativeDetector(nn.Module):
         if solo:
             logits, residuals = self._head(self._solo_maps(encoding))
             encoding.confidence = torch.sigmoid(logits.view(len(tensors), *self.feature_size, -1)).amax(-1)
-            encoding.solo = [decode_detections(logits[k], residuals[k], self.anchors, self.config)
+            encoding.solo = [self._in_view(decode_detections(logits[k], residuals[k], self.anchors, self.config))
                              for k in range(len(tensors))]
         return encoding
 
@@ -305,7 +305,20 @@ class CooperativeDetector(nn.Module):
             own = self._early(encoding, requests)
         else:
             own = [encoding.solo[r.receiver] for r in requests]
-        return [self._merge_boxes(encoding, r, d) for r, d in zip(requests, own, strict=True)]
+        return [self._in_view(self._merge_boxes(encoding, r, d)) for r, d in zip(requests, own, strict=True)]
+
+    def _in_view(self, detections: Detections) -> Detections:
+        """What a receiver reports: boxes centred inside its range and not on its own footprint (partners'
+        maps and boxes show the receiver itself, which it never detects)."""
+        x0, y0, _, x1, y1, _ = self.config.point_range
+        b = detections.boxes
+        keep = (b[:, 0] >= x0) & (b[:, 0] <= x1) & (b[:, 1] >= y0) & (b[:, 1] <= y1)
+        if self.config.own_vehicle is not None:
+            ox0, oy0, ox1, oy1 = self.config.own_vehicle
+            keep &= ~((b[:, 0] >= ox0) & (b[:, 0] <= ox1) & (b[:, 1] >= oy0) & (b[:, 1] <= oy1))
+        if keep.all():
+            return detections
+        return Detections(b[keep], detections.scores[keep], detections.labels[keep])
 
     def detect(self, encoding: Encoding, receiver: int, partners: Mapping[int, str] | None = None,
                sparse_fraction: float = 0.1, speeds=None) -> Detections:
@@ -343,20 +356,16 @@ class CooperativeDetector(nn.Module):
         return torch.cat(parts)
 
     def _merge_boxes(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
-        """Late fusion: the partners' own boxes asked for, moved into the receiver's frame (less any on the
-        receiver's own footprint), merged by NMS."""
+        """Late fusion: the partners' own boxes asked for, moved into the receiver's frame (those in its view),
+        merged by NMS."""
         partners = [p for p, k in request.partners.items() if k == "boxes"]
         if not partners:
             return own
         parts = [own]
         for p in partners:
             receiver_from_partner = relative(encoding.poses[request.receiver], encoding.poses[p])
-            boxes = transform_boxes(encoding.solo[p].boxes, receiver_from_partner)
-            keep = np.ones(len(boxes), dtype=bool)
-            if self.config.own_vehicle is not None:  # the receiver itself, as its partners see it
-                x0, y0, x1, y1 = self.config.own_vehicle
-                keep = ~((boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1))
-            parts.append(Detections(boxes[keep], encoding.solo[p].scores[keep], encoding.solo[p].labels[keep]))
+            moved = transform_boxes(encoding.solo[p].boxes, receiver_from_partner)
+            parts.append(self._in_view(Detections(moved, encoding.solo[p].scores, encoding.solo[p].labels)))
         boxes = np.concatenate([d.boxes for d in parts])
         scores = np.concatenate([d.scores for d in parts])
         labels = np.concatenate([d.labels for d in parts])

@@ -19,10 +19,18 @@ TINY = dataclasses.replace(
 POSES = np.stack([pose_matrix(0, 0, 1.8), pose_matrix(4, -3, 1.8, yaw=0.5), pose_matrix(-5, 6, 1.8, yaw=2.0)])
 
 
+def away_from_the_vehicles(rng):
+    """A position in the scene that is not on one of the CAVs."""
+    while True:
+        x, y = rng.uniform(-9, 9, 2)
+        if all(np.hypot(x - p[0, 3], y - p[1, 3]) > 3.5 for p in POSES):
+            return x, y
+
+
 def scene(rng, n_cars=3, n_peds=1):
-    cars = np.array([[rng.uniform(-9, 9), rng.uniform(-9, 9), 0.78, 3.9 * rng.uniform(0.95, 1.1), 1.6, 1.56,
+    cars = np.array([[*away_from_the_vehicles(rng), 0.78, 3.9 * rng.uniform(0.95, 1.1), 1.6, 1.56,
                       rng.uniform(-np.pi, np.pi)] for _ in range(n_cars)])
-    peds = np.array([[rng.uniform(-9, 9), rng.uniform(-9, 9), 0.85, 0.6, 0.6, 1.7, 0.0] for _ in range(n_peds)])
+    peds = np.array([[*away_from_the_vehicles(rng), 0.85, 0.6, 0.6, 1.7, 0.0] for _ in range(n_peds)])
     world = np.concatenate([cars, peds]).reshape(-1, 7)
     return world, np.array([0] * n_cars + [1] * n_peds)
 
@@ -208,3 +216,12 @@ def test_late_fusion_drops_partner_boxes_of_the_receiver_itself(frame):
     encoding.solo[0] = Detections.empty()
     encoding.solo[1] = Detections(receiver_in_partner, np.array([0.9]), np.array([0]))
     assert len(detector.detect(encoding, 0, {1: "boxes"})) == 0
+
+
+def test_receivers_report_only_their_view():
+    detector = CooperativeDetector(TINY, "none")
+    boxes = np.array([[0.5, 0.2, -1.0, 4.0, 1.7, 1.5, 0.0],  # on its own footprint
+                      [20.0, 0.0, -1.0, 4.0, 1.7, 1.5, 0.0],  # beyond its range
+                      [5.0, 5.0, -1.0, 4.0, 1.7, 1.5, 0.0]])
+    kept = detector._in_view(Detections(boxes, np.array([0.9, 0.8, 0.7]), np.zeros(3, np.int64)))
+    np.testing.assert_array_equal(kept.boxes, boxes[2:])
