@@ -14,7 +14,6 @@ boxes), ``"early"``, or any intermediate model of :mod:`perception.fusion`. Rece
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ from torch import nn
 from perception.backbone import BEVBackbone, ChannelCompressor, ShrinkHeader
 from perception.boxes import nms
 from perception.config import DetectorConfig, load_preset
+from perception.datasets import atomic_write
 from perception.fusion import FUSION_MODELS, build_fusion, fusion_names
 from perception.geometry import as_pose, relative, transform_boxes
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
@@ -439,12 +439,7 @@ class CooperativeDetector(nn.Module):
         """Write weights, preset and fusion name to ``path`` atomically (temp file, then rename)."""
         path = Path(path)
         payload = {**self.describe(), "state_dict": self.state_dict(), "extra": extra}
-        temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            torch.save(payload, temporary)
-            os.replace(temporary, path)
-        finally:
-            temporary.unlink(missing_ok=True)
+        atomic_write(path, lambda handle: torch.save(payload, handle))
 
     @classmethod
     def from_pretrained(cls, name: str, device: str | None = None) -> CooperativeDetector:

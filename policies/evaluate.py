@@ -10,6 +10,7 @@ sweep budgets, and tabulate (Markdown, CSV) and plot (PNG) the result.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -21,6 +22,7 @@ from coopenv.backends import make_backend
 from coopenv.comm import FRAME_RATE
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.sources.cache import EpisodeCache
+from perception.datasets import atomic_write
 from perception.evaluation import APEvaluator
 
 __all__ = ["Evaluation", "evaluate", "sweep", "markdown_table", "write_csv", "pareto_plot"]
@@ -129,13 +131,11 @@ def markdown_table(results: Sequence[Evaluation]) -> str:
 
 def write_csv(results: Sequence[Evaluation], path: str | os.PathLike) -> None:
     """All fields of every result, one row each; written atomically."""
-    path = os.fspath(path)
-    temporary = f"{path}.tmp{os.getpid()}"
-    with open(temporary, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(asdict(results[0])))
-        writer.writeheader()
-        writer.writerows(asdict(r) for r in results)
-    os.replace(temporary, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(asdict(results[0])))
+    writer.writeheader()
+    writer.writerows(asdict(r) for r in results)
+    atomic_write(path, lambda handle: handle.write(text.getvalue().encode()))
 
 
 def pareto_plot(results: Sequence[Evaluation], path: str | os.PathLike, metric: str = "ap_vehicle_50") -> None:
@@ -163,10 +163,10 @@ def pareto_plot(results: Sequence[Evaluation], path: str | os.PathLike, metric: 
     handles, labels = axes[0][0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="lower center", ncol=min(len(names), 6), fontsize=8)
     figure.tight_layout(rect=(0, 0.12, 1, 1))
-    temporary = f"{os.fspath(path)}.tmp{os.getpid()}.png"
-    figure.savefig(temporary, dpi=120)
-    plt.close(figure)
-    os.replace(temporary, path)
+    try:
+        atomic_write(path, lambda handle: figure.savefig(handle, dpi=120, format="png"))
+    finally:
+        plt.close(figure)
 
 
 def pareto_front(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:

@@ -1,4 +1,4 @@
-"""Shipped request policies: trained PPO policies as package data in ``policies/pretrained/`` (plain tensors,
+"""Shipped request policies: trained PPO policies as package data in ``policies/weights/`` (plain tensors,
 see :func:`policies.sb3.save_policy`), listed with their sha256 checksums and the command that trained them
 in ``manifest.json``. Every load verifies the checksum first.
 
@@ -7,14 +7,16 @@ in ``manifest.json``. Every load verifies the checksum first.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from importlib import resources
 from pathlib import Path
 
+from perception.datasets import atomic_write
+from perception.pretrained import sha256, verify_file
+
 __all__ = ["DEFAULT_POLICY", "policy_names", "load_pretrained_policy", "register_policy"]
 
-PRETRAINED_DIR = Path(str(resources.files("policies"))) / "pretrained"
+PRETRAINED_DIR = Path(str(resources.files("policies"))) / "weights"
 MANIFEST = "manifest.json"
 FORMAT = "coopenv-policies/1"
 DEFAULT_POLICY = "ppo-lite-sada"
@@ -35,10 +37,6 @@ def policy_names() -> list[str]:
     return sorted(_manifest()["policies"])
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def load_pretrained_policy(name_or_path: str, device: str = "cpu"):
     """A shipped policy by name (checksum verified) or a policy file saved by ``save_policy``."""
     from policies.sb3 import load_policy
@@ -51,11 +49,10 @@ def load_pretrained_policy(name_or_path: str, device: str = "cpu"):
         raise ValueError(f"no shipped policy {name_or_path!r} (shipped: {', '.join(sorted(policies)) or 'none'}); "
                          "give a policy file saved by policies.sb3.save_policy instead")
     entry = policies[name_or_path]
-    file = PRETRAINED_DIR / entry["file"]
-    if not file.is_file():
-        raise FileNotFoundError(f"missing shipped policy file {file}")
-    if _sha256(file) != entry["sha256"]:
-        raise ValueError(f"{file}: sha256 differs from the manifest's; the file is corrupt or was replaced")
+    if Path(entry["file"]).name != entry["file"]:
+        raise ValueError(f"{PRETRAINED_DIR / MANIFEST}: file {entry['file']!r} of {name_or_path!r} is not a plain "
+                         "file name")
+    file = verify_file(PRETRAINED_DIR / entry["file"], entry["sha256"])
     policy = load_policy(file, device=device)
     policy.name = entry.get("label", "ppo")
     return policy
@@ -72,7 +69,6 @@ def register_policy(name: str, file: str | Path, command: str, **details) -> Non
     if source.resolve() != target.resolve():
         shutil.copyfile(source, target)
     manifest = _manifest()
-    manifest["policies"][name] = {"file": target.name, "sha256": _sha256(target), "command": command, **details}
-    temporary = PRETRAINED_DIR / f".{MANIFEST}.tmp"
-    temporary.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    temporary.replace(PRETRAINED_DIR / MANIFEST)
+    manifest["policies"][name] = {"file": target.name, "sha256": sha256(target), "command": command, **details}
+    text = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    atomic_write(PRETRAINED_DIR / MANIFEST, lambda handle: handle.write(text))

@@ -36,6 +36,7 @@ from supersuit.vector import ConcatVecEnv
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.sources.cache import EpisodeCache
+from perception.datasets import atomic_write
 
 __all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "save_policy", "load_policy", "SB3Policy",
            "ALGORITHMS"]
@@ -255,12 +256,7 @@ def save_policy(model, path: str | os.PathLike, env: CoopPerceptionEnv | Mapping
             "observation": config.get("observation", "flat"), "bev_size": int(config.get("bev_size", 32)),
             "net_arch": _net_arch(model.policy), "extra": extra}
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save({**meta, "state_dict": model.policy.state_dict()}, temporary)
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
+    atomic_write(path, lambda handle: torch.save({**meta, "state_dict": model.policy.state_dict()}, handle))
 
 
 def _net_arch(policy) -> dict:

@@ -1,0 +1,483 @@
+"""Training and evaluation samples from recorded frames (OPV2V folders, ``coopenv export`` output, CODD files).
+
+A sample is one receiver (the ego) and the CAVs that share with it, as :class:`perception.detector.Sample`:
+clouds in each vehicle's own frame, poses relative to the ego, and the ego's ground truth. How the group is
+chosen follows the AdaFusion paper: in training a random ego and a random subset of the CAVs within
+communication range, at most ``max_cav`` in all; at validation and test the first CAV is the ego and the
+nearest CAVs in range join it, so every model sees the same groups. Ground truth is every object inside the
+ego's range with a LiDAR point from some member of the group (``visibility="group"``), or from the ego
+itself (``"ego"``, for single-vehicle training).
+
+Augmentation (rotation about z, the mirror y -> -y, a uniform scale) acts on every member's cloud in its
+own frame and conjugates the relative poses, so the group's views stay consistent with each other; see
+:class:`Augmentation`.
+
+:class:`StageCache` stores the backbone stage maps of every CAV of every frame, computed once by a frozen
+backbone, so that training what comes after the backbone (the fusion models' fine-tuning) skips pillars and
+convolutions; :class:`CachedStageDataset` draws the same groups from it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from perception.config import DetectorConfig
+from perception.datasets import DatasetError, EpisodeSequence
+from perception.detector import Sample
+from perception.geometry import as_pose, invert_pose, relative, transform_boxes, wrap_angle
+from perception.scene import Frame
+
+__all__ = ["open_frames", "FrameSubset", "SceneLayout", "fixed_group", "random_group", "group_ground_truth",
+           "crop_to_range", "Augmentation", "build_sample", "CooperativeDataset", "CachedSample", "StageCache",
+           "CachedStageDataset", "VISIBILITY"]
+
+VISIBILITY = ("group", "ego")
+_MANIFEST = "manifest.json"
+_HDF5 = (".hdf5", ".h5")
+CACHE_FORMAT = "coopenv-stage-cache/1"
+
+
+# --------------------------------------------------------------------------------------------- frames
+
+
+class FrameSubset(EpisodeSequence):
+    """Some episodes of one or more readers as one sequence, optionally a window ``frames = (start, stop)``
+    of each episode (CODD's convention: the first 100 frames of a snippet train, the last 25 test)."""
+
+    kind = "frames"
+
+    def __init__(self, parts: Sequence[tuple[EpisodeSequence, Sequence[str], str]],
+                 frames: tuple[int | None, int | None] | None = None):
+        self._parts: dict[str, tuple[EpisodeSequence, str, range]] = {}
+        for reader, episodes, prefix in parts:
+            for episode in episodes:
+                length = reader.episode_length(episode)
+                window = range(length)[slice(*frames)] if frames is not None else range(length)
+                if len(window):
+                    self._parts[f"{prefix}{episode}"] = (reader, episode, window)
+        if not self._parts:
+            raise DatasetError("no frames selected (check the data path and the frame window)")
+
+    @property
+    def episodes(self) -> list[str]:
+        return list(self._parts)
+
+    def episode_length(self, episode: str) -> int:
+        return len(self._parts[episode][2])
+
+    def frame(self, episode: str, index: int) -> Frame:
+        reader, name, window = self._parts[episode]
+        return reader.frame(name, window[index])
+
+
+def _export_episodes(folder: Path) -> list[str] | None:
+    """The complete episodes of a ``coopenv export`` folder (None if ``folder`` holds no manifest)."""
+    path = folder / _MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+        episodes = [e["name"] for e in manifest["episodes"] if e.get("complete") is True]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise DatasetError(f"{path}: unreadable export manifest ({error})") from error
+    if not all(isinstance(name, str) for name in episodes):
+        raise DatasetError(f"{path}: episode names must be strings")
+    return episodes
+
+
+def open_frames(path: str | os.PathLike, frames: tuple[int | None, int | None] | None = None) -> FrameSubset:
+    """Frames of a recording: a CODD ``.hdf5`` file or folder of them, an OPV2V split or scenario folder, a
+    ``coopenv export`` folder (its complete episodes only), or a folder of such exports (a coop-synth split).
+    ``frames`` keeps a window ``(start, stop)`` of every episode."""
+    from perception.datasets.codd import CODD
+    from perception.datasets.opv2v import OPV2V
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no recording at {path}")
+    if path.is_file() or any(p.suffix in _HDF5 for p in path.iterdir()):
+        reader = CODD(path)
+        return FrameSubset([(reader, reader.episodes, "")], frames)
+    episodes = _export_episodes(path)
+    if episodes is not None:
+        reader = OPV2V(path)
+        missing = sorted(set(episodes) - set(reader.episodes))
+        if missing:
+            raise DatasetError(f"{path / _MANIFEST}: complete episodes without frames on disk: {missing}")
+        return FrameSubset([(reader, episodes, "")], frames)
+    exports = sorted(p for p in path.iterdir() if p.is_dir() and (p / _MANIFEST).is_file())
+    if exports:
+        parts = []
+        for folder in exports:
+            reader = OPV2V(folder)
+            parts.append((reader, [e for e in _export_episodes(folder) if e in reader.episodes], f"{folder.name}/"))
+        return FrameSubset(parts, frames)
+    reader = OPV2V(path)
+    return FrameSubset([(reader, reader.episodes, "")], frames)
+
+
+# ----------------------------------------------------------------------------------------------- groups
+
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """What choosing a group and its ground truth needs of a frame, without the clouds: the CAVs' poses
+    (n, 4, 4) and object ids (-1 for none), and the objects (world boxes, classes, ids, points per CAV)."""
+
+    poses: np.ndarray
+    cav_object_ids: np.ndarray
+    boxes: np.ndarray
+    classes: np.ndarray
+    ids: np.ndarray
+    num_points: np.ndarray
+
+    @classmethod
+    def from_frame(cls, frame: Frame) -> SceneLayout:
+        cavs = list(frame.cavs.values())
+        poses = np.stack([c.pose for c in cavs]) if cavs else np.zeros((0, 4, 4))
+        own = np.array([-1 if c.object_id is None else c.object_id for c in cavs], np.int64)
+        o = frame.objects
+        return cls(poses, own, o.boxes, o.classes, o.ids, o.num_points)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def _in_range(layout: SceneLayout, ego: int, communication_range: float) -> np.ndarray:
+    """Indices of the other CAVs within ``communication_range`` metres of the ego, nearest first."""
+    distance = np.hypot(*(layout.poses[:, :2, 3] - layout.poses[ego, :2, 3]).T)
+    others = np.flatnonzero((distance <= communication_range) & (np.arange(len(layout)) != ego))
+    return others[np.argsort(distance[others], kind="stable")]
+
+
+def fixed_group(layout: SceneLayout, max_cav: int, communication_range: float, ego: int = 0) -> list[int]:
+    """The evaluation group: the ego (the frame's first CAV) and its nearest CAVs in range, at most
+    ``max_cav`` vehicles in all, nearest first."""
+    if not 0 <= ego < len(layout):
+        raise ValueError(f"ego {ego} is not one of the frame's {len(layout)} CAVs")
+    return [ego, *_in_range(layout, ego, communication_range)[: max_cav - 1].tolist()]
+
+
+def random_group(layout: SceneLayout, max_cav: int, communication_range: float,
+                 rng: np.random.Generator) -> list[int]:
+    """A training group: a random ego, then a random number (1 to ``max_cav`` in all) of random CAVs in
+    its range."""
+    if len(layout) == 0:
+        raise ValueError("a frame without CAVs has no group")
+    ego = int(rng.integers(len(layout)))
+    candidates = _in_range(layout, ego, communication_range)
+    size = int(rng.integers(1, min(max_cav, 1 + len(candidates)) + 1))
+    partners = rng.choice(candidates, size=size - 1, replace=False) if size > 1 else []
+    return [ego, *(int(p) for p in partners)]
+
+
+def group_ground_truth(layout: SceneLayout, group: Sequence[int], visibility: str = "group"
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (K, 7) in the ego's frame (``group[0]``) and labels (K,) of the objects with a LiDAR point from
+    a member of the group (``"group"``) or from the ego (``"ego"``); not the ego's own box; not cropped."""
+    if visibility not in VISIBILITY:
+        raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+    members = list(group) if visibility == "group" else [group[0]]
+    ego = group[0]
+    visible = layout.num_points[:, members].sum(axis=1) > 0 if len(layout.ids) else np.zeros(0, bool)
+    keep = visible & (layout.ids != layout.cav_object_ids[ego])
+    boxes = transform_boxes(layout.boxes[keep], invert_pose(layout.poses[ego]))
+    return boxes, layout.classes[keep]
+
+
+def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The boxes whose centre lies inside the preset's x, y range."""
+    x0, y0, _, x1, y1, _ = config.point_range
+    keep = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+    return boxes[keep], labels[keep]
+
+
+# ----------------------------------------------------------------------------------------- augmentation
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random scene transforms T = s R_z(theta) M, with M the mirror y -> -y half of the time (OpenCOOD's
+    defaults: theta in +-45 degrees, s in [0.95, 1.05]).
+
+    T acts on every member's cloud in its own frame (p_k -> T p_k) and conjugates the relative poses
+    (ego_from_k -> T ego_from_k T^-1, still a proper rigid transform: the scale cancels and M R M is a
+    rotation), so a partner's points moved into the ego frame afterwards are T applied to them before.
+    Boxes in the ego frame follow: centre -> T centre, sizes x s, yaw -> +-yaw + theta.
+    """
+
+    rotation: float = np.pi / 4
+    mirror: float = 0.5
+    scale: tuple[float, float] = (0.95, 1.05)
+
+    def __post_init__(self):
+        if not (self.rotation >= 0 and 0 <= self.mirror <= 1 and 0 < self.scale[0] <= self.scale[1]):
+            raise ValueError(f"bad augmentation ranges: {self}")
+
+    def draw(self, rng: np.random.Generator) -> tuple[float, bool, float]:
+        """(theta, mirrored, scale) of one sample."""
+        theta = float(rng.uniform(-self.rotation, self.rotation))
+        mirrored = bool(rng.random() < self.mirror)
+        scale = float(rng.uniform(*self.scale))
+        return theta, mirrored, scale
+
+    @staticmethod
+    def matrix(theta: float, mirrored: bool, scale: float) -> np.ndarray:
+        """The 4x4 matrix of T (its 3x3 part s R_z(theta) M, no translation)."""
+        c, s = np.cos(theta), np.sin(theta)
+        linear = scale * np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([1.0, -1.0 if mirrored
+                                                                                            else 1.0, 1.0])
+        transform = np.eye(4)
+        transform[:3, :3] = linear
+        return transform
+
+    @staticmethod
+    def apply(clouds: Sequence[np.ndarray], ego_from: np.ndarray, boxes: np.ndarray, theta: float,
+              mirrored: bool, scale: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """Transformed clouds (each in its own frame), relative poses ``ego_from`` (n, 4, 4) and ego-frame
+        boxes (K, 7)."""
+        transform = Augmentation.matrix(theta, mirrored, scale)
+        linear = transform[:3, :3].astype(np.float32)
+        moved = []
+        for cloud in clouds:
+            out = np.array(cloud, dtype=np.float32, copy=True)
+            out[:, :3] = out[:, :3] @ linear.T
+            moved.append(out)
+        inverse = np.linalg.inv(transform)
+        poses = transform[None] @ np.asarray(ego_from, np.float64) @ inverse[None]
+        poses[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+        boxes = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+        boxes[:, :3] = boxes[:, :3] @ transform[:3, :3].T
+        boxes[:, 3:6] *= scale
+        boxes[:, 6] = wrap_angle((-boxes[:, 6] if mirrored else boxes[:, 6]) + theta)
+        return moved, as_pose(poses, "augmented poses"), boxes
+
+
+# --------------------------------------------------------------------------------------------- samples
+
+
+def _without_own_vehicle(points: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    """The cloud without the sensor vehicle's own footprint (dropped before augmentation turns it)."""
+    if config.own_vehicle is None:
+        return points
+    x0, y0, x1, y1 = config.own_vehicle
+    own = (points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)
+    return points[~own]
+
+
+def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, visibility: str = "group",
+                 augmentation: Augmentation | None = None, rng: np.random.Generator | None = None) -> Sample:
+    """The :class:`Sample` of ``group`` (indices into ``frame.cavs``, ego first): clouds in each member's
+    frame, poses relative to the ego, ground truth cropped to the preset's range, augmented if asked."""
+    layout = SceneLayout.from_frame(frame)
+    if not group or any(not 0 <= k < len(layout) for k in group) or len(set(group)) != len(group):
+        raise ValueError(f"group {list(group)} must list distinct CAVs of the frame's {len(layout)}")
+    cavs = list(frame.cavs.values())
+    clouds = [_without_own_vehicle(cavs[k].points, config) for k in group]
+    poses = np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group])
+    boxes, labels = group_ground_truth(layout, group, visibility)
+    if augmentation is not None:
+        if rng is None:
+            raise ValueError("augmentation needs a random generator rng")
+        clouds, poses, boxes = augmentation.apply(clouds, poses, boxes, *augmentation.draw(rng))
+    boxes, labels = crop_to_range(boxes, labels, config)
+    return Sample(clouds, poses, boxes, labels)
+
+
+class _EpochSeeded:
+    """Per-sample randomness from (seed, epoch, index): a sample is the same whatever order or process
+    draws it, so a resumed run sees exactly the samples an uninterrupted one would."""
+
+    seed: int = 0
+    epoch: int = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def _rng(self, index: int) -> np.random.Generator:
+        return np.random.default_rng((self.seed, self.epoch, int(index)))
+
+
+class CooperativeDataset(_EpochSeeded, Dataset):
+    """Samples of recorded frames, one per frame: random groups (and augmentation, if given) when
+    ``train``, else the fixed evaluation group. ``max_cav`` defaults to the preset's (1: the ego alone)."""
+
+    def __init__(self, frames: EpisodeSequence, config: DetectorConfig, train: bool = True,
+                 visibility: str = "group", augmentation: Augmentation | None = None, max_cav: int | None = None,
+                 seed: int = 0):
+        if visibility not in VISIBILITY:
+            raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+        self.frames, self.config, self.train, self.visibility = frames, config, train, visibility
+        self.augmentation = augmentation if train else None
+        self.max_cav = config.max_cav if max_cav is None else int(max_cav)
+        if not 1 <= self.max_cav <= config.max_cav:
+            raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> Sample:
+        frame = self.frames[int(index)]
+        rng = self._rng(index)
+        layout = SceneLayout.from_frame(frame)
+        if self.train:
+            group = random_group(layout, self.max_cav, self.config.communication_range, rng)
+        else:
+            group = fixed_group(layout, self.max_cav, self.config.communication_range)
+        return build_sample(frame, group, self.config, self.visibility, self.augmentation, rng)
+
+
+# ------------------------------------------------------------------------------------------ stage cache
+
+
+@dataclass
+class CachedSample:
+    """A group's cached backbone stage maps (per stage, (n, C, H, W) float16, ego first), its poses relative
+    to the ego and the ego's cropped ground truth."""
+
+    stages: list[np.ndarray]
+    poses: np.ndarray
+    gt_boxes: np.ndarray
+    gt_labels: np.ndarray
+
+
+class StageCache:
+    """Backbone stage maps of every CAV of every frame of a recording: raw float16 files read through memory
+    maps (shapes in the manifest) and the frames' layouts, in a folder written atomically (temp folder, then
+    rename) and tagged with the backbone checkpoint's checksum and the frames it holds."""
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        try:
+            self.manifest = json.loads((self.folder / _MANIFEST).read_text())
+        except (OSError, ValueError) as error:
+            raise DatasetError(f"{self.folder}: not a stage cache ({error})") from error
+        if not isinstance(self.manifest, dict) or self.manifest.get("format") != CACHE_FORMAT:
+            raise DatasetError(f"{self.folder}: not a stage cache (format {CACHE_FORMAT!r} expected)")
+        with np.load(self.folder / "layout.npz", allow_pickle=False) as layout:
+            self._layout = {key: layout[key] for key in layout.files}
+        n_maps = self._layout["poses"].shape[0]
+        self.stages = []
+        for k, shape in enumerate(self.manifest["shapes"]):
+            path = self.folder / f"stage{k}.bin"
+            expected = n_maps * int(np.prod(shape)) * 2
+            if not path.is_file() or path.stat().st_size != expected:
+                raise DatasetError(f"{path}: missing or not {expected} bytes ({n_maps} float16 maps of {shape})")
+            self.stages.append(np.memmap(path, dtype=np.float16, mode="r", shape=(n_maps, *shape)))
+
+    def __len__(self) -> int:
+        return len(self._layout["map_offsets"]) - 1
+
+    def layout(self, index: int) -> SceneLayout:
+        """The layout of frame ``index``."""
+        m0, m1 = self._layout["map_offsets"][index:index + 2]
+        o0, o1 = self._layout["object_offsets"][index:index + 2]
+        return SceneLayout(self._layout["poses"][m0:m1], self._layout["cav_object_ids"][m0:m1],
+                           self._layout["boxes"][o0:o1], self._layout["classes"][o0:o1],
+                           self._layout["ids"][o0:o1], self._layout["num_points"][o0:o1, : m1 - m0])
+
+    def maps(self, index: int, members: Sequence[int]) -> list[np.ndarray]:
+        """Per stage, the (len(members), C, H, W) maps of frame ``index``'s CAVs ``members``."""
+        rows = self._layout["map_offsets"][index] + np.asarray(members, dtype=np.int64)
+        return [np.asarray(stage[rows]) for stage in self.stages]
+
+    @classmethod
+    def build(cls, folder: str | os.PathLike, frames: EpisodeSequence, detector, tag: dict,
+              progress: bool = True) -> StageCache:
+        """Encode every CAV of ``frames`` with ``detector``'s pillar encoder and backbone stages (eval mode, no
+        gradients) into ``folder``; ``tag`` (JSON-able: checkpoint checksum, data path) is stored with it.
+        An existing cache with the same tag is reused; one with another tag is refused."""
+        from tqdm import tqdm
+
+        folder = Path(folder)
+        tag = json.loads(json.dumps(tag))  # as the manifest will hold it (lists, not tuples)
+        if (folder / _MANIFEST).is_file():
+            cache = cls(folder)
+            if cache.manifest.get("tag") != tag:
+                raise DatasetError(f"{folder} caches other frames or another backbone ({cache.manifest.get('tag')}"
+                                   f" vs {tag}); remove it or choose another folder")
+            return cache
+        layouts, shapes = [], None
+        temp = folder.with_name(f".{folder.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+        temp.mkdir(parents=True)
+        try:
+            detector.eval()
+            with contextlib.ExitStack() as files:
+                handles = None
+                for frame in tqdm(frames, total=len(frames), desc="cache backbone stages", disable=not progress):
+                    layouts.append(SceneLayout.from_frame(frame))
+                    if not frame.cavs:
+                        continue
+                    clouds = [torch.from_numpy(np.array(c.points, np.float32)).to(detector.device)
+                              for c in frame.cavs.values()]
+                    with torch.no_grad():
+                        stages = detector.backbone.stages(detector.encoder(clouds))
+                    if handles is None:
+                        shapes = [list(s.shape[1:]) for s in stages]
+                        handles = [files.enter_context(open(temp / f"stage{k}.bin", "wb")) for k in range(len(stages))]
+                    for handle, stage in zip(handles, stages, strict=True):
+                        handle.write(np.ascontiguousarray(stage.cpu().numpy(), dtype=np.float16).tobytes())
+            _save_layouts(temp / "layout.npz", layouts)
+            manifest = {"format": CACHE_FORMAT, "tag": tag, "frames": len(layouts),
+                        "maps": sum(len(lay) for lay in layouts), "shapes": shapes or []}
+            (temp / _MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+            os.replace(temp, folder)
+        finally:
+            if temp.exists():
+                shutil.rmtree(temp)
+        return cls(folder)
+
+
+def _save_layouts(path: Path, layouts: Sequence[SceneLayout]) -> None:
+    widest = max((len(layout) for layout in layouts), default=0)
+    padded = [np.pad(lay.num_points, ((0, 0), (0, widest - lay.num_points.shape[1]))) for lay in layouts]
+    np.savez(path,
+             map_offsets=np.cumsum([0] + [len(lay) for lay in layouts]),
+             object_offsets=np.cumsum([0] + [len(lay.ids) for lay in layouts]),
+             poses=np.concatenate([lay.poses for lay in layouts]).reshape(-1, 4, 4),
+             cav_object_ids=np.concatenate([lay.cav_object_ids for lay in layouts]).astype(np.int64),
+             boxes=np.concatenate([lay.boxes for lay in layouts]).reshape(-1, 7),
+             classes=np.concatenate([lay.classes for lay in layouts]).astype(np.int64),
+             ids=np.concatenate([lay.ids for lay in layouts]).astype(np.int64),
+             num_points=np.concatenate(padded).reshape(-1, widest).astype(np.int64))
+
+
+class CachedStageDataset(_EpochSeeded, Dataset):
+    """:class:`CooperativeDataset`'s groups drawn from a :class:`StageCache` (no augmentation: the maps are
+    fixed). ``train``: random groups; else the fixed evaluation group."""
+
+    def __init__(self, cache: StageCache, config: DetectorConfig, train: bool = True, visibility: str = "group",
+                 max_cav: int | None = None, seed: int = 0):
+        if visibility not in VISIBILITY:
+            raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+        self.cache, self.config, self.train, self.visibility = cache, config, train, visibility
+        self.max_cav = config.max_cav if max_cav is None else int(max_cav)
+        if not 1 <= self.max_cav <= config.max_cav:
+            raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, index: int) -> CachedSample:
+        layout = self.cache.layout(int(index))
+        rng = self._rng(index)
+        if self.train:
+            group = random_group(layout, self.max_cav, self.config.communication_range, rng)
+        else:
+            group = fixed_group(layout, self.max_cav, self.config.communication_range)
+        boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
+        poses = np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group])
+        return CachedSample(self.cache.maps(int(index), group), poses, boxes, labels)

@@ -1,0 +1,221 @@
+"""Evaluate detectors on recorded frames: AP@0.3 / 0.5 / 0.7 for vehicles and AP@0.1 for pedestrians, overall
+and by the number of cooperating CAVs, as a Markdown table and as JSON.
+
+    python -m perception.evaluate --checkpoint lite-sada --data runs/coop-synth/test --json test.json
+    python -m perception.evaluate --all-pretrained --data runs/coop-synth/test runs/coop-synth/heldout
+
+Every frame is scored for one receiver, the frame's first CAV (the ego), with the fixed group of
+:func:`perception.data.fixed_group`: the ego and its nearest CAVs within communication range, at most
+``max_cav``. Ground truth is every object inside the ego's range with a LiDAR point from some member of the
+group (the OPV2V convention), the same for every model and every number of CAVs. With ``k`` CAVs the ego
+fuses its ``k - 1`` nearest partners (all of them in a frame whose group is smaller); ``k = 1`` is the ego
+alone. Detections are cropped to the ego's range (late fusion's partner boxes can fall outside it). AP ranks
+detections globally by score (VOC; ``perception.evaluation``'s ``sort="global"``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.data import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
+from perception.datasets import EpisodeSequence
+from perception.detector import CooperativeDetector, Request
+from perception.evaluation import APEvaluator
+
+__all__ = ["IOU_THRESHOLDS", "evaluate", "load_detector", "format_table", "main"]
+
+IOU_THRESHOLDS = {0: (0.3, 0.5, 0.7), 1: (0.1,)}
+CLASS_NAMES = {0: "vehicle", 1: "pedestrian"}
+
+
+def _ap_dict(result: dict[int, dict[float, float]]) -> dict[str, dict[str, float | None]]:
+    """``APEvaluator.result()`` with class names and string thresholds; NaN (no ground truth) as None."""
+    return {CLASS_NAMES[label]: {f"{t:g}": (None if math.isnan(ap) else ap) for t, ap in per.items()}
+            for label, per in result.items()}
+
+
+def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes, scores and labels of the detections whose centre lies inside the preset's x, y range."""
+    x0, y0, _, x1, y1, _ = config.point_range
+    boxes = detections.boxes
+    inside = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+    return boxes[inside], detections.scores[inside], detections.labels[inside]
+
+
+def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: int | None = None,
+             by_cavs: bool = True, max_frames: int | None = None, stride: int = 1, progress: bool = True) -> dict:
+    """AP of ``detector`` over ``frames`` (every ``stride``-th of the first ``max_frames``), overall (the whole
+    fixed group) and, with ``by_cavs``, for 1 to ``max_cav`` cooperating CAVs; the median time of one frame
+    (every member encoded with its own detections, then the ego's fused detection) in ms. Returns a JSON-able
+    dict."""
+    from tqdm import tqdm
+
+    config = detector.config
+    max_cav = config.max_cav if max_cav is None else int(max_cav)
+    if not 1 <= max_cav <= config.max_cav:
+        raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
+    if stride < 1:
+        raise ValueError(f"stride must be at least 1, got {stride}")
+    indices = range(0, len(frames) if max_frames is None else min(len(frames), int(max_frames)), stride)
+    kind = detector.default_request
+    overall = APEvaluator(IOU_THRESHOLDS)
+    per_k = {k: APEvaluator(IOU_THRESHOLDS) for k in range(1, max_cav + 1)} if by_cavs else {}
+    group_sizes, times = [], []
+    ground_truth = {name: 0 for name in CLASS_NAMES.values()}
+    detector.eval()
+    for index in tqdm(indices, desc=f"evaluate {detector.fusion_name}", disable=not progress):
+        frame = frames[index]
+        layout = SceneLayout.from_frame(frame)
+        group = fixed_group(layout, max_cav, config.communication_range)
+        gt_boxes, gt_labels = crop_to_range(*group_ground_truth(layout, group, "group"), config)
+        for label, name in CLASS_NAMES.items():
+            ground_truth[name] += int(np.sum(gt_labels == label))
+        members = group[:1] if kind is None else group
+        cavs = list(frame.cavs.values())
+        clouds = [cavs[k].points for k in members]
+        poses = layout.poses[members]
+        with torch.no_grad():
+            start = time.perf_counter()
+            encoding = detector.encode(clouds, poses)
+            partners = {} if kind is None else {j: kind for j in range(1, len(members))}
+            full = detector.detect_batch(encoding, [Request(0, partners)])[0]
+            times.append(time.perf_counter() - start)
+            fewer = [Request(0, {j: kind for j in range(1, k)}) for k in range(1, len(members))] if per_k else []
+            detections = detector.detect_batch(encoding, fewer) + [full]
+        group_sizes.append(len(group))
+        boxes, scores, labels = _cropped(full, config)
+        overall.add(boxes, scores, gt_boxes, labels, gt_labels)
+        for k, evaluator in per_k.items():
+            boxes, scores, labels = _cropped(detections[min(k, len(detections)) - 1], config)
+            evaluator.add(boxes, scores, gt_boxes, labels, gt_labels)
+    sizes = np.array(group_sizes)
+    return {
+        "fusion": detector.fusion_name,
+        "fusion_options": dict(detector.fusion_options),
+        "preset": config.name,
+        "parameters": detector.num_parameters(),
+        "frames": len(indices),
+        "ground_truth": ground_truth,
+        "mean_group_size": float(sizes.mean()) if len(sizes) else None,
+        "ap": _ap_dict(overall.result()),
+        "by_cavs": {str(k): _ap_dict(e.result()) for k, e in per_k.items()},
+        "frames_with_at_least": {str(k): int(np.sum(sizes >= k)) for k in per_k},
+        "inference_ms": 1000 * statistics.median(times) if times else None,
+        "threads": torch.get_num_threads(),
+        "sort": "global",
+    }
+
+
+def load_detector(name_or_path: str, device: str | None = None) -> CooperativeDetector:
+    """A checkpoint file, or a shipped detector by name (``perception.pretrained_names()``)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return CooperativeDetector.load(path, device=device)
+    from perception.pretrained import pretrained_names
+
+    if name_or_path in pretrained_names():
+        return CooperativeDetector.from_pretrained(name_or_path, device=device)
+    raise FileNotFoundError(f"{name_or_path} is neither a checkpoint file nor a shipped detector "
+                            f"({', '.join(pretrained_names())})")
+
+
+def _percent(value) -> str:
+    return "n/a" if value is None else f"{100 * value:.1f}"
+
+
+def format_table(runs: Sequence[dict]) -> str:
+    """Markdown: one row per checkpoint, per data split AP@0.5 / 0.7 (vehicles) and AP@0.1 (pedestrians),
+    then parameters and the median inference time of the first split."""
+    splits = list(dict.fromkeys(run["data"] for run in runs))
+    models = list(dict.fromkeys(run["checkpoint"] for run in runs))
+    found = {(run["checkpoint"], run["data"]): run for run in runs}
+    header = "| model | " + " | ".join(f"{Path(s).name} veh AP@0.5 | veh AP@0.7 | ped AP@0.1" for s in splits)
+    lines = [header + " | parameters | ms / frame |", "|" + " --- |" * (2 + 3 * len(splits) + 1)]
+    for model in models:
+        cells = []
+        for split in splits:
+            run = found.get((model, split))
+            ap = run["ap"] if run else {}
+            cells += [_percent(ap.get("vehicle", {}).get("0.5")), _percent(ap.get("vehicle", {}).get("0.7")),
+                      _percent(ap.get("pedestrian", {}).get("0.1"))]
+        first = found.get((model, splits[0])) or next(r for r in runs if r["checkpoint"] == model)
+        ms = "n/a" if first["inference_ms"] is None else f"{first['inference_ms']:.0f}"
+        lines.append(f"| {model} | " + " | ".join(cells) + f" | {first['parameters']:,} | {ms} |")
+    return "\n".join(lines)
+
+
+def format_by_cavs(run: dict) -> str:
+    """Markdown: AP by the number of cooperating CAVs of one run."""
+    lines = ["| CAVs | frames with at least | veh AP@0.3 | veh AP@0.5 | veh AP@0.7 | ped AP@0.1 |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for k, ap in run["by_cavs"].items():
+        vehicle, pedestrian = ap.get("vehicle", {}), ap.get("pedestrian", {})
+        lines.append(f"| {k} | {run['frames_with_at_least'][k]} | {_percent(vehicle.get('0.3'))} | "
+                     f"{_percent(vehicle.get('0.5'))} | {_percent(vehicle.get('0.7'))} | "
+                     f"{_percent(pedestrian.get('0.1'))} |")
+    return "\n".join(lines)
+
+
+def _window(text: str | None) -> tuple[int | None, int | None] | None:
+    if text is None:
+        return None
+    start, _, stop = text.partition(":")
+    return (int(start) if start else None, int(stop) if stop else None)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m perception.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", nargs="+", default=[], help="checkpoint files or shipped detector names")
+    parser.add_argument("--all-pretrained", action="store_true", help="every shipped detector")
+    parser.add_argument("--data", nargs="+", required=True, help="recordings (OPV2V, export, coop-synth split, CODD)")
+    parser.add_argument("--frames", help="window START:STOP of every episode (e.g. 100: for CODD's test frames)")
+    parser.add_argument("--max-frames", type=int, help="evaluate only the first N frames of each recording")
+    parser.add_argument("--stride", type=int, default=1, help="evaluate every k-th frame (default 1: all)")
+    parser.add_argument("--max-cav", type=int, help="largest group (default: the preset's max_cav)")
+    parser.add_argument("--no-by-cavs", action="store_true", help="skip the sweep over the number of CAVs")
+    parser.add_argument("--json", help="write every result to this JSON file")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    names = list(args.checkpoint)
+    if args.all_pretrained:
+        from perception.pretrained import pretrained_names
+
+        names += [n for n in pretrained_names() if n not in names]
+    if not names:
+        parser.error("give --checkpoint or --all-pretrained")
+    runs = []
+    recordings = {path: open_frames(path, _window(args.frames)) for path in args.data}
+    for name in names:
+        detector = load_detector(name, device=args.device)
+        for path, frames in recordings.items():
+            result = evaluate(detector, frames, max_cav=args.max_cav, by_cavs=not args.no_by_cavs,
+                              max_frames=args.max_frames, stride=args.stride, progress=not args.quiet)
+            runs.append({"checkpoint": name, "data": path, **result})
+            if not args.no_by_cavs:
+                print(f"\n{name} on {path}: AP (%) by number of CAVs\n\n{format_by_cavs(runs[-1])}")
+    print(f"\nAP (%), frames scored for their first CAV, global sort, {args.threads} thread(s):\n")
+    print(format_table(runs))
+    if args.json:
+        from perception.datasets import atomic_write
+
+        text = (json.dumps({"command": " ".join(["python -m perception.evaluate", *(argv or sys.argv[1:])]),
+                            "runs": runs}, indent=2) + "\n").encode()
+        atomic_write(args.json, lambda handle: handle.write(text))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

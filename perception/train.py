@@ -1,0 +1,468 @@
+"""Train a cooperative detector on recorded frames: ``python -m perception.train``.
+
+    python -m perception.train --data runs/coop-synth/train --val runs/coop-synth/validate \\
+        --fusion none --out runs/none --epochs 10 --epoch-size 1000
+    python -m perception.train --data runs/coop-synth/train --val runs/coop-synth/validate \\
+        --fusion sada --init runs/none/best.pt --freeze-backbone --cache runs/cache/train --out runs/sada
+
+Samples come from :mod:`perception.data`: in training a random ego with a random subset of the CAVs in its
+range (at most ``max_cav``), augmented consistently across the group; at validation the fixed ego and
+group of :mod:`perception.evaluate`. Adam with weight decay, a multi-step learning-rate schedule by epoch,
+early stopping on the validation score (the mean of vehicle AP@0.7 and pedestrian AP@0.1), a progress bar
+and TensorBoard logs (``<out>/tensorboard``).
+
+Checkpoints: ``<out>/best.pt`` (a detector checkpoint, the best validation score so far) and
+``<out>/state.pt`` (everything needed to resume: weights, optimizer, epoch and position inside it, best
+score, early-stopping counter, RNG state), written atomically at every epoch end and every
+``--checkpoint-every`` steps. Re-running the same command resumes from ``state.pt``; every sample is drawn
+from (seed, epoch, index), so a resumed run continues exactly as an uninterrupted one would.
+
+``--freeze-backbone`` keeps the pillar encoder and the backbone stages of ``--init`` fixed (eval mode, no
+gradients) and trains the rest; with ``--cache`` their outputs are computed once for every CAV of every
+training frame (:class:`perception.data.StageCache`) and training runs on the cached maps (no augmentation
+then, since the maps are fixed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from perception.config import load_preset
+from perception.data import (
+    Augmentation,
+    CachedSample,
+    CachedStageDataset,
+    CooperativeDataset,
+    StageCache,
+    open_frames,
+)
+from perception.datasets import atomic_write
+from perception.detector import SINGLE_VEHICLE_MODES, CooperativeDetector, Encoding, Request
+from perception.head import assign_targets
+from perception.loss import detection_loss
+
+__all__ = ["TrainSettings", "Trainer", "loss_from_stages", "load_matching_weights", "backbone_fingerprint",
+           "validation_score", "main"]
+
+STATE_FORMAT = "coopenv-train-state/1"
+# Settings a resumed run may change: they do not alter what is computed.
+_RESUMABLE_CHANGES = ("device", "threads", "checkpoint_every", "epochs", "patience", "workers", "progress")
+
+
+@dataclass
+class TrainSettings:
+    """Everything a run depends on; stored in ``<out>/settings.json`` and checked on resume."""
+
+    data: str
+    out: str
+    val: str | None = None
+    preset: str = "lite"
+    fusion: str = "sada"
+    kernel_size: int | None = None
+    frames: str | None = None
+    init: str | None = None
+    freeze_backbone: bool = False
+    cache: str | None = None
+    augment: bool = True
+    visibility: str | None = None
+    max_cav: int | None = None
+    epochs: int = 10
+    epoch_size: int | None = None
+    batch_size: int = 2
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    milestones: list[int] = field(default_factory=list)
+    gamma: float = 0.2
+    clip_grad: float = 10.0
+    patience: int = 3
+    val_frames: int | None = None
+    val_stride: int = 1
+    bn_momentum: float = 0.1
+    seed: int = 0
+    checkpoint_every: int = 200
+    workers: int = 0
+    device: str = "cpu"
+    threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.batch_size < 1 or self.epochs < 1 or (self.epoch_size is not None and self.epoch_size < 1) \
+                or self.val_stride < 1:
+            raise ValueError("batch_size, epochs, epoch_size and val_stride must be at least 1")
+        if self.lr <= 0 or self.weight_decay < 0 or not 0 < self.gamma <= 1 or self.patience < 1:
+            raise ValueError("need lr > 0, weight_decay >= 0, 0 < gamma <= 1 and patience >= 1")
+        if self.freeze_backbone and self.init is None:
+            raise ValueError("freeze_backbone needs an init checkpoint whose backbone it keeps")
+        if self.cache is not None and not self.freeze_backbone:
+            raise ValueError("a stage cache needs freeze_backbone (cached maps come from a fixed backbone)")
+        if self.cache is not None and self.fusion == "early":
+            raise ValueError("early fusion merges clouds before the backbone, so it cannot train on cached maps")
+
+    @property
+    def fusion_options(self) -> dict:
+        return {} if self.kernel_size is None else {"kernel_size": self.kernel_size}
+
+    @property
+    def sample_visibility(self) -> str:
+        """Ground truth of training samples: what the ego sees for single-vehicle networks, else the group's."""
+        if self.visibility is not None:
+            return self.visibility
+        return "ego" if self.fusion in ("none", "late") else "group"
+
+
+def validation_score(ap: dict) -> float:
+    """The early-stopping score: the mean of vehicle AP@0.7 and pedestrian AP@0.1 (those with ground truth)."""
+    values = [ap.get("vehicle", {}).get("0.7"), ap.get("pedestrian", {}).get("0.1")]
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def multistep_lr(base: float, epoch: int, milestones: Sequence[int], gamma: float) -> float:
+    """The learning rate of ``epoch`` (0-based): ``base`` times ``gamma`` for every milestone reached."""
+    return base * gamma ** sum(epoch >= m for m in milestones)
+
+
+def epoch_order(n: int, size: int | None, seed: int, epoch: int) -> np.ndarray:
+    """The sample indices of one epoch: ``size`` of them (default ``n``) from permutations of range(n)."""
+    size = n if size is None else size
+    rng = np.random.default_rng((seed, epoch))
+    reps = -(-size // n)
+    return np.concatenate([rng.permutation(n) for _ in range(reps)])[:size]
+
+
+def backbone_fingerprint(detector: CooperativeDetector) -> str:
+    """sha256 of the frozen backbone's tensors (names, shapes and float32 values): runs that start from
+    different checkpoints with the same backbone share one stage cache."""
+    digest = hashlib.sha256()
+    for prefix, module in (("encoder.", detector.encoder), ("backbone.blocks.", detector.backbone.blocks)):
+        for name, tensor in sorted(module.state_dict().items()):
+            digest.update(f"{prefix}{name}{tuple(tensor.shape)}".encode())
+            digest.update(tensor.detach().to("cpu", torch.float32 if tensor.is_floating_point() else torch.int64)
+                          .contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def load_matching_weights(detector: CooperativeDetector, path: str | os.PathLike) -> tuple[list[str], list[str]]:
+    """Copy every tensor of a checkpoint whose name and shape match into ``detector`` (a fusion model
+    starting from a no-fusion backbone, say). Returns the names loaded and the names left as they were."""
+    source = CooperativeDetector.load(path).state_dict()
+    target = detector.state_dict()
+    loaded = [k for k, v in target.items() if k in source and source[k].shape == v.shape]
+    detector.load_state_dict({**target, **{k: source[k] for k in loaded}})
+    return loaded, [k for k in target if k not in loaded]
+
+
+def frozen_modules(detector: CooperativeDetector) -> list[nn.Module]:
+    """The shared backbone: the pillar encoder and the backbone's strided stages (not its upsampling)."""
+    return [detector.encoder, detector.backbone.blocks]
+
+
+def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample]) -> dict[str, torch.Tensor]:
+    """:meth:`CooperativeDetector.loss` for samples whose backbone stage maps are cached: the same decoding,
+    shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps."""
+    if not samples:
+        raise ValueError("loss_from_stages needs at least one sample")
+    device = detector.device
+    members = [1 if not detector.intermediate else len(s.poses) for s in samples]
+    stages = [torch.from_numpy(np.concatenate([s.stages[k][:m] for s, m in zip(samples, members, strict=True)]))
+              .to(device, torch.float32) for k in range(len(samples[0].stages))]
+    poses = np.concatenate([s.poses[:m] for s, m in zip(samples, members, strict=True)])
+    starts = np.cumsum([0, *members[:-1]]).tolist()
+    requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
+    encoding = Encoding([], poses)
+    if detector.fuses_stages:
+        encoding.stages = stages
+    else:
+        maps = detector.backbone.decode(stages)
+        encoding.local = detector.shrink(maps) if detector.shrink is not None else maps
+        encoding.received = encoding.local
+        if detector.compressor is not None:
+            encoding.received = detector.compressor.decoder(detector.compressor.encoder(encoding.local))
+    if detector.intermediate:
+        fused = detector._fused(encoding, requests)
+    else:
+        fused = encoding.local[starts]
+    logits, residuals = detector._head(fused)
+    targets = [assign_targets(detector.anchors, torch.as_tensor(s.gt_boxes, dtype=torch.float32,
+                                                                device=device).reshape(-1, 7),
+                              torch.as_tensor(s.gt_labels, dtype=torch.long, device=device).reshape(-1))
+               for s in samples]
+    return detection_loss(logits, residuals, torch.stack([t[0] for t in targets]), torch.stack([t[1] for t in targets]))
+
+
+def _atomic_torch_save(payload: dict, path: Path) -> None:
+    atomic_write(path, lambda handle: torch.save(payload, handle))
+
+
+def _window(text: str | None) -> tuple[int | None, int | None] | None:
+    if text is None:
+        return None
+    start, _, stop = text.partition(":")
+    return (int(start) if start else None, int(stop) if stop else None)
+
+
+class Trainer:
+    """One training run (see the module docstring); :meth:`fit` trains or resumes it to the end."""
+
+    def __init__(self, settings: TrainSettings):
+        self.settings = s = settings
+        self.out = Path(s.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._claim_folder()
+        torch.set_num_threads(s.threads)
+        torch.manual_seed(s.seed)
+        self.config = load_preset(s.preset)
+        self.detector = CooperativeDetector(self.config, s.fusion, device=s.device, **s.fusion_options)
+        for module in self.detector.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.momentum = s.bn_momentum
+        self.init_report = None
+        if s.init is not None:
+            loaded, kept = load_matching_weights(self.detector, s.init)
+            self.init_report = {"loaded": len(loaded), "new": kept}
+        self.frozen = frozen_modules(self.detector) if s.freeze_backbone else []
+        if self.frozen:
+            missing = [k for k in self.init_report["new"] if k.startswith(("encoder.", "backbone.blocks."))]
+            if missing:
+                raise ValueError(f"{s.init} does not hold the backbone to freeze (missing {missing[:3]} ...)")
+            for module in self.frozen:
+                module.requires_grad_(False)
+        self.parameters = [p for p in self.detector.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(self.parameters, lr=s.lr, weight_decay=s.weight_decay)
+        self.dataset = self._training_set()
+        self.val_frames = open_frames(s.val) if s.val is not None else None
+
+    # ------------------------------------------------------------------------------------------ data
+    def _training_set(self):
+        s = self.settings
+        max_cav = 1 if s.fusion in ("none", "late") else s.max_cav
+        frames = open_frames(s.data, _window(s.frames))
+        if s.cache is not None:
+            tag = {"backbone_sha256": backbone_fingerprint(self.detector), "data": str(Path(s.data).resolve()),
+                   "frames": s.frames, "preset": self.config.to_dict()}
+            cache = StageCache.build(s.cache, frames, self.detector, tag, progress=s.progress)
+            return CachedStageDataset(cache, self.config, train=True, visibility=s.sample_visibility,
+                                      max_cav=max_cav, seed=s.seed)
+        augmentation = Augmentation() if s.augment else None
+        return CooperativeDataset(frames, self.config, train=True, visibility=s.sample_visibility,
+                                  augmentation=augmentation, max_cav=max_cav, seed=s.seed)
+
+    def _loss(self, batch) -> dict[str, torch.Tensor]:
+        if isinstance(self.dataset, CachedStageDataset):
+            return loss_from_stages(self.detector, batch)
+        return self.detector.loss(batch)
+
+    def _train_mode(self) -> None:
+        self.detector.train()
+        for module in self.frozen:
+            module.eval()
+
+    # ----------------------------------------------------------------------------------------- state
+    def _fresh_state(self) -> dict:
+        return {"epoch": 0, "position": 0, "step": 0, "best": -math.inf, "stale": 0, "finished": False,
+                "history": [], "epoch_loss": 0.0}
+
+    def _save_state(self, state: dict) -> None:
+        payload = {"format": STATE_FORMAT, "settings": dataclasses.asdict(self.settings),
+                   "model": self.detector.state_dict(), "optimizer": self.optimizer.state_dict(),
+                   "torch_rng": torch.get_rng_state(), **state}
+        _atomic_torch_save(payload, self.out / "state.pt")
+
+    def _claim_folder(self) -> None:
+        """Record the settings in ``<out>/settings.json``, refusing a folder that holds another run."""
+        from perception.datasets import atomic_write
+
+        settings_path = self.out / "settings.json"
+        current = dataclasses.asdict(self.settings)
+        if settings_path.is_file():
+            saved = json.loads(settings_path.read_text())
+            differing = sorted(k for k in set(saved) | set(current)
+                               if k not in _RESUMABLE_CHANGES and saved.get(k) != current.get(k))
+            if differing:
+                raise ValueError(f"{self.out} holds a run with other settings "
+                                 f"({', '.join(f'{k}: {saved.get(k)!r} vs {current.get(k)!r}' for k in differing)});"
+                                 " choose another --out")
+        text = (json.dumps(current, indent=2) + "\n").encode()
+        atomic_write(settings_path, lambda handle: handle.write(text))
+
+    def _load_state(self) -> dict:
+        path = self.out / "state.pt"
+        if not path.is_file():
+            return self._fresh_state()
+        try:
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # torch raises many kinds for a corrupt file
+            raise ValueError(f"{path}: unreadable training state ({error})") from error
+        if not isinstance(checkpoint, dict) or checkpoint.get("format") != STATE_FORMAT:
+            raise ValueError(f"{path}: not a training state (format {STATE_FORMAT!r} expected)")
+        self.detector.load_state_dict(checkpoint["model"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        return {key: checkpoint.get(key, default) for key, default in self._fresh_state().items()}
+
+    # ----------------------------------------------------------------------------------------- loop
+    def validate(self) -> dict:
+        """AP of the current weights on the validation frames (no sweep over the number of CAVs)."""
+        from perception.evaluate import evaluate
+
+        return evaluate(self.detector, self.val_frames, max_cav=self.settings.max_cav, by_cavs=False,
+                        max_frames=self.settings.val_frames, stride=self.settings.val_stride, progress=False)
+
+    def fit(self) -> dict:
+        """Train (or resume) to the last epoch or until early stopping; returns the run's summary."""
+        from torch.utils.data import DataLoader
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        s = self.settings
+        state = self._load_state()
+        if state["step"] or state["epoch"]:
+            print(f"resuming {self.out} at epoch {state['epoch']}, batch {state['position']} (step {state['step']})",
+                  file=sys.stderr)
+        writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=state["step"])
+        try:
+            while not state["finished"] and state["epoch"] < s.epochs:
+                self._run_epoch(state, writer, DataLoader, tqdm)
+        finally:
+            writer.close()
+        summary = {"out": str(self.out), "fusion": s.fusion, "fusion_options": s.fusion_options,
+                   "epochs_run": state["epoch"], "steps": state["step"], "best_score": state["best"],
+                   "stopped_early": state["finished"], "history": state["history"],
+                   "trainable_parameters": sum(p.numel() for p in self.parameters),
+                   "init": self.init_report}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    def _run_epoch(self, state: dict, writer, loader_class, tqdm) -> None:
+        s, epoch = self.settings, state["epoch"]
+        lr = multistep_lr(s.lr, epoch, s.milestones, s.gamma)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.dataset.set_epoch(epoch)
+        order = epoch_order(len(self.dataset), s.epoch_size, s.seed, epoch)
+        batches = [order[i:i + s.batch_size].tolist() for i in range(0, len(order), s.batch_size)]
+        loader = loader_class(self.dataset, batch_sampler=batches[state["position"]:], collate_fn=list,
+                              num_workers=s.workers)
+        with tqdm(total=len(batches), initial=state["position"], desc=f"{s.fusion} epoch {epoch + 1}/{s.epochs}",
+                  disable=not s.progress, file=sys.stderr) as bar:
+            for batch in loader:
+                self._train_mode()
+                losses = self._loss(batch)
+                if not torch.isfinite(losses["loss"]):
+                    raise FloatingPointError(f"non-finite loss at epoch {epoch}, step {state['step']}: "
+                                             f"{ {k: float(v) for k, v in losses.items()} }")
+                self.optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                if s.clip_grad:
+                    nn.utils.clip_grad_norm_(self.parameters, s.clip_grad)
+                self.optimizer.step()
+                state["step"] += 1
+                state["position"] += 1
+                for key, value in losses.items():
+                    writer.add_scalar(f"train/{key}", value.item(), state["step"])
+                state["epoch_loss"] += losses["loss"].item()
+                bar.set_postfix(loss=f"{losses['loss'].item():.3f}")
+                bar.update(1)
+                if s.checkpoint_every and state["position"] % s.checkpoint_every == 0 \
+                        and state["position"] < len(batches):
+                    self._save_state(state)
+        writer.add_scalar("train/lr", lr, state["step"])
+        record = {"epoch": epoch + 1, "lr": lr, "steps": state["step"],
+                  "loss": state["epoch_loss"] / len(batches)}
+        if self.val_frames is not None:
+            result = self.validate()
+            score = validation_score(result["ap"])
+            record.update(score=score, ap=result["ap"])
+            writer.add_scalar("val/score", score, state["step"])
+            for name, per in result["ap"].items():
+                for threshold, ap in per.items():
+                    if ap is not None:
+                        writer.add_scalar(f"val/{name}_AP@{threshold}", ap, state["step"])
+        else:
+            score = -record["loss"]  # no validation: keep the last epoch
+        improved = score > state["best"] or self.val_frames is None
+        if improved:
+            state["best"], state["stale"] = score, 0
+            self.detector.save(self.out / "best.pt", epoch=epoch + 1, validation=record, settings=dataclasses.asdict(s))
+        else:
+            state["stale"] += 1
+        state["history"].append(record)
+        state["epoch"], state["position"], state["epoch_loss"] = epoch + 1, 0, 0.0
+        state["finished"] = state["stale"] >= s.patience
+        self._save_state(state)
+        shown = "n/a" if self.val_frames is None else f"{score:.4f}"
+        print(f"{s.fusion} epoch {epoch + 1}: lr {lr:.2e}, validation score {shown}"
+              f"{' (best)' if improved else ''}{', early stop' if state['finished'] else ''}", file=sys.stderr)
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults = TrainSettings(data="", out="")
+    p = argparse.ArgumentParser(prog="python -m perception.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="training recording (OPV2V, export, coop-synth split, CODD)")
+    p.add_argument("--val", help="validation recording (early stopping and best.pt need it)")
+    p.add_argument("--out", required=True, help="run folder; re-run the same command to resume")
+    p.add_argument("--preset", default=defaults.preset, help="detector preset name or YAML file (default lite)")
+    p.add_argument("--fusion", default=defaults.fusion,
+                   help=f"{', '.join(SINGLE_VEHICLE_MODES)} or a fusion model (default sada)")
+    p.add_argument("--kernel-size", type=int, choices=(1, 3), help="kernel size of c3d / sada")
+    p.add_argument("--frames", help="window START:STOP of every training episode (CODD: 0:100)")
+    p.add_argument("--init", help="checkpoint to start from (every tensor whose name and shape match)")
+    p.add_argument("--freeze-backbone", action="store_true", help="keep --init's pillar encoder and stages fixed")
+    p.add_argument("--cache", help="stage-cache folder: train on cached backbone maps (needs --freeze-backbone)")
+    p.add_argument("--no-augment", action="store_true", help="no rotation / mirror / scaling")
+    p.add_argument("--visibility", choices=("group", "ego"), help="training ground truth (default: ego for "
+                   "none and late, else the group)")
+    p.add_argument("--max-cav", type=int, help="largest training group (default: the preset's)")
+    p.add_argument("--epochs", type=int, default=defaults.epochs)
+    p.add_argument("--epoch-size", type=int, help="samples per epoch (default: one pass over the frames)")
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    p.add_argument("--milestones", type=int, nargs="*", default=[], help="epochs where lr is multiplied by gamma")
+    p.add_argument("--gamma", type=float, default=defaults.gamma)
+    p.add_argument("--clip-grad", type=float, default=defaults.clip_grad, help="gradient norm limit (0: none)")
+    p.add_argument("--patience", type=int, default=defaults.patience, help="epochs without improvement to stop")
+    p.add_argument("--val-frames", type=int, help="validate on the first N validation frames")
+    p.add_argument("--val-stride", type=int, default=defaults.val_stride, help="validate on every k-th frame")
+    p.add_argument("--bn-momentum", type=float, default=defaults.bn_momentum)
+    p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every,
+                   help="steps between mid-epoch checkpoints (0: only at epoch ends)")
+    p.add_argument("--workers", type=int, default=defaults.workers, help="data-loading processes")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=defaults.threads, help="torch CPU threads (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    settings = TrainSettings(
+        data=args.data, out=args.out, val=args.val, preset=args.preset, fusion=args.fusion,
+        kernel_size=args.kernel_size, frames=args.frames, init=args.init, freeze_backbone=args.freeze_backbone,
+        cache=args.cache, augment=not args.no_augment, visibility=args.visibility, max_cav=args.max_cav,
+        epochs=args.epochs, epoch_size=args.epoch_size, batch_size=args.batch_size, lr=args.lr,
+        weight_decay=args.weight_decay, milestones=list(args.milestones), gamma=args.gamma, clip_grad=args.clip_grad,
+        patience=args.patience, val_frames=args.val_frames, val_stride=args.val_stride,
+        bn_momentum=args.bn_momentum, seed=args.seed, checkpoint_every=args.checkpoint_every, workers=args.workers,
+        device=args.device, threads=args.threads, progress=not args.quiet)
+    summary = Trainer(settings).fit()
+    print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
