@@ -15,6 +15,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from perception.datasets import atomic_write
+
 __all__ = ["plot_ap_vs_cavs", "main"]
 
 METRICS = (("vehicle", "0.7", "vehicle AP@0.7"), ("pedestrian", "0.1", "pedestrian AP@0.1"))
@@ -53,15 +55,10 @@ def plot_ap_vs_cavs(runs: Sequence[dict], out: str | os.PathLike, models: Sequen
         axis.grid(alpha=0.3)
     axes[0][-1].legend(fontsize=7, loc="lower right")
     figure.tight_layout()
-    out = Path(out)
-    temporary = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
     try:
-        figure.savefig(temporary, dpi=110)
-        os.replace(temporary, out)
+        return atomic_write(out, lambda handle: figure.savefig(handle, dpi=110, format="png"))
     finally:
-        temporary.unlink(missing_ok=True)
         plt.close(figure)
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

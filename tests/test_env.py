@@ -7,7 +7,8 @@ from coopenv.export import export
 from coopenv.lidar import LidarSimulator
 from coopenv.sources.highway import HighwaySource
 
-FAST = {"lidar": LidarSimulator(8, 256), "max_cycles": 12}
+SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 12}  # a small LiDAR and short episodes
+FAST = {"detector": "oracle", **SCENE}
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def recording(tmp_path_factory):
 
 @pytest.fixture(params=["default", "replay"])
 def config(request, recording):
-    return dict(FAST) if request.param == "default" else {"data_dir": str(recording), "max_cycles": 12}
+    return dict(FAST) if request.param == "default" else {"detector": "oracle", "data_dir": str(recording), "max_cycles": 12}
 
 
 def test_parallel_api(config):
@@ -74,7 +75,7 @@ def test_gymnasium_make_and_checkers(recording):
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
     for env_id, kwargs in (("coopenv/CoopPerception-v0", FAST),
-                           ("coopenv/CoopPerceptionReplay-v0", {"data_dir": str(recording), "max_cycles": 12})):
+                           ("coopenv/CoopPerceptionReplay-v0", {"detector": "oracle", "data_dir": str(recording), "max_cycles": 12})):
         env = gymnasium.make(env_id, **kwargs)
         gym_check(env.unwrapped, skip_render_check=True)
         sb3_check(env.unwrapped)
@@ -213,7 +214,7 @@ def test_a_cav_that_leaves_a_replay_terminates(recording, tmp_path):
     for stale in sorted(leaving.glob("*.yaml"))[2:]:
         stale.unlink()
         stale.with_suffix(".pcd").unlink()
-    env = coopenv.parallel_env(data_dir=str(copy), max_cycles=12)
+    env = coopenv.parallel_env(detector="oracle", data_dir=str(copy), max_cycles=12)
     env.reset(seed=0, options={"episode": episode.name})
     assert len(env.agents) == 3
     for step in range(3):
@@ -254,7 +255,7 @@ def tiny_detector():
 
 def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
     detector = tiny_detector()
-    short = {**FAST, "max_cycles": 4}
+    short = {**SCENE, "max_cycles": 4}
     live = rollout(coopenv.parallel_env(detector=detector, **short), seed=3, steps=4)
     cached_env = coopenv.parallel_env(detector=detector, cache=1, **short)
     assert same(live, rollout(cached_env, seed=3, steps=4)) and same(live, rollout(cached_env, seed=3, steps=4))
@@ -267,7 +268,7 @@ def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
     full = env.backend.payload.cost(0)[3]
     assert full == 32 + 64 * 64 * 4 * 2  # a 64 x 64 map of 16 / 4 channels in float16
     with pytest.raises(FileNotFoundError):
-        coopenv.parallel_env(detector=str(tmp_path / "missing.pt"), **FAST)
+        coopenv.parallel_env(detector=str(tmp_path / "missing.pt"), **SCENE)
 
 
 def test_environments_with_one_detector_share_a_cache():
@@ -275,11 +276,11 @@ def test_environments_with_one_detector_share_a_cache():
     from coopenv.sources.cache import EpisodeCache
 
     backend, cache = OracleBackend(), EpisodeCache(2)
-    tight = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-3.6", **FAST)
-    loose = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-27", **FAST)
+    tight = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-3.6", **SCENE)
+    loose = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-27", **SCENE)
     a, _ = tight.reset(seed=1)
     b, _ = loose.reset(seed=1)
     assert len(cache) == 1  # rolled once, seen through two budgets
     assert not np.array_equal(a["cav0"], b["cav0"])  # costs are fractions of each one's budget
     with pytest.raises(ValueError, match="episode cache holds work of"):
-        coopenv.parallel_env(detector=OracleBackend(), cache=cache, **FAST)
+        coopenv.parallel_env(detector=OracleBackend(), cache=cache, **SCENE)

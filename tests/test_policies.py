@@ -87,7 +87,7 @@ def test_padded_agents_keep_a_leaving_cav(tmp_path):
     for stale in sorted(leaving.glob("*.yaml"))[1:]:
         stale.unlink()
         stale.with_suffix(".pcd").unlink()
-    padded = PaddedAgents(coopenv.parallel_env(data_dir=str(out), max_cycles=5))
+    padded = PaddedAgents(coopenv.parallel_env(detector="oracle", data_dir=str(out), max_cycles=5))
     observations, _ = padded.reset(seed=0)
     assert set(observations) == set(padded.possible_agents)
     _, rewards, terminations, _, _ = padded.step({a: np.zeros(2, dtype=np.int64) for a in padded.agents})
