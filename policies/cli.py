@@ -56,6 +56,12 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
     train.add_argument("--envs", type=int, default=None, help="environment copies (default: one per budget, >= 2)")
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--n-steps", type=int, default=128,
+                       help="PPO rollout length per agent slot (default 128; SB3's 2048 times every slot is huge)")
+    train.add_argument("--gamma", type=float, default=0.99,
+                       help="discount; requests do not change later rewards, so 0 (a contextual bandit) is exact")
+    train.add_argument("--learning-rate", type=float, default=3e-4)
+    train.add_argument("--ent-coef", type=float, default=0.0, help="entropy bonus")
 
 
 def _policy(name: str):
@@ -110,9 +116,11 @@ def _run_train(args) -> int:
               "episode_seeds": args.scenes}
     model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs or max(len(budgets), 2),
                   env_configs=[{"budget": b} for b in budgets], seed=args.seed, log_dir=args.out,
-                  checkpoint_every=max(args.timesteps // 10, 1000))
+                  checkpoint_every=max(args.timesteps // 10, 1000),
+                  algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
+                               "learning_rate": args.learning_rate, "ent_coef": args.ent_coef})
     path = Path(args.out) / "policy.pt"
-    save_policy(model, path, config, name="ppo", command=" ".join(["coopenv", *sys.argv[1:]]))
+    save_policy(model, path, config, name="ppo", command=" ".join(["coopenv", *args.argv]))
     print(f"saved {path}")
     return 0
 
@@ -124,6 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _add_policy_commands(commands)
     scene_commands.add_commands(commands)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     for name in ("episodes", "frames", "timesteps", "envs", "scenes"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
