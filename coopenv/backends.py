@@ -24,9 +24,8 @@ from perception.scene import Frame
 
 __all__ = ["Backend", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
 
-# The environment's default detector. The shipped lite S-AdaFusion takes this place once trained weights
-# exist (the training issue); until then the oracle serves.
-DEFAULT_DETECTOR = "oracle"
+# The environment's default detector: the shipped lite S-AdaFusion (perception/weights/).
+DEFAULT_DETECTOR = "lite-sada"
 
 
 class Backend:

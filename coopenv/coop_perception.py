@@ -46,7 +46,8 @@ class CoopPerceptionEnv(ParallelEnv):
     folders, CODD files, ``coopenv export`` output). ``detector``: "oracle", a shipped name, a checkpoint path or a
     CooperativeDetector. ``partners``: slots per agent (default n_cavs - 1). ``budget``: bytes per frame or a
     link preset ("dsrc-27", "cv2x-7.2", "dsrc-3.6"), per receiver, or for all links at once with
-    ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``;
+    ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``, the first three
+    counting the detections scored at least ``score_threshold`` (what a vehicle acts on; AP ranks them all);
     ``cost_weight`` (lambda) and ``drop_penalty`` shape the reward; ``team_reward`` gives every agent the
     mean. ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
     so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
@@ -61,7 +62,8 @@ class CoopPerceptionEnv(ParallelEnv):
     def __init__(self, scenario: str = "intersection", n_cavs: int = 4, partners: int | None = None,
                  detector=DEFAULT_DETECTOR, budget: str | int = "cv2x-7.2", shared_channel: bool = False,
                  action_mode: str = "levels", sparse_fraction: float = 0.1, bytes_per_value: int = 2,
-                 quality: str = "f1", iou_threshold: float = 0.5, cost_weight: float = 1.0,
+                 quality: str = "f1", iou_threshold: float = 0.5, score_threshold: float = 0.5,
+                 cost_weight: float = 1.0,
                  drop_penalty: float = 0.1, team_reward: bool = False, observation: str = "flat", bev_size: int = 32,
                  max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
                  lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
@@ -81,6 +83,9 @@ class CoopPerceptionEnv(ParallelEnv):
         self.shared_channel = bool(shared_channel)
         self.action_mode, self.observation_mode, self.bev_size = action_mode, observation, int(bev_size)
         self.quality, self.iou_threshold = quality, float(iou_threshold)
+        if not 0.0 <= float(score_threshold) < 1.0:
+            raise ValueError(f"score_threshold must be in [0, 1), got {score_threshold!r}")
+        self.score_threshold = float(score_threshold)
         self.cost_weight, self.drop_penalty, self.team_reward = float(cost_weight), float(drop_penalty), team_reward
         self.max_cycles, self.communication_range = int(max_cycles), float(communication_range)
         self.render_mode = render_mode
@@ -108,8 +113,8 @@ class CoopPerceptionEnv(ParallelEnv):
         else:
             raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
         if self._cache is not None:
-            self._cache.bind((id(self.backend), self.quality, self.iou_threshold, data_dir, scenario, n_cavs,
-                              self.max_cycles, repr(lidar)))
+            self._cache.bind((id(self.backend), self.quality, self.iou_threshold, self.score_threshold, data_dir,
+                              scenario, n_cavs, self.max_cycles, repr(lidar)))
         self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
@@ -194,7 +199,8 @@ class CoopPerceptionEnv(ParallelEnv):
         to_fuse = [Request(i, partners[i], self.sparse_fraction) for i in live if partners[i]]
         fused = dict(zip([r.receiver for r in to_fuse], self.backend.detect(view.state, to_fuse), strict=True))
         detections = [fused.get(i, view.solo[i]) for i in live]
-        quality = qualities(detections, [view.ground_truth[i] for i in live], self.quality, self.iou_threshold)
+        quality = qualities(detections, [view.ground_truth[i] for i in live], self.quality, self.iou_threshold,
+                            self.score_threshold)
         alone = view.alone[live]
         reward = rewards(quality, alone, allocation.bytes[live], self.budget, allocation.dropped[live],
                          self.cost_weight, self.drop_penalty, self.team_reward)
@@ -290,7 +296,7 @@ class CoopPerceptionEnv(ParallelEnv):
         state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
         x0, y0, x1, y1 = self.backend.extent
         ground_truth = [(boxes, classes) for boxes, classes, _ in frame.ground_truths((x0, x1), (y0, y1))]
-        alone = qualities(solo, ground_truth, self.quality, self.iou_threshold)
+        alone = qualities(solo, ground_truth, self.quality, self.iou_threshold, self.score_threshold)
         return FramePrep(frame, state, solo, ground_truth, alone)
 
     def _view(self, prep: FramePrep) -> FrameView:

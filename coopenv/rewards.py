@@ -3,7 +3,9 @@
     reward = quality(fused) - quality(ego only) - cost_weight * bytes / budget - drop_penalty * dropped
 
 Quality is measured on the ground truth in the receiver's range that some vehicle has a LiDAR point on
-(the OPV2V convention): ``"f1"`` (default), ``"recall"`` or ``"precision"`` at a BEV IoU threshold, or
+(the OPV2V convention): ``"f1"`` (default), ``"recall"`` or ``"precision"`` at a BEV IoU threshold of the
+detections scored at least a score threshold (those a vehicle would act on: counting every low-score box
+would make any partner's boxes look like false alarms, although they raise AP), or
 ``"ap"``, the frame's average precision (VOC all-point, the mean over the classes with ground truth; a frame
 without ground truth scores 1 with no detections and 0 with any). With ``team`` every agent gets the mean.
 """
@@ -23,15 +25,18 @@ QUALITIES = ("f1", "recall", "precision", "ap")
 
 
 def qualities(detections: Sequence[Detections], ground_truth: Sequence[tuple[np.ndarray, np.ndarray]],
-              measure: str = "f1", iou_threshold: float = 0.5) -> np.ndarray:
-    """(A,) quality of each receiver's detections against its ground truth ``(boxes, labels)``."""
+              measure: str = "f1", iou_threshold: float = 0.5, score_threshold: float = 0.0) -> np.ndarray:
+    """(A,) quality of each receiver's detections against its ground truth ``(boxes, labels)``; F1, recall and
+    precision count the detections scored at least ``score_threshold``, AP ranks all of them."""
     if measure not in QUALITIES:
         raise ValueError(f"quality must be one of {QUALITIES}, got {measure!r}")
     if measure == "ap":
         return np.array([_frame_ap(d, boxes, labels, iou_threshold)
                          for d, (boxes, labels) in zip(detections, ground_truth, strict=True)])
-    counts = frame_qualities([(d.boxes, d.scores, boxes, d.labels, labels)
-                              for d, (boxes, labels) in zip(detections, ground_truth, strict=True)], iou_threshold)
+    kept = [d.scores >= score_threshold for d in detections]
+    counts = frame_qualities([(d.boxes[k], d.scores[k], boxes, d.labels[k], labels)
+                              for d, k, (boxes, labels) in zip(detections, kept, ground_truth, strict=True)],
+                             iou_threshold)
     return np.array([getattr(q, measure) for q in counts], dtype=np.float64)
 
 

@@ -22,9 +22,13 @@ def recording(tmp_path_factory):
     return out
 
 
+def replay_config(recording) -> dict:
+    return {"detector": "oracle", "data_dir": str(recording), "max_cycles": 12}
+
+
 @pytest.fixture(params=["default", "replay"])
 def config(request, recording):
-    return dict(FAST) if request.param == "default" else {"detector": "oracle", "data_dir": str(recording), "max_cycles": 12}
+    return dict(FAST) if request.param == "default" else replay_config(recording)
 
 
 def test_parallel_api(config):
@@ -75,7 +79,7 @@ def test_gymnasium_make_and_checkers(recording):
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
     for env_id, kwargs in (("coopenv/CoopPerception-v0", FAST),
-                           ("coopenv/CoopPerceptionReplay-v0", {"detector": "oracle", "data_dir": str(recording), "max_cycles": 12})):
+                           ("coopenv/CoopPerceptionReplay-v0", replay_config(recording))):
         env = gymnasium.make(env_id, **kwargs)
         gym_check(env.unwrapped, skip_render_check=True)
         sb3_check(env.unwrapped)
@@ -153,8 +157,8 @@ def test_shared_channel_caps_the_total():
 
 
 def test_more_data_finds_more():
-    env = coopenv.parallel_env(budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0, quality="recall", cache=1,
-                               max_cycles=12)  # the full 32-channel LiDAR: enough points to detect by
+    env = coopenv.parallel_env(detector="oracle", budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0,
+                               quality="recall", cache=1, max_cycles=12)  # the full 32-channel LiDAR
     totals = {}
     for level in (0, 1, 2, 3):
         env.reset(seed=4)

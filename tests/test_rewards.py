@@ -23,6 +23,15 @@ def test_qualities():
         qualities([both], [gt], "mAP")
 
 
+def test_a_score_threshold_keeps_low_score_boxes_out_of_f1_but_not_out_of_ap():
+    gt = (np.array([car(0), car(10)]), np.array([0, 0]))
+    both = Detections(np.array([car(0.1), car(10), car(30)]), np.array([0.9, 0.8, 0.3]), np.array([0, 0, 0]))
+    assert qualities([both], [gt], "precision", score_threshold=0.5)[0] == 1.0
+    assert qualities([both], [gt], "precision", score_threshold=0.0)[0] == pytest.approx(2 / 3)
+    assert qualities([both], [gt], "recall", score_threshold=0.85)[0] == 0.5
+    assert qualities([both], [gt], "ap", score_threshold=0.85)[0] == pytest.approx(1.0)
+
+
 def test_reward_formula_and_team_mean():
     out = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]))
     np.testing.assert_allclose(out, [0.8 - 0.5 - 0.5 - 0.1, 0.0])
