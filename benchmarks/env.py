@@ -2,7 +2,7 @@
 
     python benchmarks/env.py [--steps 2000] [--memory-steps 10000]
 
-Rows: the oracle backend from pre-rolled episodes (``cache``), the learned lite S-AdaFusion from
+Rows: the oracle backend from pre-rolled episodes (``cache``), the shipped learned lite S-AdaFusion from
 pre-rolled episodes, and live traffic (highway-env + LiDAR every step) with the oracle, beside highway-env's
 own ``intersection-v0`` step at the same 10 Hz simulation rate with 4 controlled vehicles, measured in the
 same run; then the resident memory over many steps. Agent-steps are steps times live agents.
@@ -27,7 +27,6 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import coopenv  # noqa: E402
-from perception.detector import CooperativeDetector  # noqa: E402
 
 
 def highway_env_step_time(frames: int) -> float:
@@ -75,14 +74,12 @@ def timed_rows(args) -> list[str]:
     rate = statistics.median(a / t for t, a in times)
     rows.append(f"| oracle, pre-rolled | {rate:,.0f} agent-steps/s | target 2,000 | {rate / 2000:.2f}x target |")
 
-    torch.manual_seed(0)
-    detector = CooperativeDetector("lite", "sada").eval()
-    learned = coopenv.parallel_env(detector=detector, cache=1, max_cycles=args.frames)
+    learned = coopenv.parallel_env(detector="lite-sada", cache=1, max_cycles=args.frames)
     learned.reset(seed=0)
     steps = max(args.steps // 20, 20)
     times = [run(learned, steps, [0], rng) for _ in range(args.repeats)]
     rate = statistics.median(a / t for t, a in times)
-    rows.append(f"| learned lite S-AdaFusion (untrained weights), pre-rolled | {rate:,.1f} agent-steps/s "
+    rows.append(f"| learned, shipped lite-sada, pre-rolled | {rate:,.1f} agent-steps/s "
                 f"| target 100 | {rate / 100:.2f}x target |")
 
     live = coopenv.parallel_env(detector="oracle", max_cycles=args.frames)
