@@ -32,6 +32,7 @@ bench: $(VENV)/.installed-dev
 	$(BIN)/python benchmarks/boxes.py
 	$(BIN)/python benchmarks/perception.py
 	$(BIN)/python benchmarks/scenes.py
+	$(BIN)/python benchmarks/env.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .hypothesis
