@@ -198,8 +198,7 @@ def group_ground_truth(layout: SceneLayout, group: Sequence[int], visibility: st
 
 def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
     """The boxes whose centre lies inside the preset's x, y range."""
-    x0, y0, _, x1, y1, _ = config.point_range
-    keep = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+    keep = config.in_range(boxes)
     return boxes[keep], labels[keep]
 
 
@@ -295,12 +294,23 @@ def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, vis
     return Sample(clouds, poses, boxes, labels)
 
 
-class _EpochSeeded:
-    """Per-sample randomness from (seed, epoch, index): a sample is the same whatever order or process
-    draws it, so a resumed run sees exactly the samples an uninterrupted one would."""
+class _GroupSampler:
+    """What both datasets share: the group settings, checked once, and the group of a sample (random when
+    ``train``, else the fixed evaluation group), with per-sample randomness from (seed, epoch, index): a
+    sample is the same whatever order or process draws it, so a resumed run sees exactly the samples an
+    uninterrupted one would."""
 
-    seed: int = 0
     epoch: int = 0
+
+    def _set_group_options(self, config: DetectorConfig, train: bool, visibility: str, max_cav: int | None,
+                           seed: int) -> None:
+        if visibility not in VISIBILITY:
+            raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+        self.config, self.train, self.visibility = config, train, visibility
+        self.max_cav = config.max_cav if max_cav is None else int(max_cav)
+        if not 1 <= self.max_cav <= config.max_cav:
+            raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
+        self.seed = int(seed)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -308,22 +318,22 @@ class _EpochSeeded:
     def _rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng((self.seed, self.epoch, int(index)))
 
+    def _group(self, layout: SceneLayout, rng: np.random.Generator) -> list[int]:
+        if self.train:
+            return random_group(layout, self.max_cav, self.config.communication_range, rng)
+        return fixed_group(layout, self.max_cav, self.config.communication_range)
 
-class CooperativeDataset(_EpochSeeded, Dataset):
+
+class CooperativeDataset(_GroupSampler, Dataset):
     """Samples of recorded frames, one per frame: random groups (and augmentation, if given) when
     ``train``, else the fixed evaluation group. ``max_cav`` defaults to the preset's (1: the ego alone)."""
 
     def __init__(self, frames: EpisodeSequence, config: DetectorConfig, train: bool = True,
                  visibility: str = "group", augmentation: Augmentation | None = None, max_cav: int | None = None,
                  seed: int = 0):
-        if visibility not in VISIBILITY:
-            raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
-        self.frames, self.config, self.train, self.visibility = frames, config, train, visibility
+        self._set_group_options(config, train, visibility, max_cav, seed)
+        self.frames = frames
         self.augmentation = augmentation if train else None
-        self.max_cav = config.max_cav if max_cav is None else int(max_cav)
-        if not 1 <= self.max_cav <= config.max_cav:
-            raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
-        self.seed = int(seed)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -332,10 +342,7 @@ class CooperativeDataset(_EpochSeeded, Dataset):
         frame = self.frames[int(index)]
         rng = self._rng(index)
         layout = SceneLayout.from_frame(frame)
-        if self.train:
-            group = random_group(layout, self.max_cav, self.config.communication_range, rng)
-        else:
-            group = fixed_group(layout, self.max_cav, self.config.communication_range)
+        group = self._group(layout, rng)
         return build_sample(frame, group, self.config, self.visibility, self.augmentation, rng)
 
 
@@ -454,19 +461,14 @@ def _save_layouts(path: Path, layouts: Sequence[SceneLayout]) -> None:
              num_points=np.concatenate(padded).reshape(-1, widest).astype(np.int64))
 
 
-class CachedStageDataset(_EpochSeeded, Dataset):
+class CachedStageDataset(_GroupSampler, Dataset):
     """:class:`CooperativeDataset`'s groups drawn from a :class:`StageCache` (no augmentation: the maps are
     fixed). ``train``: random groups; else the fixed evaluation group."""
 
     def __init__(self, cache: StageCache, config: DetectorConfig, train: bool = True, visibility: str = "group",
                  max_cav: int | None = None, seed: int = 0):
-        if visibility not in VISIBILITY:
-            raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
-        self.cache, self.config, self.train, self.visibility = cache, config, train, visibility
-        self.max_cav = config.max_cav if max_cav is None else int(max_cav)
-        if not 1 <= self.max_cav <= config.max_cav:
-            raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
-        self.seed = int(seed)
+        self._set_group_options(config, train, visibility, max_cav, seed)
+        self.cache = cache
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -474,10 +476,7 @@ class CachedStageDataset(_EpochSeeded, Dataset):
     def __getitem__(self, index: int) -> CachedSample:
         layout = self.cache.layout(int(index))
         rng = self._rng(index)
-        if self.train:
-            group = random_group(layout, self.max_cav, self.config.communication_range, rng)
-        else:
-            group = fixed_group(layout, self.max_cav, self.config.communication_range)
+        group = self._group(layout, rng)
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
         poses = np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group])
         return CachedSample(self.cache.maps(int(index), group), poses, boxes, labels)
