@@ -127,6 +127,11 @@ class DetectorConfig:
         h, w = self.grid_size
         return h // self.backbone.out_stride, w // self.backbone.out_stride
 
+    def in_range(self, boxes):
+        """(N,) bool: which of the (N, >= 2) boxes (or points) have their x, y inside the preset's range."""
+        x0, y0, _, x1, y1, _ = self.point_range
+        return (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+
     @property
     def num_anchors_per_cell(self) -> int:
         return sum(len(a.yaws) for a in self.anchors)

@@ -310,9 +310,8 @@ class CooperativeDetector(nn.Module):
     def _in_view(self, detections: Detections) -> Detections:
         """What a receiver reports: boxes centred inside its range and not on its own footprint (partners'
         maps and boxes show the receiver itself, which it never detects)."""
-        x0, y0, _, x1, y1, _ = self.config.point_range
         b = detections.boxes
-        keep = (b[:, 0] >= x0) & (b[:, 0] <= x1) & (b[:, 1] >= y0) & (b[:, 1] <= y1)
+        keep = self.config.in_range(b)
         if self.config.own_vehicle is not None:
             ox0, oy0, ox1, oy1 = self.config.own_vehicle
             keep &= ~((b[:, 0] >= ox0) & (b[:, 0] <= ox1) & (b[:, 1] >= oy0) & (b[:, 1] <= oy1))

@@ -9,7 +9,7 @@ Every frame is scored for one receiver, the frame's first CAV (the ego), with th
 ``max_cav``. Ground truth is every object inside the ego's range with a LiDAR point from some member of the
 group (the OPV2V convention), the same for every model and every number of CAVs. With ``k`` CAVs the ego
 fuses its ``k - 1`` nearest partners (all of them in a frame whose group is smaller); ``k = 1`` is the ego
-alone. Detections are cropped to the ego's range (late fusion's partner boxes can fall outside it). AP ranks
+alone. Detections are cropped to the ego's range (the shipped detectors report only those already). AP ranks
 detections globally by score (VOC; ``perception.evaluation``'s ``sort="global"``).
 """
 
@@ -46,10 +46,8 @@ def _ap_dict(result: dict[int, dict[float, float]]) -> dict[str, dict[str, float
 
 def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes, scores and labels of the detections whose centre lies inside the preset's x, y range."""
-    x0, y0, _, x1, y1, _ = config.point_range
-    boxes = detections.boxes
-    inside = (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
-    return boxes[inside], detections.scores[inside], detections.labels[inside]
+    inside = config.in_range(detections.boxes)
+    return detections.boxes[inside], detections.scores[inside], detections.labels[inside]
 
 
 def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: int | None = None,
