@@ -18,9 +18,10 @@ import torch
 from coopenv.comm import PayloadSizes
 from coopenv.oracle import OracleDetector
 from perception.config import DetectorConfig, load_preset
-from perception.detector import CooperativeDetector, Encoding, Request
+from perception.detector import CooperativeDetector
 from perception.head import Detections
 from perception.scene import Frame
+from perception.structures import Encoding, Request
 
 __all__ = ["Backend", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
 

@@ -28,10 +28,10 @@ from pettingzoo.utils import parallel_to_aec
 from coopenv import comm
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.comm import LEVEL_NAMES, NOTHING, allocate, budget_bytes
+from coopenv.episode_cache import EpisodeCache, FramePrep
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
 from coopenv.rewards import QUALITIES, qualities, rewards
-from coopenv.sources.cache import EpisodeCache, FramePrep
-from perception.detector import Request
+from perception.structures import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
 
@@ -51,7 +51,7 @@ class CoopPerceptionEnv(ParallelEnv):
     ``cost_weight`` (lambda) and ``drop_penalty`` shape the reward; ``team_reward`` gives every agent the
     mean. ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
     so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
-    :class:`~coopenv.sources.cache.EpisodeCache` may be shared by environments with the same detector.
+    :class:`~coopenv.episode_cache.EpisodeCache` may be shared by environments with the same detector.
     ``episode_seeds``: unseeded resets draw their episode seed from ``range(episode_seeds)`` (a fixed pool
     of scenes, which ``cache`` then holds), instead of from all seeds.
     """

@@ -1,7 +1,7 @@
 """coop-synth: the cooperative-perception benchmark this project generates, ``coopenv coop-synth --out DIR``.
 
 Every split is a set of ``coopenv export`` runs from fixed seeds (listed in :data:`SPLITS`), written to
-``DIR/<split>/<scenario>/`` as OPV2V folders with their manifests; ``perception.data.open_frames(DIR/<split>)``
+``DIR/<split>/<scenario>/`` as OPV2V folders with their manifests; ``perception.samples.open_frames(DIR/<split>)``
 reads a split as one sequence. Re-running the command resumes (finished episodes are skipped).
 
 - ``train``, ``validate``, ``test``: intersections (buildings and street furniture at the corners,

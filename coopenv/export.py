@@ -27,8 +27,9 @@ import numpy as np
 from tqdm import tqdm
 
 from coopenv.sources import FrameSource
-from perception.datasets import DatasetError, atomic_write, inside_root, remove_temporaries
+from perception.datasets.common import DatasetError, inside_root
 from perception.datasets.opv2v import ENCODINGS, frame_written, write_frame
+from perception.io import atomic_write, remove_temporaries
 from perception.scene import Frame
 
 __all__ = ["MANIFEST", "ExportError", "export", "read_manifest", "object_speeds", "episode_name"]

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.detector import Request
 from perception.geometry import invert_pose, transform_boxes, wrap_angle
 from perception.head import Detections
 from perception.scene import Frame
+from perception.structures import Request
 
 __all__ = ["OracleDetector", "OracleFrame"]
 

@@ -16,8 +16,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from perception.evaluation import APEvaluator, frame_qualities
 from perception.head import Detections
+from perception.metrics import APEvaluator, frame_qualities
 
 __all__ = ["QUALITIES", "qualities", "rewards"]
 

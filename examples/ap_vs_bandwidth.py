@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from policies.evaluate import markdown_table, pareto_plot, sweep, write_csv
+from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 from policies.heuristics import make_policy, policy_names
 
 

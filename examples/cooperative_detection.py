@@ -13,7 +13,7 @@ import argparse
 
 from coopenv.sources.highway import HighwaySource
 from perception.detector import CooperativeDetector
-from perception.evaluation import APEvaluator, format_ap_table
+from perception.metrics import APEvaluator, format_ap_table
 
 
 def main(argv=None) -> None:

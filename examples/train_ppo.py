@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from policies.evaluate import evaluate, markdown_table
+from policies.compare import evaluate, markdown_table
 from policies.heuristics import make_policy
 from policies.sb3 import SB3Policy, save_policy, train
 

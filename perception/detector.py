@@ -15,7 +15,6 @@ boxes), ``"early"``, or any intermediate model of :mod:`perception.fusion`. Rece
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,64 +25,18 @@ from torch import nn
 from perception.backbone import BEVBackbone, ChannelCompressor, ShrinkHeader
 from perception.boxes import nms
 from perception.config import DetectorConfig, load_preset
-from perception.datasets import atomic_write
 from perception.fusion import FUSION_MODELS, build_fusion, fusion_names
 from perception.geometry import as_pose, relative, transform_boxes
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
+from perception.io import atomic_write
 from perception.loss import detection_loss
 from perception.pillars import PillarEncoder
+from perception.structures import REQUEST_KINDS, SINGLE_VEHICLE_MODES, Encoding, Request, Sample
 from perception.warp import bev_affine, warp
 
 CHECKPOINT_FORMAT = "coopenv-detector/1"
 
-__all__ = ["CooperativeDetector", "Encoding", "Request", "Sample", "REQUEST_KINDS", "SINGLE_VEHICLE_MODES"]
-
-SINGLE_VEHICLE_MODES = ("none", "late", "early")
-REQUEST_KINDS = ("boxes", "sparse", "full", "points")
-
-
-@dataclass
-class Request:
-    """One receiver's detection job: its index in the frame and, per partner index, what it asks for."""
-
-    receiver: int
-    partners: Mapping[int, str] = field(default_factory=dict)
-    sparse_fraction: float = 0.1
-
-
-@dataclass
-class Sample:
-    """A training sample: clouds (ego first) in each vehicle's frame, their poses, and ground truth in the
-    ego's frame."""
-
-    clouds: Sequence[np.ndarray | torch.Tensor]
-    poses: np.ndarray
-    gt_boxes: np.ndarray
-    gt_labels: np.ndarray
-
-
-@dataclass
-class Encoding:
-    """One frame's per-vehicle products, computed once and shared by every receiver.
-
-    ``local``: each vehicle's map as it uses it itself; ``sent``: the map it transmits (after the channel
-    compressor's encoder; the same as ``local`` without one); ``received``: ``sent`` decoded as a receiver
-    sees it; ``stages``: per backbone stage (models that fuse every stage); ``confidence`` (n, H, W): the
-    best anchor score per cell of the vehicle's own head; ``solo``: its own detections, in its frame.
-    """
-
-    clouds: list[torch.Tensor]
-    poses: np.ndarray
-    local: torch.Tensor | None = None
-    sent: torch.Tensor | None = None
-    received: torch.Tensor | None = None
-    stages: list[torch.Tensor] | None = None
-    confidence: torch.Tensor | None = None
-    solo: list[Detections] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.poses)
-
+__all__ = ["CooperativeDetector"]
 
 class CooperativeDetector(nn.Module):
     """encode -> warp -> fuse -> head -> decode, on CPU or CUDA (``device``)."""

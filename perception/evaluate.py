@@ -5,12 +5,12 @@ and by the number of cooperating CAVs, as a Markdown table and as JSON.
     python -m perception.evaluate --all-pretrained --data runs/coop-synth/test runs/coop-synth/heldout
 
 Every frame is scored for one receiver, the frame's first CAV (the ego), with the fixed group of
-:func:`perception.data.fixed_group`: the ego and its nearest CAVs within communication range, at most
+:func:`perception.samples.fixed_group`: the ego and its nearest CAVs within communication range, at most
 ``max_cav``. Ground truth is every object inside the ego's range with a LiDAR point from some member of the
 group (the OPV2V convention), the same for every model and every number of CAVs. With ``k`` CAVs the ego
 fuses its ``k - 1`` nearest partners (all of them in a frame whose group is smaller); ``k = 1`` is the ego
 alone. Detections are cropped to the ego's range (the shipped detectors report only those already). AP ranks
-detections globally by score (VOC; ``perception.evaluation``'s ``sort="global"``).
+detections globally by score (VOC; ``perception.metrics``'s ``sort="global"``).
 """
 
 from __future__ import annotations
@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from perception.data import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
-from perception.datasets import EpisodeSequence
-from perception.detector import CooperativeDetector, Request
-from perception.evaluation import APEvaluator
+from perception.datasets.common import EpisodeSequence
+from perception.detector import CooperativeDetector
+from perception.metrics import APEvaluator
+from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
+from perception.structures import Request
 
 __all__ = ["IOU_THRESHOLDS", "evaluate", "load_detector", "format_table", "main"]
 
@@ -207,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"\nAP (%), frames scored for their first CAV, global sort, {args.threads} thread(s):\n")
     print(format_table(runs))
     if args.json:
-        from perception.datasets import atomic_write
+        from perception.io import atomic_write
 
         text = (json.dumps({"command": " ".join(["python -m perception.evaluate", *(argv or sys.argv[1:])]),
                             "runs": runs}, indent=2) + "\n").encode()

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from perception.datasets import atomic_write
+from perception.io import atomic_write
 
 __all__ = ["plot_ap_vs_cavs", "main"]
 

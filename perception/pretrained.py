@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from perception.datasets import atomic_write
+from perception.io import atomic_write
 
 __all__ = ["pretrained_names", "load_pretrained", "pretrained_info", "sha256", "verify_file", "pack", "PRETRAINED_DIR",
            "ChecksumError"]
@@ -108,9 +108,10 @@ def pack(checkpoint: str | os.PathLike, name: str, fusion: str | None = None, sl
     ``fusion`` mode (``late`` from a ``none`` network: the same weights), with its AP on the frames
     ``slice_frames`` (start, stop) of ``slice_dir``, whose ``coopenv export`` arguments ``slice_export`` are
     recorded; updates the manifest. Returns the entry."""
-    from perception.data import open_frames
-    from perception.detector import SINGLE_VEHICLE_MODES, CooperativeDetector
+    from perception.detector import CooperativeDetector
     from perception.evaluate import evaluate
+    from perception.samples import open_frames
+    from perception.structures import SINGLE_VEHICLE_MODES
 
     source = CooperativeDetector.load(checkpoint)
     if fusion is not None and fusion != source.fusion_name:

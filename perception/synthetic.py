@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.evaluation import APEvaluator
+from perception.metrics import APEvaluator
 
 __all__ = ["DetectorProfile", "synthetic_scene", "simulate_detections", "evaluate_profile", "surface_points",
            "synthetic_cloud"]

@@ -5,7 +5,7 @@
     python -m perception.train --data runs/coop-synth/train --val runs/coop-synth/validate \\
         --fusion sada --init runs/none/best.pt --freeze-backbone --cache runs/cache/train --out runs/sada
 
-Samples come from :mod:`perception.data`: in training a random ego with a random subset of the CAVs in its
+Samples come from :mod:`perception.samples`: in training a random ego with a random subset of the CAVs in its
 range (at most ``max_cav``), augmented consistently across the group; at validation the fixed ego and
 group of :mod:`perception.evaluate`. Adam with weight decay, a multi-step learning-rate schedule by epoch,
 early stopping on the validation score (the mean of vehicle AP@0.7 and pedestrian AP@0.1), a progress bar
@@ -19,7 +19,7 @@ from (seed, epoch, index), so a resumed run continues exactly as an uninterrupte
 
 ``--freeze-backbone`` keeps the pillar encoder and the backbone stages of ``--init`` fixed (eval mode, no
 gradients) and trains the rest; with ``--cache`` their outputs are computed once for every CAV of every
-training frame (:class:`perception.data.StageCache`) and training runs on the cached maps (no augmentation
+training frame (:class:`perception.samples.StageCache`) and training runs on the cached maps (no augmentation
 then, since the maps are fixed).
 """
 
@@ -41,7 +41,11 @@ import torch
 from torch import nn
 
 from perception.config import load_preset
-from perception.data import (
+from perception.detector import CooperativeDetector
+from perception.head import assign_targets
+from perception.io import atomic_write
+from perception.loss import detection_loss
+from perception.samples import (
     Augmentation,
     CachedSample,
     CachedStageDataset,
@@ -49,10 +53,7 @@ from perception.data import (
     StageCache,
     open_frames,
 )
-from perception.datasets import atomic_write
-from perception.detector import SINGLE_VEHICLE_MODES, CooperativeDetector, Encoding, Request
-from perception.head import assign_targets
-from perception.loss import detection_loss
+from perception.structures import SINGLE_VEHICLE_MODES, Encoding, Request
 
 __all__ = ["TrainSettings", "Trainer", "loss_from_stages", "load_matching_weights", "backbone_fingerprint",
            "validation_score", "main"]
@@ -283,7 +284,7 @@ class Trainer:
 
     def _claim_folder(self) -> None:
         """Record the settings in ``<out>/settings.json``, refusing a folder that holds another run."""
-        from perception.datasets import atomic_write
+        from perception.io import atomic_write
 
         settings_path = self.out / "settings.json"
         current = dataclasses.asdict(self.settings)

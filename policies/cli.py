@@ -72,8 +72,8 @@ def _policy(name: str):
 
 
 def _run_demo(args) -> int:
+    from policies.compare import markdown_table
     from policies.demo import run_demo
-    from policies.evaluate import markdown_table
     from policies.pretrained import DEFAULT_POLICY, policy_names
 
     start = time.perf_counter()
@@ -90,7 +90,7 @@ def _run_demo(args) -> int:
 
 
 def _run_evaluate(args) -> int:
-    from policies.evaluate import markdown_table, pareto_plot, sweep, write_csv
+    from policies.compare import markdown_table, pareto_plot, sweep, write_csv
     from policies.heuristics import make_policy, policy_names
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]

@@ -11,7 +11,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
-from perception.datasets import atomic_write
+from perception.io import atomic_write
 from perception.pretrained import sha256, verify_file
 
 __all__ = ["DEFAULT_POLICY", "policy_names", "load_pretrained_policy", "register_policy"]

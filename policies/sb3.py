@@ -35,8 +35,8 @@ from supersuit.vector import ConcatVecEnv
 
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.coop_perception import CoopPerceptionEnv
-from coopenv.sources.cache import EpisodeCache
-from perception.datasets import atomic_write
+from coopenv.episode_cache import EpisodeCache
+from perception.io import atomic_write
 
 __all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "save_policy", "load_policy", "SB3Policy",
            "ALGORITHMS"]

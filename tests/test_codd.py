@@ -4,8 +4,8 @@ import h5py
 import numpy as np
 import pytest
 
-from perception.datasets import DatasetError, DatasetWarning
 from perception.datasets.codd import CODD
+from perception.datasets.common import DatasetError, DatasetWarning
 from perception.geometry import transform_points
 
 VEHICLES, PEDESTRIANS, POINTS, FRAMES = 3, 2, 40, 3

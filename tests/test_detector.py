@@ -5,11 +5,12 @@ import pytest
 import torch
 
 from perception.config import BackboneConfig, load_preset
-from perception.detector import CooperativeDetector, Request, Sample
-from perception.evaluation import APEvaluator
+from perception.detector import CooperativeDetector
 from perception.fusion import fusion_names
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
 from perception.head import Detections
+from perception.metrics import APEvaluator
+from perception.structures import Request, Sample
 from perception.synthetic import synthetic_cloud
 
 TINY = dataclasses.replace(

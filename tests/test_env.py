@@ -277,7 +277,7 @@ def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
 
 def test_environments_with_one_detector_share_a_cache():
     from coopenv.backends import OracleBackend
-    from coopenv.sources.cache import EpisodeCache
+    from coopenv.episode_cache import EpisodeCache
 
     backend, cache = OracleBackend(), EpisodeCache(2)
     tight = coopenv.parallel_env(detector=backend, cache=cache, budget="dsrc-3.6", **SCENE)

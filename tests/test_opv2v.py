@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from perception.datasets import DatasetError, DatasetWarning, count_points_in_boxes
+from perception.datasets.common import DatasetError, DatasetWarning, count_points_in_boxes
 from perception.datasets.opv2v import OPV2V, read_pcd, write_frame, write_pcd
 from perception.geometry import pose_matrix, transform_points
 from perception.scene import CAV, Frame, Objects
@@ -286,8 +286,6 @@ def test_package_exports_the_readers():
 
     assert datasets.OPV2V is OPV2V and datasets.write_frame is write_frame
     assert datasets.CODD.__name__ == "CODD"
-    with pytest.raises(AttributeError, match="KITTI"):
-        datasets.__getattr__("KITTI")
 
 
 def test_readers_benchmark_runs_small():

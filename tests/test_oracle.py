@@ -1,9 +1,9 @@
 import numpy as np
 
 from coopenv.oracle import OracleDetector
-from perception.detector import Request
 from perception.geometry import pose_matrix
 from perception.scene import CAV, Frame, Objects
+from perception.structures import Request
 
 
 def frame():

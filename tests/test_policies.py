@@ -3,7 +3,7 @@ import pytest
 
 import coopenv
 from coopenv.lidar import LidarSimulator
-from policies.evaluate import evaluate, markdown_table, pareto_front, pareto_plot, sweep, write_csv
+from policies.compare import evaluate, markdown_table, pareto_front, pareto_plot, sweep, write_csv
 from policies.heuristics import make_policy, policy_names
 from policies.sb3 import PaddedAgents, SB3Policy, make_vec_env, train
 

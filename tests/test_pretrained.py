@@ -5,10 +5,10 @@ import pytest
 import torch
 
 import perception
-from perception.data import open_frames
 from perception.detector import CooperativeDetector
 from perception.evaluate import evaluate
 from perception.pretrained import PRETRAINED_DIR, ChecksumError, pretrained_info, verify_file
+from perception.samples import open_frames
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
            "lite-none", "lite-sada", "lite-sada-ks1", "lite-v2vnet"]

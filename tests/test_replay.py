@@ -7,7 +7,7 @@ import pytest
 from coopenv.export import MANIFEST, export
 from coopenv.sources import FrameSource
 from coopenv.sources.replay import ReplaySource
-from perception.datasets import DatasetError
+from perception.datasets.common import DatasetError
 from perception.datasets.opv2v import OPV2V, write_frame
 from tests.test_codd import FRAMES, write_snippet
 from tests.test_export import FakeSource, frames_of

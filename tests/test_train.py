@@ -5,10 +5,10 @@ import pytest
 import torch
 import yaml
 
-from perception.data import CachedStageDataset, CooperativeDataset, StageCache, open_frames
 from perception.detector import CooperativeDetector
+from perception.samples import CachedStageDataset, CooperativeDataset, StageCache, open_frames
 from perception.train import Trainer, TrainSettings, epoch_order, loss_from_stages, multistep_lr
-from tests.test_data import TINY, synthetic_frame, write_recording
+from tests.test_samples import TINY, synthetic_frame, write_recording
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.datasets import DatasetError
 from perception.datasets.codd import CODD, SUFFIXES
+from perception.datasets.common import DatasetError
 from perception.datasets.opv2v import OPV2V
 from perception.scene import Frame, Objects
 

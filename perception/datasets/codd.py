@@ -30,13 +30,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from perception.datasets import (
-    DatasetError,
-    EpisodeSequence,
-    count_points_in_boxes,
-    finite_points,
-    inside_root,
-)
+from perception.datasets.common import DatasetError, EpisodeSequence, count_points_in_boxes, finite_points, inside_root
 from perception.geometry import (
     boxes_from_left_handed,
     invert_pose,

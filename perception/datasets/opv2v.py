@@ -42,11 +42,10 @@ import numpy as np
 import yaml
 from pypcd4 import Encoding, PointCloud
 
-from perception.datasets import (
+from perception.datasets.common import (
     DatasetError,
     DatasetWarning,
     EpisodeSequence,
-    atomic_write,
     count_points_in_boxes,
     finite_points,
     inside_root,
@@ -61,6 +60,7 @@ from perception.geometry import (
     pose_to_carla,
     transform_boxes,
 )
+from perception.io import atomic_write
 from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 
 __all__ = ["OPV2V", "write_frame", "frame_written", "read_pcd", "write_pcd", "TICK", "TICKS_PER_SECOND", "ENCODINGS"]

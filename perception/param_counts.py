@@ -1,6 +1,6 @@
 """Parameter counts of the paper's Table 1 models in a preset, beside the paper's figures.
 
-    python -m perception.params [--preset paper-opv2v]
+    python -m perception.param_counts [--preset paper-opv2v]
 """
 
 from __future__ import annotations

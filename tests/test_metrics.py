@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from perception.evaluation import APEvaluator, FrameQuality, format_ap_table, frame_quality, voc_ap
+from perception.metrics import APEvaluator, FrameQuality, format_ap_table, frame_quality, voc_ap
 from tests import shapely_reference as ref
 
 
@@ -132,7 +132,7 @@ def test_accepts_torch_tensors_and_resets():
 
 
 def test_many_frames_batched_in_chunks_agree(monkeypatch):
-    import perception.evaluation as evaluation
+    import perception.metrics as evaluation
 
     rng = np.random.default_rng(2)
     frames = random_frames(rng, 50)
@@ -195,7 +195,7 @@ def test_bad_settings(kwargs, name):
 
 
 def test_frame_qualities_batch_equals_one_at_a_time():
-    from perception.evaluation import frame_qualities
+    from perception.metrics import frame_qualities
 
     rng = np.random.default_rng(5)
     frames = [(p, s, g, pl, gl) for p, s, g, pl, gl in random_frames(rng, 30, labels=True)]

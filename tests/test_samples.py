@@ -7,7 +7,11 @@ import torch
 
 from perception.boxes import box_corners
 from perception.config import BackboneConfig, load_preset
-from perception.data import (
+from perception.datasets.common import DatasetError, count_points_in_boxes
+from perception.datasets.opv2v import write_frame
+from perception.detector import CooperativeDetector
+from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
+from perception.samples import (
     Augmentation,
     CachedStageDataset,
     CooperativeDataset,
@@ -19,10 +23,6 @@ from perception.data import (
     open_frames,
     random_group,
 )
-from perception.datasets import DatasetError, count_points_in_boxes
-from perception.datasets.opv2v import write_frame
-from perception.detector import CooperativeDetector
-from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
 from perception.scene import CAV, Frame, Objects
 from perception.synthetic import synthetic_cloud
 

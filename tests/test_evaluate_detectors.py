@@ -3,15 +3,15 @@ import json
 import numpy as np
 import pytest
 
-from perception.data import open_frames
-from perception.datasets import count_points_in_boxes
+from perception.datasets.common import count_points_in_boxes
 from perception.detector import CooperativeDetector
 from perception.evaluate import evaluate, format_by_cavs, format_table, main
 from perception.geometry import invert_pose, pose_matrix, transform_boxes, transform_points
 from perception.head import Detections
+from perception.samples import open_frames
 from perception.scene import CAV, Frame, Objects
 from perception.synthetic import surface_points
-from tests.test_data import TINY, write_recording
+from tests.test_samples import TINY, write_recording
 
 # Ego at the origin, partners 1 (8 m ahead) and 2 (8 m to the left). Vehicles 0-3 and pedestrian 4 lie in
 # the ego's range; each CAV's cloud holds points on the objects listed for it only (occlusion by hand).

@@ -33,10 +33,10 @@ import torch
 from torch.utils.data import Dataset
 
 from perception.config import DetectorConfig
-from perception.datasets import DatasetError, EpisodeSequence
-from perception.detector import Sample
+from perception.datasets.common import DatasetError, EpisodeSequence
 from perception.geometry import as_pose, invert_pose, relative, transform_boxes, wrap_angle
 from perception.scene import Frame
+from perception.structures import Sample
 
 __all__ = ["open_frames", "FrameSubset", "SceneLayout", "fixed_group", "random_group", "group_ground_truth",
            "crop_to_range", "Augmentation", "build_sample", "CooperativeDataset", "CachedSample", "StageCache",

@@ -21,9 +21,9 @@ import numpy as np
 from coopenv.backends import make_backend
 from coopenv.comm import FRAME_RATE
 from coopenv.coop_perception import CoopPerceptionEnv
-from coopenv.sources.cache import EpisodeCache
-from perception.datasets import atomic_write
-from perception.evaluation import APEvaluator
+from coopenv.episode_cache import EpisodeCache
+from perception.io import atomic_write
+from perception.metrics import APEvaluator
 
 __all__ = ["Evaluation", "evaluate", "sweep", "markdown_table", "write_csv", "pareto_plot"]
 
