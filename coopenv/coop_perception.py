@@ -12,13 +12,16 @@ after ``max_cycles`` frames or at the end of a recording.
     observation_space(agent)  Box(len(OWN) + partners * len(SLOT)) (see coopenv.observation), or
                               Dict(vector=Box, bev=Box(0, 1, (3, S, S))) with observation="dict"
 
-Configuration is by keyword (see :class:`CoopPerceptionEnv`). ``parallel_env(**config)`` builds the
-parallel API, ``env(**config)`` the AEC one.
+One step is a pipeline, one stage per line of :meth:`CoopPerceptionEnv.step`:
+requests -> channel -> fusion -> quality -> reward -> infos -> memory -> advance (docs/architecture.md).
+Configuration is by keyword (see :class:`CoopPerceptionEnv`; grouped and checked in :mod:`coopenv.config`).
+``parallel_env(**config)`` builds the parallel API, ``env(**config)`` the AEC one.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
@@ -27,15 +30,37 @@ from pettingzoo.utils import parallel_to_aec
 
 from coopenv import comm
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
-from coopenv.comm import LEVEL_NAMES, NOTHING, allocate, budget_bytes
+from coopenv.comm import LEVEL_NAMES, NOTHING, Allocation, allocate
+from coopenv.config import RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
-from coopenv.rewards import QUALITIES, qualities, rewards
+from coopenv.rewards import Outcome, Reward, qualities
+from perception.head import Detections
 from perception.structures import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
 
 _KINDS = {comm.BOXES: "boxes", comm.SPARSE: "sparse", comm.FULL: "full"}
+
+
+@dataclass
+class Requests:
+    """Stage 1's output: each live agent's levels per slot, and the requests that ask a partner in a slot for
+    something, flattened (frame indices of receiver and sender, level, bytes)."""
+
+    levels: dict[str, np.ndarray]
+    receivers: np.ndarray
+    senders: np.ndarray
+    asked: np.ndarray
+    costs: np.ndarray
+
+
+@dataclass
+class Served:
+    """Stage 2's output: the channel's allocation and, per receiver index, ``{sender index: level}`` served."""
+
+    allocation: Allocation
+    levels: dict[int, dict[int, int]]
 
 
 class CoopPerceptionEnv(ParallelEnv):
@@ -48,55 +73,43 @@ class CoopPerceptionEnv(ParallelEnv):
     link preset ("dsrc-27", "cv2x-7.2", "dsrc-3.6"), per receiver, or for all links at once with
     ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``, the first three
     counting the detections scored at least ``score_threshold`` (what a vehicle acts on; AP ranks them all);
-    ``cost_weight`` (lambda) and ``drop_penalty`` shape the reward; ``team_reward`` gives every agent the
-    mean. ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
+    ``cost_weight`` (lambda) and ``drop_penalty`` shape the default reward; ``team_reward`` gives every agent the
+    mean; ``reward``: a :class:`~coopenv.rewards.Reward` instance instead (then those three are unused).
+    ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
     so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
     :class:`~coopenv.episode_cache.EpisodeCache` may be shared by environments with the same detector.
     ``episode_seeds``: unseeded resets draw their episode seed from ``range(episode_seeds)`` (a fixed pool
     of scenes, which ``cache`` then holds), instead of from all seeds.
     """
 
-    metadata = {"name": "coop_perception_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+    metadata = {"name": "coop_perception_v0", "render_modes": list(RENDER_MODES), "render_fps": 10,
                 "is_parallelizable": True}
 
     def __init__(self, scenario: str = "intersection", n_cavs: int = 4, partners: int | None = None,
                  detector=DEFAULT_DETECTOR, budget: str | int = "cv2x-7.2", shared_channel: bool = False,
                  action_mode: str = "levels", sparse_fraction: float = 0.1, bytes_per_value: int = 2,
                  quality: str = "f1", iou_threshold: float = 0.5, score_threshold: float = 0.5,
-                 cost_weight: float = 1.0,
-                 drop_penalty: float = 0.1, team_reward: bool = False, observation: str = "flat", bev_size: int = 32,
+                 cost_weight: float = 1.0, drop_penalty: float = 0.1, team_reward: bool = False,
+                 reward: Reward | None = None, observation: str = "flat", bev_size: int = 32,
                  max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
                  lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
                  render_mode: str | None = None):
-        if action_mode not in ("levels", "whom"):
-            raise ValueError(f"action_mode must be 'levels' or 'whom', got {action_mode!r}")
-        if observation not in ("flat", "dict"):
-            raise ValueError(f"observation must be 'flat' or 'dict', got {observation!r}")
-        if quality not in QUALITIES:
-            raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
-        for name, value in (("max_cycles", max_cycles), ("bev_size", bev_size)):
-            if not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        self.budget = budget_bytes(budget)
-        self.shared_channel = bool(shared_channel)
-        self.action_mode, self.observation_mode, self.bev_size = action_mode, observation, int(bev_size)
-        self.quality, self.iou_threshold = quality, float(iou_threshold)
-        if not 0.0 <= float(score_threshold) < 1.0:
-            raise ValueError(f"score_threshold must be in [0, 1), got {score_threshold!r}")
-        self.score_threshold = float(score_threshold)
-        self.cost_weight, self.drop_penalty, self.team_reward = float(cost_weight), float(drop_penalty), team_reward
-        self.max_cycles, self.communication_range = int(max_cycles), float(communication_range)
+        self.config = config = EnvConfig.from_keywords(
+            scenario=scenario, n_cavs=n_cavs, partners=partners, budget=budget, shared_channel=shared_channel,
+            action_mode=action_mode, sparse_fraction=sparse_fraction, bytes_per_value=bytes_per_value,
+            quality=quality, iou_threshold=iou_threshold, score_threshold=score_threshold,
+            cost_weight=cost_weight, drop_penalty=drop_penalty, team_reward=team_reward, reward=reward,
+            observation=observation, bev_size=bev_size, max_cycles=max_cycles, data_dir=data_dir,
+            communication_range=communication_range, lidar=lidar, episode_seeds=episode_seeds,
+            render_mode=render_mode)
+        self.reward = config.reward
         self.render_mode = render_mode
-        if episode_seeds is not None and (not isinstance(episode_seeds, int | np.integer) or episode_seeds < 1):
-            raise ValueError(f"episode_seeds must be a positive integer or None, got {episode_seeds!r}")
-        self.episode_seeds = episode_seeds
-        self.backend = make_backend(detector, device=device, bytes_per_value=bytes_per_value,
-                                    sparse_fraction=sparse_fraction)
-        self.sparse_fraction = float(sparse_fraction)
-        self._make_source, self.possible_agents = _scene(scenario, n_cavs, data_dir, lidar, self.max_cycles)
-        self._replay = data_dir is not None
+        self.max_cycles = config.scene.max_cycles  # PettingZoo's API test sets it
+        self.backend = make_backend(detector, device=device, bytes_per_value=config.channel.bytes_per_value,
+                                    sparse_fraction=config.channel.sparse_fraction)
+        scene = config.scene
+        self._make_source, self.possible_agents = _scene(scene.scenario, scene.n_cavs, scene.data_dir, scene.lidar,
+                                                         scene.max_cycles)
         self.partners = len(self.possible_agents) - 1 if partners is None else int(partners)
         if self.partners < 1:
             raise ValueError(f"partners must be >= 1 (the scene has {len(self.possible_agents)} CAVs)")
@@ -105,16 +118,12 @@ class CoopPerceptionEnv(ParallelEnv):
             if observation == "dict" else vector
         self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
             spaces.MultiDiscrete([4] * self.partners)
-        self._source = None
-        if isinstance(cache, EpisodeCache):
-            self._cache = cache
-        elif isinstance(cache, int | np.integer) and not isinstance(cache, bool) and cache >= 0:
-            self._cache = EpisodeCache(int(cache)) if cache else None
-        else:
-            raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
+        self._cache = _episode_cache(cache)
         if self._cache is not None:
-            self._cache.bind((id(self.backend), self.quality, self.iou_threshold, self.score_threshold, data_dir,
-                              scenario, n_cavs, self.max_cycles, repr(lidar)))
+            s = config.scoring
+            self._cache.bind((id(self.backend), s.quality, s.iou_threshold, s.score_threshold, scene.data_dir,
+                              scene.scenario, scene.n_cavs, scene.max_cycles, repr(scene.lidar)))
+        self._source = None
         self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
@@ -124,6 +133,12 @@ class CoopPerceptionEnv(ParallelEnv):
         self.agents: list[str] = []
         self._renderer = None
         self._last: dict = {}
+
+    # The settings other code reads, by their keyword names.
+    budget = property(lambda self: self.config.channel.budget, doc="Bytes per frame (per receiver, or shared).")
+    action_mode = property(lambda self: self.config.agents.action_mode)
+    observation_mode = property(lambda self: self.config.agents.observation)
+    bev_size = property(lambda self: self.config.agents.bev_size)
 
     # ------------------------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Space:
@@ -141,10 +156,10 @@ class CoopPerceptionEnv(ParallelEnv):
             self._rng = np.random.default_rng(int(seed))
         elif self._rng is None:
             self._rng = np.random.default_rng()
-        pool = self.episode_seeds if self.episode_seeds is not None else 2 ** 31
+        pool = self.config.scene.episode_seeds or 2 ** 31
         self._seed = int(seed) if seed is not None else int(self._rng.integers(pool))
         episode = (options or {}).get("episode")
-        if episode is not None and not self._replay:
+        if episode is not None and self.config.scene.data_dir is None:
             raise ValueError("options['episode'] names a recorded episode; this scene is live traffic")
         self._t = 0
         if self._cache is not None:
@@ -173,71 +188,122 @@ class CoopPerceptionEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over (no live agents); call reset()")
         view = self._now()
-        index = view.index
-        levels = {agent: self._levels(agent, actions) for agent in self.agents}
+        requests = self._requests(view, actions)
+        served = self._channel(view, requests)
+        detections = self._fuse(view, served)
+        quality = self._quality(view, detections)
+        rewards, terms = self.reward(self._outcome(view, served, quality))
+        infos = self._infos(view, requests, served, detections, quality, terms)
+        self._remember(view, served, detections)
+        return self._advance(view, rewards, infos)
 
-        # Requests that ask for something from a partner in a slot, and what they cost.
-        receivers, senders, costs, asked = [], [], [], []
+    # ------------------------------------------------------------------------------------ the step's stages
+    def _requests(self, view: FrameView, actions: dict) -> Requests:
+        """Requests: every live agent's action as levels per slot, and the requests to partners in a slot."""
+        levels = {agent: self._levels(agent, actions) for agent in self.agents}
+        receivers, senders, asked, costs = [], [], [], []
         for agent in self.agents:
-            i = index[agent]
+            i = view.index[agent]
             for slot, level in enumerate(levels[agent]):
                 k = view.slots[i, slot]
                 if level != NOTHING and k >= 0:
                     receivers.append(i)
                     senders.append(k)
-                    costs.append(view.costs[k, level])
                     asked.append(level)
-        allocation = allocate(np.array(receivers, dtype=np.int64), np.array(costs, dtype=np.int64),
-                              view.handshake_in, self.budget, self.shared_channel)
-        served_levels: dict[int, dict[int, int]] = {index[a]: {} for a in self.agents}
-        for r, k, level, served in zip(receivers, senders, asked, allocation.served, strict=True):
+                    costs.append(view.costs[k, level])
+        return Requests(levels, np.array(receivers, dtype=np.int64), np.array(senders, dtype=np.int64),
+                        np.array(asked, dtype=np.int64), np.array(costs, dtype=np.int64))
+
+    def _channel(self, view: FrameView, requests: Requests) -> Served:
+        """Channel: serve requests cheapest first within the budget (handshakes first)."""
+        channel = self.config.channel
+        allocation = allocate(requests.receivers, requests.costs, view.handshake_in, channel.budget,
+                              channel.shared_channel)
+        levels: dict[int, dict[int, int]] = {view.index[a]: {} for a in self.agents}
+        for r, k, level, served in zip(requests.receivers, requests.senders, requests.asked, allocation.served,
+                                       strict=True):
             if served:
-                served_levels[r][int(k)] = int(level)
-        partners = {i: {k: _KINDS[level] for k, level in got.items()} for i, got in served_levels.items()}
+                levels[int(r)][int(k)] = int(level)
+        return Served(allocation, levels)
 
-        live = [index[a] for a in self.agents]
-        to_fuse = [Request(i, partners[i], self.sparse_fraction) for i in live if partners[i]]
+    def _fuse(self, view: FrameView, served: Served) -> list[Detections]:
+        """Fusion: each live receiver's detections with what it was served (its own where it got nothing);
+        the receivers that got something are fused in one batch."""
+        live = [view.index[a] for a in self.agents]
+        fraction = self.config.channel.sparse_fraction
+        to_fuse = [Request(i, {k: _KINDS[level] for k, level in served.levels[i].items()}, fraction)
+                   for i in live if served.levels[i]]
         fused = dict(zip([r.receiver for r in to_fuse], self.backend.detect(view.state, to_fuse), strict=True))
-        detections = [fused.get(i, view.solo[i]) for i in live]
-        quality = qualities(detections, [view.ground_truth[i] for i in live], self.quality, self.iou_threshold,
-                            self.score_threshold)
-        alone = view.alone[live]
-        reward = rewards(quality, alone, allocation.bytes[live], self.budget, allocation.dropped[live],
-                         self.cost_weight, self.drop_penalty, self.team_reward)
+        return [fused.get(i, view.solo[i]) for i in live]
 
+    def _quality(self, view: FrameView, detections: list[Detections]) -> np.ndarray:
+        """Quality: each live receiver's detections against its ground truth."""
+        s = self.config.scoring
+        truth = [view.ground_truth[view.index[a]] for a in self.agents]
+        return qualities(detections, truth, s.quality, s.iou_threshold, s.score_threshold)
+
+    def _outcome(self, view: FrameView, served: Served, quality: np.ndarray) -> Outcome:
+        """What the reward reads, per live receiver."""
+        live = [view.index[a] for a in self.agents]
+        return Outcome(quality, view.alone[live], served.allocation.bytes[live], self.budget,
+                       served.allocation.dropped[live])
+
+    def _infos(self, view: FrameView, requests: Requests, served: Served, detections: list[Detections],
+               quality: np.ndarray, terms: dict[str, np.ndarray]) -> dict[str, dict]:
+        """Infos: per live agent what it asked, was served and paid, its detections, ground truth, quality and
+        reward terms."""
+        allocation = served.allocation
         infos = {}
-        for j, (agent, i) in enumerate(zip(self.agents, live, strict=True)):
-            served = {view.ids[k]: LEVEL_NAMES[level] for k, level in served_levels[i].items()}
-            requested = {view.ids[view.slots[i, s]]: LEVEL_NAMES[int(level)]
-                         for s, level in enumerate(levels[agent]) if level != NOTHING and view.slots[i, s] >= 0}
+        for j, agent in enumerate(self.agents):
+            i = view.index[agent]
+            got = served.levels[i]
+            slots = view.slots[i]
+            requested = {view.ids[slots[s]]: LEVEL_NAMES[int(level)]
+                         for s, level in enumerate(requests.levels[agent]) if level != NOTHING and slots[s] >= 0}
+            served_names = {view.ids[k]: LEVEL_NAMES[level] for k, level in got.items()}
             gt_boxes, gt_labels = view.ground_truth[i]
             infos[agent] = {
-                "frame": self._t, "quality": float(quality[j]), "quality_alone": float(alone[j]),
-                "bytes": int(allocation.bytes[i]), "budget": self.budget, "requested": requested, "served": served,
-                "link_bytes": {view.ids[k]: int(view.costs[k, level]) for k, level in served_levels[i].items()},
-                "handshake_bytes": int(view.handshake_in[i]), "dropped": sorted(set(requested) - set(served)),
+                "frame": self._t, "quality": float(quality[j]), "quality_alone": float(view.alone[i]),
+                "bytes": int(allocation.bytes[i]), "budget": self.budget, "requested": requested,
+                "served": served_names,
+                "link_bytes": {view.ids[k]: int(view.costs[k, level]) for k, level in got.items()},
+                "handshake_bytes": int(view.handshake_in[i]), "dropped": sorted(set(requested) - set(served_names)),
                 "detections": {"boxes": detections[j].boxes, "scores": detections[j].scores,
                                "labels": detections[j].labels},
                 "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
+                "reward_terms": {name: float(term[j]) for name, term in terms.items()},
             }
+        return infos
+
+    def _remember(self, view: FrameView, served: Served, detections: list[Detections]) -> None:
+        """Memory: the age of each slot's last data (observed next frame) and what the render shows."""
+        for agent in self.agents:
+            i = view.index[agent]
             ages = self._ages[agent]
             ages += 1
             for slot, k in enumerate(view.slots[i]):
-                if k >= 0 and int(k) in served_levels[i]:
+                if k >= 0 and int(k) in served.levels[i]:
                     ages[slot] = 0
-        self._last = {"levels": served_levels, "detections": dict(zip(live, detections, strict=True)),
-                      "bytes": allocation.bytes}
+        live = [view.index[a] for a in self.agents]
+        self._last = {"levels": served.levels, "detections": dict(zip(live, detections, strict=True)),
+                      "bytes": served.allocation.bytes}
 
-        # Advance to the next frame.
+    def _advance(self, view: FrameView, rewards: np.ndarray, infos: dict):
+        """Advance: move to the next frame (or end the episode) and observe it."""
         before = list(self.agents)
         truncated = self._t + 1 >= self.max_cycles or not self._has_next()
-        next_view = None if truncated else self._advance()
+        next_view = None
+        if not truncated:
+            self._t += 1
+            if self._episode is None:
+                self._current = self._view(self._prepare(self._source.step(), self._t))
+            next_view = self._now()
         terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
         truncations = {a: truncated for a in before}
         self.agents = [a for a in before if not terminations[a] and not truncations[a]]
         shown = next_view if next_view is not None else view
         observations = {a: self._observe(shown, a) if a in shown.index else self._observe(view, a) for a in before}
-        rewards_out = {a: float(reward[j]) for j, a in enumerate(before)}
+        rewards_out = {a: float(rewards[j]) for j, a in enumerate(before)}
         if self.render_mode == "human":
             self.render()
         return observations, rewards_out, terminations, truncations, infos
@@ -296,13 +362,14 @@ class CoopPerceptionEnv(ParallelEnv):
         state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
         x0, y0, x1, y1 = self.backend.extent
         ground_truth = [(boxes, classes) for boxes, classes, _ in frame.ground_truths((x0, x1), (y0, y1))]
-        alone = qualities(solo, ground_truth, self.quality, self.iou_threshold, self.score_threshold)
+        scoring = self.config.scoring
+        alone = qualities(solo, ground_truth, scoring.quality, scoring.iou_threshold, scoring.score_threshold)
         return FramePrep(frame, state, solo, ground_truth, alone)
 
     def _view(self, prep: FramePrep) -> FrameView:
         """A prepared frame as this environment sees it (costs against its budget, its slots)."""
         return build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
-                          self.budget, self.partners, self.communication_range, self.backend.extent)
+                          self.budget, self.partners, self.config.scene.communication_range, self.backend.extent)
 
     def _now(self) -> FrameView:
         return self._episode[self._t] if self._episode is not None else self._current
@@ -318,15 +385,11 @@ class CoopPerceptionEnv(ParallelEnv):
         remaining = self._source.remaining
         return remaining is None or remaining > 0
 
-    def _advance(self) -> FrameView:
-        self._t += 1
-        if self._episode is None:
-            self._current = self._view(self._prepare(self._source.step(), self._t))
-        return self._now()
-
     def _first_frame(self, episode: str | None):
         source = self._live_source()
-        return source.reset(self._seed, episode=episode) if self._replay else source.reset(self._seed)
+        if self.config.scene.data_dir is not None:
+            return source.reset(self._seed, episode=episode)
+        return source.reset(self._seed)
 
     def _roll_episode(self, episode: str | None) -> list[FramePrep]:
         """Every frame of the seed's episode (up to ``max_cycles``), prepared, for the cache."""
@@ -335,6 +398,15 @@ class CoopPerceptionEnv(ParallelEnv):
         while len(preps) < self.max_cycles and (source.remaining is None or source.remaining > 0):
             preps.append(self._prepare(source.step(), len(preps)))
         return preps
+
+
+def _episode_cache(cache) -> EpisodeCache | None:
+    """``cache=``: a number of episodes (0: none) or a shared :class:`EpisodeCache`."""
+    if isinstance(cache, EpisodeCache):
+        return cache
+    if isinstance(cache, int | np.integer) and not isinstance(cache, bool) and cache >= 0:
+        return EpisodeCache(int(cache)) if cache else None
+    raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
 
 
 def _scene(scenario: str, n_cavs: int, data_dir, lidar: str, max_cycles: int):

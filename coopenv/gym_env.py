@@ -4,7 +4,7 @@ policy. Registered as ``coopenv/CoopPerception-v0`` (intersection) and the varia
 ``...Replay-v0`` (needs ``data_dir=``).
 
     import gymnasium, coopenv
-    env = gymnasium.make("coopenv/CoopPerception-v0", budget="cv2x-7.2", others="nearest")
+    env = gymnasium.make("coopenv/CoopPerception-v0", budget="cv2x-7.2", others="nearest-1")
 """
 
 from __future__ import annotations
@@ -12,39 +12,19 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import gymnasium as gym
-import numpy as np
 
-from coopenv.comm import BOXES, FULL, NOTHING, SPARSE
+from coopenv.baselines import make_policy, policy_names
 from coopenv.coop_perception import CoopPerceptionEnv
 
-__all__ = ["CoopPerceptionGym", "OTHER_POLICIES", "register_envs"]
-
-
-def _constant(level: int) -> Callable[[np.ndarray, gym.Space], np.ndarray]:
-    def policy(observation, space):
-        return np.full(space.shape, level if not isinstance(space, gym.spaces.MultiBinary) else int(level > 0),
-                       dtype=space.dtype)
-
-    return policy
-
-
-def _nearest(observation, space):
-    action = np.zeros(space.shape, dtype=space.dtype)
-    action[0] = 1 if isinstance(space, gym.spaces.MultiBinary) else SPARSE
-    return action
-
-
-OTHER_POLICIES: dict[str, Callable] = {
-    "none": _constant(NOTHING), "boxes": _constant(BOXES), "sparse": _constant(SPARSE), "full": _constant(FULL),
-    "nearest": _nearest,
-}
+__all__ = ["CoopPerceptionGym", "register_envs"]
 
 
 class CoopPerceptionGym(gym.Env):
     """One ego of :class:`~coopenv.coop_perception.CoopPerceptionEnv`. ``ego``: its CAV id (default the first
-    agent of each episode). ``others``: the other agents' policy, a name of :data:`OTHER_POLICIES` ("none",
-    "boxes", "sparse", "full", "nearest": a sparse map from the nearest partner) or a callable
-    ``(observation, action_space) -> action``. Every other keyword configures the parallel environment."""
+    agent of each episode). ``others``: the other agents' policy, a baseline of :mod:`coopenv.baselines` by name
+    ("none", "boxes", "all-full", "nearest-1", "knapsack", ...: ``coopenv.baselines.policy_names()``) or a
+    callable ``(observation, action_space) -> action``. Every other keyword configures the parallel
+    environment."""
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
@@ -52,9 +32,9 @@ class CoopPerceptionGym(gym.Env):
                  **config):
         self.parallel = CoopPerceptionEnv(render_mode=render_mode, **config)
         if isinstance(others, str):
-            if others not in OTHER_POLICIES:
-                raise ValueError(f"others must be one of {sorted(OTHER_POLICIES)} or a callable, got {others!r}")
-            others = OTHER_POLICIES[others]
+            if others not in policy_names():
+                raise ValueError(f"others must be one of {policy_names()} or a callable, got {others!r}")
+            others = make_policy(others, action_mode=self.parallel.action_mode)
         if not callable(others):
             raise ValueError(f"others must be a policy name or a callable, got {type(others).__name__}")
         if ego is not None and ego not in self.parallel.possible_agents:

@@ -1,6 +1,11 @@
 """Detection-quality rewards: what a receiver's requests bought, minus what the bytes cost.
 
-    reward = quality(fused) - quality(ego only) - cost_weight * bytes / budget - drop_penalty * dropped
+A reward is a sum of named terms (highway-env's ``_rewards()`` convention: each term weighted by the
+config key of the same role), computed from a step's :class:`Outcome`:
+
+    gain     quality(fused) - quality(ego only)
+    bytes    - cost_weight * bytes / budget
+    dropped  - drop_penalty * dropped requests
 
 Quality is measured on the ground truth in the receiver's range that some vehicle has a LiDAR point on
 (the OPV2V convention): ``"f1"`` (default), ``"recall"`` or ``"precision"`` at a BEV IoU threshold of the
@@ -8,18 +13,22 @@ detections scored at least a score threshold (those a vehicle would act on: coun
 would make any partner's boxes look like false alarms, although they raise AP), or
 ``"ap"``, the frame's average precision (VOC all-point, the mean over the classes with ground truth; a frame
 without ground truth scores 1 with no detections and 0 with any). With ``team`` every agent gets the mean.
+
+A new term is one entry in :meth:`Reward.terms` (and its weight in the constructor); the environment puts
+every term in ``infos[agent]["reward_terms"]``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from perception.head import Detections
 from perception.metrics import APEvaluator, frame_qualities
 
-__all__ = ["QUALITIES", "qualities", "rewards"]
+__all__ = ["QUALITIES", "Outcome", "Reward", "qualities", "rewards"]
 
 QUALITIES = ("f1", "recall", "precision", "ap")
 
@@ -48,10 +57,49 @@ def _frame_ap(detections: Detections, gt_boxes: np.ndarray, gt_labels: np.ndarra
     return float(np.mean([per[iou_threshold] for per in evaluator.result().values()]))
 
 
+@dataclass(frozen=True)
+class Outcome:
+    """What one step's requests bought, one entry per live receiver: its quality with what it was served and
+    alone, the bytes it took in (handshakes included), its budget and how many of its requests were dropped."""
+
+    quality: np.ndarray
+    quality_alone: np.ndarray
+    bytes: np.ndarray
+    budget: int
+    dropped: np.ndarray
+
+
+class Reward:
+    """The default reward: the quality gain, a price on bytes (``cost_weight``, lambda, per budget spent) and a
+    penalty per dropped request; ``team`` gives every agent the mean. Subclass and extend :meth:`terms` to add
+    a term; the environment takes an instance as ``reward=``."""
+
+    def __init__(self, cost_weight: float = 1.0, drop_penalty: float = 0.1, team: bool = False):
+        self.cost_weight, self.drop_penalty, self.team = float(cost_weight), float(drop_penalty), bool(team)
+
+    def terms(self, outcome: Outcome) -> dict[str, np.ndarray]:
+        """Each named term, (A,) per receiver, already weighted; the reward is their sum."""
+        return {
+            "gain": np.asarray(outcome.quality, float) - np.asarray(outcome.quality_alone, float),
+            "bytes": -(self.cost_weight * np.asarray(outcome.bytes, float) / outcome.budget),
+            "dropped": -(self.drop_penalty * np.asarray(outcome.dropped, float)),
+        }
+
+    def __call__(self, outcome: Outcome) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(A,) rewards and the terms they sum (with ``team``, each term is the team's mean)."""
+        terms = self.terms(outcome)
+        total = sum(terms.values())
+        if self.team and len(total):
+            return np.full_like(total, total.mean()), {name: np.full_like(t, t.mean()) for name, t in terms.items()}
+        return total, terms
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(cost_weight={self.cost_weight}, drop_penalty={self.drop_penalty}, "
+                f"team={self.team})")
+
+
 def rewards(fused: np.ndarray, alone: np.ndarray, taken_bytes: np.ndarray, budget: int, dropped: np.ndarray,
             cost_weight: float = 1.0, drop_penalty: float = 0.1, team: bool = False) -> np.ndarray:
-    """(A,) rewards from each receiver's fused and ego-only quality, the bytes it took in and its dropped
-    requests."""
-    own = (np.asarray(fused, float) - np.asarray(alone, float) - cost_weight * np.asarray(taken_bytes, float) / budget
-           - drop_penalty * np.asarray(dropped, float))
-    return np.full_like(own, own.mean()) if team and len(own) else own
+    """(A,) default rewards from each receiver's fused and ego-only quality, the bytes it took in and its
+    dropped requests (:class:`Reward` without the terms)."""
+    return Reward(cost_weight, drop_penalty, team)(Outcome(fused, alone, taken_bytes, budget, dropped))[0]

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 
 from policies.compare import markdown_table, pareto_plot, sweep, write_csv
-from policies.heuristics import make_policy, policy_names
+from coopenv.baselines import make_policy, policy_names
 
 
 def main(argv=None) -> None:

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 
 from policies.compare import evaluate, markdown_table
-from policies.heuristics import make_policy
+from coopenv.baselines import make_policy
 from policies.sb3 import SB3Policy, save_policy, train
 
 

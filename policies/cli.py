@@ -65,7 +65,7 @@ def _add_policy_commands(commands) -> None:
 
 
 def _policy(name: str):
-    from policies.heuristics import make_policy, policy_names
+    from coopenv.baselines import make_policy, policy_names
     from policies.pretrained import load_pretrained_policy
 
     return make_policy(name) if name in policy_names() else load_pretrained_policy(name)
@@ -91,7 +91,7 @@ def _run_demo(args) -> int:
 
 def _run_evaluate(args) -> int:
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
-    from policies.heuristics import make_policy, policy_names
+    from coopenv.baselines import make_policy, policy_names
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}

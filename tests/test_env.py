@@ -288,3 +288,35 @@ def test_environments_with_one_detector_share_a_cache():
     assert not np.array_equal(a["cav0"], b["cav0"])  # costs are fractions of each one's budget
     with pytest.raises(ValueError, match="episode cache holds work of"):
         coopenv.parallel_env(detector=OracleBackend(), cache=cache, **SCENE)
+
+
+def test_infos_carry_the_reward_terms_and_a_custom_reward_replaces_the_default():
+    from coopenv.rewards import Reward
+
+    class Flat(Reward):
+        def terms(self, outcome):
+            return {"flat": np.ones(len(outcome.quality))}
+
+    env = coopenv.parallel_env(**FAST)
+    env.reset(seed=3)
+    _, rewards, _, _, infos = env.step({a: np.full(env.partners, 3) for a in env.agents})
+    for agent, info in infos.items():
+        assert set(info["reward_terms"]) == {"gain", "bytes", "dropped"}
+        assert sum(info["reward_terms"].values()) == pytest.approx(rewards[agent])
+    custom = coopenv.parallel_env(**FAST, reward=Flat())
+    custom.reset(seed=3)
+    _, rewards, _, _, infos = custom.step({a: np.full(custom.partners, 3) for a in custom.agents})
+    assert set(rewards.values()) == {1.0} and all(i["reward_terms"] == {"flat": 1.0} for i in infos.values())
+    with pytest.raises(ValueError, match="reward"):
+        coopenv.parallel_env(**FAST, reward=lambda outcome: 0)
+
+
+def test_the_gymnasium_view_takes_any_baseline_as_the_others_policy():
+    import gymnasium
+
+    env = gymnasium.make("coopenv/CoopPerception-v0", others="knapsack", action_mode="whom", **FAST)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.int8))
+    assert info["requested"] == {}
+    with pytest.raises(ValueError, match="others must be one of"):
+        gymnasium.make("coopenv/CoopPerception-v0", others="nearest", **FAST)

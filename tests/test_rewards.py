@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from coopenv.rewards import qualities, rewards
+from coopenv.rewards import Outcome, Reward, qualities, rewards
 from perception.head import Detections
 
 
@@ -38,3 +38,26 @@ def test_reward_formula_and_team_mean():
     team = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]),
                    team=True)
     np.testing.assert_allclose(team, [out.mean()] * 2)
+
+
+def test_reward_terms_are_named_weighted_and_summed():
+    outcome = Outcome(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]))
+    total, terms = Reward(cost_weight=2.0, drop_penalty=0.3)(outcome)
+    assert list(terms) == ["gain", "bytes", "dropped"]
+    np.testing.assert_allclose(terms["gain"], [0.3, 0.0])
+    np.testing.assert_allclose(terms["bytes"], [-1.0, 0.0])
+    np.testing.assert_allclose(terms["dropped"], [-0.3, 0.0])
+    np.testing.assert_allclose(total, sum(terms.values()))
+    team, team_terms = Reward(team=True)(outcome)
+    np.testing.assert_allclose(team, [rewards(*vars(outcome).values()).mean()] * 2)
+    np.testing.assert_allclose(sum(team_terms.values()), team)
+
+
+def test_a_subclass_adds_a_term():
+    class WithBonus(Reward):
+        def terms(self, outcome):
+            return {**super().terms(outcome), "bonus": np.full(len(outcome.quality), 0.25)}
+
+    outcome = Outcome(np.array([0.5]), np.array([0.5]), np.array([0]), 1000, np.array([0]))
+    total, terms = WithBonus()(outcome)
+    assert terms["bonus"][0] == 0.25 and total[0] == 0.25

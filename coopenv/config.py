@@ -1,0 +1,132 @@
+"""The environment's settings, grouped by the stage that reads them and validated here, in one place.
+
+:class:`~coopenv.coop_perception.CoopPerceptionEnv` takes them as flat keyword arguments (the PettingZoo
+convention) and builds an :class:`EnvConfig` from them: ``scene`` (where frames come from), ``agents``
+(spaces), ``channel`` (budgets and message sizes), ``scoring`` (quality) and ``reward``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from coopenv.comm import budget_bytes
+from coopenv.rewards import QUALITIES, Reward
+
+__all__ = ["SceneConfig", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig", "RENDER_MODES"]
+
+RENDER_MODES = ("rgb_array", "human")
+
+
+def _positive_int(name: str, value) -> int:
+    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Live highway-env traffic (``scenario``, ``n_cavs`` LiDAR vehicles, ``lidar``) or a recording
+    (``data_dir``); episodes of at most ``max_cycles`` frames, drawn from ``range(episode_seeds)`` when set."""
+
+    scenario: str = "intersection"
+    n_cavs: int = 4
+    data_dir: str | None = None
+    lidar: object = "32"
+    max_cycles: int = 100
+    communication_range: float = 70.0
+    episode_seeds: int | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "max_cycles", _positive_int("max_cycles", self.max_cycles))
+        object.__setattr__(self, "communication_range", float(self.communication_range))
+        if self.episode_seeds is not None and (not isinstance(self.episode_seeds, int | np.integer)
+                                               or self.episode_seeds < 1):
+            raise ValueError(f"episode_seeds must be a positive integer or None, got {self.episode_seeds!r}")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What an agent sees and does: ``partners`` slots (None: every other CAV), ``action_mode`` "levels"
+    (nothing / boxes / sparse / full per slot) or "whom" (full map or nothing), ``observation`` "flat" or
+    "dict" (adds a ``bev_size`` raster)."""
+
+    partners: int | None = None
+    action_mode: str = "levels"
+    observation: str = "flat"
+    bev_size: int = 32
+
+    def __post_init__(self):
+        if self.action_mode not in ("levels", "whom"):
+            raise ValueError(f"action_mode must be 'levels' or 'whom', got {self.action_mode!r}")
+        if self.observation not in ("flat", "dict"):
+            raise ValueError(f"observation must be 'flat' or 'dict', got {self.observation!r}")
+        object.__setattr__(self, "bev_size", _positive_int("bev_size", self.bev_size))
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """The links: ``budget`` in bytes per frame (from a link preset or a number), per receiver or for all
+    at once (``shared_channel``); sparse maps carry ``sparse_fraction`` of the cells, ``bytes_per_value``
+    each."""
+
+    budget: int
+    shared_channel: bool = False
+    sparse_fraction: float = 0.1
+    bytes_per_value: int = 2
+
+    def __post_init__(self):
+        object.__setattr__(self, "shared_channel", bool(self.shared_channel))
+        object.__setattr__(self, "sparse_fraction", float(self.sparse_fraction))
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """How detections are scored: ``quality`` at ``iou_threshold``, counting the detections scored at
+    least ``score_threshold`` (F1, recall, precision; AP ranks them all)."""
+
+    quality: str = "f1"
+    iou_threshold: float = 0.5
+    score_threshold: float = 0.5
+
+    def __post_init__(self):
+        if self.quality not in QUALITIES:
+            raise ValueError(f"quality must be one of {QUALITIES}, got {self.quality!r}")
+        object.__setattr__(self, "iou_threshold", float(self.iou_threshold))
+        if not 0.0 <= float(self.score_threshold) < 1.0:
+            raise ValueError(f"score_threshold must be in [0, 1), got {self.score_threshold!r}")
+        object.__setattr__(self, "score_threshold", float(self.score_threshold))
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of one environment, by stage."""
+
+    scene: SceneConfig
+    agents: AgentConfig
+    channel: ChannelConfig
+    scoring: ScoringConfig
+    reward: Reward
+    render_mode: str | None = None
+
+    def __post_init__(self):
+        if self.render_mode not in (None, *RENDER_MODES):
+            raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {self.render_mode!r}")
+        if not isinstance(self.reward, Reward):
+            raise ValueError(f"reward must be a coopenv.rewards.Reward, got {type(self.reward).__name__}")
+
+    @classmethod
+    def from_keywords(cls, *, scenario, n_cavs, partners, budget, shared_channel, action_mode, sparse_fraction,
+                      bytes_per_value, quality, iou_threshold, score_threshold, cost_weight, drop_penalty,
+                      team_reward, reward, observation, bev_size, max_cycles, data_dir, communication_range,
+                      lidar, episode_seeds, render_mode) -> EnvConfig:
+        """The groups from the environment's flat keywords (``reward`` None: the default :class:`Reward`
+        from ``cost_weight``, ``drop_penalty`` and ``team_reward``)."""
+        agents = AgentConfig(partners, action_mode, observation, bev_size)
+        scoring = ScoringConfig(quality, iou_threshold, score_threshold)
+        scene = SceneConfig(scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds)
+        channel = ChannelConfig(budget_bytes(budget), shared_channel, sparse_fraction, bytes_per_value)
+        if reward is None:
+            reward = Reward(cost_weight, drop_penalty, team_reward)
+        return cls(scene, agents, channel, scoring, reward, render_mode)
