@@ -1,14 +1,14 @@
 """The scene commands of the ``coopenv`` command line (the command itself is :mod:`policies.cli`, which adds
 the demo, training and evaluation): ``export`` records live scenes as OPV2V folders, ``coop-synth``
-regenerates the benchmark the shipped detectors were trained on."""
+regenerates the benchmark the shipped detectors were trained on. This module only parses: the bodies are
+:func:`coopenv.export.export_scenes` and :func:`coopenv.coop_synth.generate`."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
 
-__all__ = ["add_commands", "run", "run_export", "main"]
+__all__ = ["add_commands", "run", "run_export", "export_arguments", "main"]
 
 
 def add_commands(commands) -> None:
@@ -56,42 +56,29 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def main(argv=None) -> int:
-    """The scene commands on their own (``coopenv.coop_synth`` regenerates its splits through this)."""
+    """The scene commands on their own."""
     parser = argparse.ArgumentParser(prog="coopenv")
     add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return run(args, parser)
 
 
+def export_arguments(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`coopenv.export.export_scenes` that parsed ``export`` arguments ask for."""
+    return dict(out=args.out, scenario=args.scenario, episodes=args.episodes, frames=args.frames, seed=args.seed,
+                cavs=args.cavs, lidar=args.lidar, encoding=args.encoding, frame_rate=args.frame_rate,
+                substeps=args.substeps, pedestrians=args.pedestrians, env_config=args.env_config)
+
+
 def run_export(args: argparse.Namespace) -> int:
     """``coopenv export``: highway-env traffic with simulated LiDARs, written as OPV2V folders."""
-    from coopenv.export import ExportError, episode_name, export
-    from coopenv.lidar import PRESETS, LidarSimulator
-    from coopenv.sources.highway import SCENARIOS, HighwaySource
+    from coopenv.export import ExportError, export_scenes
+    from coopenv.sources.scenarios import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         raise SystemExit(f"coopenv export: --scenario must be one of {', '.join(sorted(SCENARIOS))}")
-
-    def make_source():
-        return HighwaySource(scenario=args.scenario, n_cavs=args.cavs, seed=args.seed, episode_frames=args.frames,
-                             lidar=LidarSimulator.preset(str(args.lidar)), frame_rate=args.frame_rate,
-                             substeps=args.substeps, n_pedestrians=args.pedestrians, env_config=args.env_config)
-
-    start = time.perf_counter()
-    preset = {"source": "coopenv.sources.highway.HighwaySource", "cavs": args.cavs, "frame_rate": args.frame_rate,
-              "lidar": {"preset": str(args.lidar), **PRESETS[str(args.lidar)]}}
-    # Recorded only when set, so that the manifests of earlier exports (10 Hz, scenario defaults) still match.
-    for key in ("substeps", "pedestrians", "env_config"):
-        value = getattr(args, key)
-        if value is not None and not (key == "substeps" and value == 1):
-            preset[key] = value
     try:
-        manifest = export(make_source, args.out, scenario=args.scenario, episodes=args.episodes, frames=args.frames,
-                          seed=args.seed, preset=preset, encoding=args.encoding)
+        export_scenes(**export_arguments(args))
     except ExportError as error:
         raise SystemExit(f"coopenv export: {error}") from error
-    names = {episode_name(args.scenario, args.seed + k) for k in range(args.episodes)}
-    frames = sum(episode["frames"] for episode in manifest["episodes"] if episode["name"] in names)
-    print(f"{args.episodes} episode(s), {frames} frames in {args.out} ({time.perf_counter() - start:.1f} s)")
     return 0
-

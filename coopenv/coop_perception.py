@@ -35,6 +35,7 @@ from coopenv.config import RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
 from coopenv.rewards import Outcome, Reward, qualities
+from coopenv.sources.registry import open_source
 from perception.head import Detections
 from perception.structures import Request
 
@@ -108,8 +109,9 @@ class CoopPerceptionEnv(ParallelEnv):
         self.backend = make_backend(detector, device=device, bytes_per_value=config.channel.bytes_per_value,
                                     sparse_fraction=config.channel.sparse_fraction)
         scene = config.scene
-        self._make_source, self.possible_agents = _scene(scene.scenario, scene.n_cavs, scene.data_dir, scene.lidar,
-                                                         scene.max_cycles)
+        self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
+                                                              data_dir=scene.data_dir, lidar=scene.lidar,
+                                                              max_cycles=scene.max_cycles)
         self.partners = len(self.possible_agents) - 1 if partners is None else int(partners)
         if self.partners < 1:
             raise ValueError(f"partners must be >= 1 (the scene has {len(self.possible_agents)} CAVs)")
@@ -407,32 +409,6 @@ def _episode_cache(cache) -> EpisodeCache | None:
     if isinstance(cache, int | np.integer) and not isinstance(cache, bool) and cache >= 0:
         return EpisodeCache(int(cache)) if cache else None
     raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
-
-
-def _scene(scenario: str, n_cavs: int, data_dir, lidar: str, max_cycles: int):
-    """A factory of the frame source and the agents it can hold."""
-    if data_dir is not None:
-        from coopenv.sources.replay import ReplaySource
-
-        probe = ReplaySource(data_dir)
-        agents: list[str] = []
-        for episode in probe.episodes:
-            for cav_id in probe.reset(episode=episode).cavs:
-                if cav_id not in agents:
-                    agents.append(cav_id)
-        return (lambda: ReplaySource(data_dir)), agents
-    from coopenv.lidar import LidarSimulator
-    from coopenv.sources.highway import HighwaySource
-
-    if not isinstance(n_cavs, int | np.integer) or n_cavs < 2:
-        raise ValueError(f"n_cavs must be an integer >= 2, got {n_cavs!r}")
-
-    sensor = lidar if isinstance(lidar, LidarSimulator) else LidarSimulator.preset(str(lidar))
-
-    def make():
-        return HighwaySource(scenario=scenario, n_cavs=int(n_cavs), lidar=sensor, episode_frames=max_cycles)
-
-    return make, [f"cav{k}" for k in range(int(n_cavs))]
 
 
 def parallel_env(**config) -> CoopPerceptionEnv:

@@ -42,6 +42,15 @@ class Part:
     frames: int = 30
     env_config: dict | None = None
 
+    def export_arguments(self, split_folder: str | os.PathLike) -> dict:
+        """The keyword arguments of :func:`coopenv.export.export_scenes` that write this part under
+        ``split_folder``: what :meth:`argv` asks ``coopenv export`` for (``env_config`` with its keys sorted,
+        as its JSON in the command line has them)."""
+        env_config = json.loads(json.dumps(self.env_config, sort_keys=True)) if self.env_config else None
+        return dict(out=str(Path(split_folder) / self.scenario), scenario=self.scenario, episodes=self.episodes,
+                    frames=self.frames, seed=self.seed, cavs=self.cavs, lidar=32, encoding="binary_compressed",
+                    frame_rate=2, substeps=5, pedestrians=None, env_config=env_config)
+
     def argv(self, split_folder: str | os.PathLike) -> list[str]:
         """The ``coopenv export`` arguments that write this part under ``split_folder``."""
         argv = ["export", "--scenario", self.scenario, "--episodes", str(self.episodes), "--frames",
@@ -64,12 +73,14 @@ SPLITS: dict[str, tuple[Part, ...]] = {
 
 def generate(out: str | os.PathLike, splits: Sequence[str] | None = None) -> None:
     """Write (or resume) the given splits (default all) of coop-synth under ``out``."""
-    from coopenv.cli import main as cli
+    from coopenv.export import ExportError, export_scenes
 
     start = time.perf_counter()
     for split in splits or SPLITS:
         for part in SPLITS[split]:
             print(f"coop-synth {split}: coopenv {shlex.join(part.argv(Path(out) / split))}", flush=True)
-            if cli(part.argv(Path(out) / split)) != 0:
-                raise SystemExit(f"coop-synth: the export of {split} / {part.scenario} failed")
+            try:
+                export_scenes(**part.export_arguments(Path(out) / split))
+            except ExportError as error:
+                raise SystemExit(f"coopenv export: {error}") from error
     print(f"coop-synth in {out} ({time.perf_counter() - start:.0f} s)")

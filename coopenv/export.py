@@ -1,5 +1,8 @@
 """Record episodes of a frame source as OPV2V folders (``coopenv export``), resumably.
 
+:func:`export` records any :class:`~coopenv.sources.base.FrameSource`; :func:`export_scenes` is the body of
+``coopenv export`` (and of each part of ``coopenv coop-synth``): live highway-env scenes with simulated LiDARs.
+
 Layout: ``<out>/<scenario>_seed<seed>/<cav>/<tick>.pcd|.yaml`` (see :mod:`perception.datasets.opv2v`) and
 ``<out>/manifest.json`` with the settings, each episode's seed and state, and the package versions.
 Episode ``k`` is reset with ``seed + k``.
@@ -18,6 +21,7 @@ import json
 import os
 import platform
 import re
+import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from importlib import metadata
@@ -26,13 +30,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from coopenv.sources import FrameSource
+from coopenv.sources.base import FrameSource
 from perception.datasets.common import DatasetError, inside_root
 from perception.datasets.opv2v import ENCODINGS, frame_written, write_frame
 from perception.io import atomic_write, remove_temporaries
 from perception.scene import Frame
 
-__all__ = ["MANIFEST", "ExportError", "export", "read_manifest", "object_speeds", "episode_name"]
+__all__ = ["MANIFEST", "ExportError", "export", "export_scenes", "read_manifest", "object_speeds", "episode_name"]
 
 MANIFEST = "manifest.json"
 FORMAT = "opv2v"
@@ -147,6 +151,53 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
             written = _export_episode(make_source(), folder, episode["seed"], frames, encoding, bar)
             episode.update(frames=written, complete=True)
             _write_manifest(out, manifest)
+    return manifest
+
+
+def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", episodes: int = 1, frames: int = 100,
+                  seed: int = 0, cavs: int = 4, lidar: int | str = 32, encoding: str = "binary_compressed",
+                  frame_rate: int = 10, substeps: int = 1, pedestrians: int | None = None,
+                  env_config: dict | None = None, progress: bool = True) -> dict:
+    """``coopenv export``: ``episodes`` live episodes of ``scenario`` (a
+    :class:`~coopenv.sources.highway.HighwaySource` with ``cavs`` LiDAR vehicles, the ``lidar`` channels
+    preset 16 / 32 / 64, ``frame_rate`` frames a second of ``substeps`` simulation steps each, ``pedestrians``
+    (None: the scenario's), ``env_config`` merged into highway-env's) written under ``out``, resumably (see
+    :func:`export`); episode ``k`` is reset with ``seed + k``. With ``progress``, a progress bar and a closing
+    line of what was written. Returns the manifest; ``ExportError`` on invalid settings."""
+    from coopenv.lidar import PRESETS, LidarSimulator
+    from coopenv.sources.highway import HighwaySource
+    from coopenv.sources.scenarios import SCENARIOS
+
+    if scenario not in SCENARIOS:
+        raise ExportError(f"scenario must be one of {', '.join(sorted(SCENARIOS))}, got {scenario!r}")
+    for name, value in (("episodes", episodes), ("frames", frames), ("cavs", cavs), ("frame_rate", frame_rate),
+                        ("substeps", substeps)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ExportError(f"{name} must be an integer >= 1, got {value!r}")
+    if env_config is not None and not isinstance(env_config, dict):
+        raise ExportError(f"env_config must be a dict (a JSON object), got {type(env_config).__name__}")
+    lidar = str(lidar)
+    if lidar not in PRESETS:
+        raise ExportError(f"lidar must be one of the presets {', '.join(PRESETS)}, got {lidar!r}")
+
+    def make_source():
+        return HighwaySource(scenario=scenario, n_cavs=cavs, seed=seed, episode_frames=frames,
+                             lidar=LidarSimulator.preset(lidar), frame_rate=frame_rate, substeps=substeps,
+                             n_pedestrians=pedestrians, env_config=env_config)
+
+    start = time.perf_counter()
+    preset = {"source": "coopenv.sources.highway.HighwaySource", "cavs": cavs, "frame_rate": frame_rate,
+              "lidar": {"preset": lidar, **PRESETS[lidar]}}
+    # Recorded only when set, so that the manifests of earlier exports (10 Hz, scenario defaults) still match.
+    for key, value in (("substeps", substeps), ("pedestrians", pedestrians), ("env_config", env_config)):
+        if value is not None and not (key == "substeps" and value == 1):
+            preset[key] = value
+    manifest = export(make_source, out, scenario=scenario, episodes=episodes, frames=frames, seed=seed,
+                      preset=preset, encoding=encoding, progress=progress)
+    if progress:
+        names = {episode_name(scenario, seed + k) for k in range(episodes)}
+        written = sum(episode["frames"] for episode in manifest["episodes"] if episode["name"] in names)
+        print(f"{episodes} episode(s), {written} frames in {out} ({time.perf_counter() - start:.1f} s)")
     return manifest
 
 

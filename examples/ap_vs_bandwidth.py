@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 from coopenv.baselines import make_policy, policy_names
+from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 
 
 def main(argv=None) -> None:

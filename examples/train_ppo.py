@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from policies.compare import evaluate, markdown_table
 from coopenv.baselines import make_policy
+from policies.compare import evaluate, markdown_table
 from policies.sb3 import SB3Policy, save_policy, train
 
 

@@ -90,8 +90,8 @@ def _run_demo(args) -> int:
 
 
 def _run_evaluate(args) -> int:
-    from policies.compare import markdown_table, pareto_plot, sweep, write_csv
     from coopenv.baselines import make_policy, policy_names
+    from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}

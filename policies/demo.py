@@ -8,8 +8,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from policies.compare import Evaluation, markdown_table, pareto_plot, sweep, write_csv
 from coopenv.baselines import make_policy
+from policies.compare import Evaluation, markdown_table, pareto_plot, sweep, write_csv
 from policies.pretrained import DEFAULT_POLICY, load_pretrained_policy
 
 __all__ = ["BASELINES", "BUDGETS", "run_demo"]

@@ -44,3 +44,25 @@ def test_boxes_benchmark_runs_small():
     result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "boxes.py"), "--scale", "0.02",
                              "--repeats", "1"], capture_output=True, text=True, timeout=300, check=True)
     assert "| bev_iou" in result.stdout and "DIFFERENT" not in result.stdout
+
+
+def test_coop_synth_exports_what_its_command_lines_say(tmp_path, monkeypatch, capsys):
+    import argparse
+    import json
+
+    import coopenv.export
+    from coopenv import cli
+    from coopenv.coop_synth import SPLITS, generate
+
+    parser = argparse.ArgumentParser()
+    cli.add_commands(parser.add_subparsers(dest="command", required=True))
+    for split, parts in SPLITS.items():
+        for part in parts:
+            parsed = cli.export_arguments(parser.parse_args(part.argv(tmp_path / split)))
+            # The same values, types and key order (the manifest records env_config as the command line has it).
+            assert json.dumps(parsed) == json.dumps(part.export_arguments(tmp_path / split))
+    calls = []
+    monkeypatch.setattr(coopenv.export, "export_scenes", lambda **kwargs: calls.append(kwargs))
+    generate(tmp_path, ["heldout"])
+    assert calls == [SPLITS["heldout"][0].export_arguments(tmp_path / "heldout")]
+    assert "coop-synth heldout: coopenv export --scenario roundabout" in capsys.readouterr().out

@@ -199,6 +199,17 @@ def test_scenarios_do_not_leak_driver_settings():
     assert intersection_driver.DISTANCE_WANTED == 7 and intersection_driver is not IDMVehicle
 
 
+def test_each_scenario_drives_its_own_driver_importable_by_path():
+    from highway_env.utils import class_from_path
+
+    from coopenv.sources.drivers import class_path
+
+    drivers = [spec.driver for spec in SCENARIOS.values()]
+    assert len(set(drivers)) == len(drivers)
+    for driver in drivers:
+        assert issubclass(driver, IDMVehicle) and class_from_path(class_path(driver)) is driver
+
+
 @pytest.mark.parametrize("kwargs, name", [
     (dict(scenario="parking"), "scenario"),
     (dict(n_cavs=0), "n_cavs"),

@@ -263,3 +263,29 @@ def test_settling_near_ground_rays_changes_nothing(monkeypatch):
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(a.hit, b.hit)
         np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+
+
+def test_frames_are_assembled_from_boxes_statics_and_a_lidar():
+    from coopenv.sources.frame_assembly import Carrier, assemble_frame
+
+    lidar = LidarSimulator(16, 512, range_noise=0.0)
+    boxes = np.array([[0, 0, 0.75, 5, 2, 1.5, 0], [15, 0, 0.75, 5, 2, 1.5, 0], [30, 0, 0.75, 5, 2, 1.5, 0],
+                      [0, 10, 0.85, 0.6, 0.6, 1.7, 0]])
+    classes, ids = np.array([0, 0, 0, 1]), np.array([7, 8, 9, 1_000_000])
+    wall = np.array([[22.0, 0.0, 2.0, 0.4, 20.0, 4.0, 0.0]])       # hides the third car from both CAVs
+    carriers = [Carrier("a", 0, 3.0), Carrier("b", 1, 0.0)]
+    frame = assemble_frame(0.5, boxes, classes, ids, carriers, wall, [0.35], lidar, np.random.default_rng(0))
+    assert frame.timestamp == 0.5 and list(frame.cavs) == ["a", "b"]
+    assert frame.cavs["a"].object_id == 7 and frame.cavs["a"].speed == 3.0 and frame.cavs["b"].object_id == 8
+    np.testing.assert_allclose(frame.cavs["b"].pose[:3, 3], [15, 0, lidar.mount_height])
+    num_points = frame.objects.num_points
+    assert num_points.shape == (4, 2) and num_points[0, 0] == 0 and num_points[1, 1] == 0    # not itself
+    assert num_points[1, 0] > 0 and num_points[0, 1] > 0 and num_points[3, 0] > 0
+    assert num_points[2].sum() == 0                                                       # behind the wall
+    np.testing.assert_array_equal(frame.objects.ids, ids)
+    for bad, name in ((dict(boxes=boxes[:, :6]), "boxes"), (dict(classes=classes[:3]), "classes"),
+                      (dict(carriers=[Carrier("a", 4, 0.0)]), "rows"), (dict(static_reflectivity=[]), "static")):
+        arguments = dict(timestamp=0.5, boxes=boxes, classes=classes, ids=ids, carriers=carriers, static_boxes=wall,
+                         static_reflectivity=[0.35], lidar=lidar, rng=np.random.default_rng(0)) | bad
+        with pytest.raises(ValueError, match=name):
+            assemble_frame(**arguments)

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 import coopenv
+from coopenv.baselines import make_policy, policy_names
 from coopenv.lidar import LidarSimulator
 from policies.compare import evaluate, markdown_table, pareto_front, pareto_plot, sweep, write_csv
-from coopenv.baselines import make_policy, policy_names
 from policies.sb3 import PaddedAgents, SB3Policy, make_vec_env, train
 
 FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 15}

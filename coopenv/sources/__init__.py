@@ -1,25 +1,18 @@
 """Where frames come from: live highway-env traffic with a simulated LiDAR, or recorded datasets.
 
-Every source follows :class:`FrameSource`: ``reset(seed)`` starts an episode and returns its first
-:class:`~perception.scene.Frame`; ``step()`` returns the next one; ``remaining`` says how many frames are
-left (``None`` when the episode has no fixed end). Stepping past the end raises ``RuntimeError``. The CAV ids
-of a frame can only shrink within an episode (a CAV that leaves a replayed scene is gone).
+- :mod:`coopenv.sources.base`: the interface every source follows (:class:`FrameSource`: ``reset(seed)``,
+  ``step()``, ``remaining``; :class:`EpisodicSource` adds ``episodes`` and ``reset(seed, episode=...)``).
+- :mod:`coopenv.sources.registry`: the kinds of source, each registered by its own module, and
+  :func:`~coopenv.sources.registry.open_source`, which picks the kind for a scene.
+- :mod:`coopenv.sources.highway` (live traffic; its road layouts, pedestrians, scenario table and LiDAR frame
+  assembly in :mod:`~coopenv.sources.layouts`, :mod:`~coopenv.sources.pedestrians`,
+  :mod:`~coopenv.sources.scenarios`, :mod:`~coopenv.sources.drivers` and
+  :mod:`~coopenv.sources.frame_assembly`) and :mod:`coopenv.sources.replay` (recordings).
+
+This package only re-exports; the modules inside it import from the module that defines a name.
 """
 
-from __future__ import annotations
+from coopenv.sources.base import EpisodicSource, FrameSource
+from coopenv.sources.registry import open_source, register_source
 
-from typing import Protocol, runtime_checkable
-
-from perception.scene import Frame
-
-__all__ = ["FrameSource"]
-
-
-@runtime_checkable
-class FrameSource(Protocol):
-    def reset(self, seed: int | None = None) -> Frame: ...
-
-    def step(self) -> Frame: ...
-
-    @property
-    def remaining(self) -> int | None: ...
+__all__ = ["FrameSource", "EpisodicSource", "open_source", "register_source"]

@@ -17,298 +17,36 @@ right-handed z-up frame; positions are converted with ``y -> -y`` and headings w
 traffic then drives on the right as in CARLA towns after conversion. Vehicle collisions are off (as
 highway-fast-v0 does for its traffic): a crash stops a vehicle for good and jams the intersection within a
 minute, which suits a 13-second RL episode but not a perception episode.
+
+This module is the source itself; the scenario table is :mod:`coopenv.sources.scenarios` (drivers, layouts
+and pedestrians in :mod:`~coopenv.sources.drivers`, :mod:`~coopenv.sources.layouts` and
+:mod:`~coopenv.sources.pedestrians`), and :mod:`coopenv.sources.frame_assembly` turns boxes, statics and the
+LiDAR into frames. It registers the ``highway`` source kind (:mod:`coopenv.sources.registry`): every scene
+without a ``data_dir``.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the scenarios with gymnasium)
 import numpy as np
-from highway_env.vehicle.behavior import IDMVehicle
-from highway_env.vehicle.objects import Obstacle
 
 from coopenv.lidar import LidarSimulator
-from perception.geometry import pose_matrix
-from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
+from coopenv.sources.drivers import class_path
+from coopenv.sources.frame_assembly import REFLECTIVITY, Carrier, assemble_frame
+from coopenv.sources.pedestrians import PEDESTRIAN_SIZE, Pedestrians
+from coopenv.sources.registry import FALLBACK, SceneRequest, register_source
+from coopenv.sources.scenarios import SCENARIOS
+from perception.scene import PEDESTRIAN, VEHICLE, Frame
 
-__all__ = ["HighwaySource", "SCENARIOS", "VEHICLE_HEIGHT", "TRUCK_HEIGHT", "PEDESTRIAN_SIZE"]
+__all__ = ["HighwaySource", "SCENARIOS", "VEHICLE_HEIGHT", "TRUCK_HEIGHT", "PEDESTRIAN_SIZE", "open_highway"]
 
 VEHICLE_HEIGHT = 1.5            # cars; highway-env gives length and width only
 TRUCK_HEIGHT = 3.2              # vehicles longer than TRUCK_LENGTH
 TRUCK_LENGTH = 6.0
-PEDESTRIAN_SIZE = (0.6, 0.6, 1.7)
 _TRAFFIC_DRAWS = 20  # tries to start a scenario with at least n_cavs vehicles
-REFLECTIVITY = {"vehicle": 0.6, "pedestrian": 0.4, "building": 0.35, "furniture": 0.5, "vegetation": 0.3}
-
-# The IDM parameters intersection-v0 overwrites on its vehicle class. Each scenario drives its own subclass,
-# so one scenario's settings never reach another built later in the same process, nor highway-env's class.
-_IDM_DEFAULTS = {name: getattr(IDMVehicle, name) for name in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")}
-
-
-def _driver_class(name: str) -> type:
-    cls = type(name, (IDMVehicle,), dict(_IDM_DEFAULTS))
-    cls.__module__ = __name__
-    globals()[name] = cls
-    return cls
-
-
-# ---------------------------------------------------------------------------------------------- layouts
-# Static boxes (x, y, z, l, w, h, yaw) in the internal frame, with a kind naming their reflectivity. The
-# layouts keep clear of the lanes: tests check every box against every lane of its scenario.
-
-@dataclass
-class _Statics:
-    boxes: list = field(default_factory=list)
-    kinds: list = field(default_factory=list)
-
-    def add(self, x, y, length, width, height, yaw=0.0, kind="furniture", bottom=0.0):
-        self.boxes.append([x, y, bottom + height / 2, length, width, height, yaw])
-        self.kinds.append(kind)
-
-    def tree(self, x, y, rng):
-        crown = rng.uniform(2.0, 2.6)
-        self.add(x, y, 0.35, 0.35, 2.6, kind="vegetation")
-        self.add(x, y, crown, crown, rng.uniform(2.0, 3.5), rng.uniform(0, np.pi / 2), "vegetation", bottom=2.6)
-
-    def furniture_along(self, start, end, rng, spacing=(8.0, 22.0), trees=0.4):
-        """Street furniture and trees on the line from ``start`` to ``end``, oriented along it."""
-        start, end = np.asarray(start, float), np.asarray(end, float)
-        length = np.linalg.norm(end - start)
-        direction = (end - start) / length
-        yaw = float(np.arctan2(direction[1], direction[0]))
-        s = rng.uniform(0, spacing[0])
-        while s < length:
-            x, y = start + s * direction
-            if rng.random() < trees:
-                self.tree(x, y, rng)
-            else:   # kiosk, bus shelter, hedge, utility cabinet
-                size = [(2.0, 1.4, 2.5), (4.0, 1.4, 2.6), (5.0, 1.0, 1.3), (1.0, 0.6, 1.4)][rng.integers(4)]
-                self.add(x, y, *size, yaw=yaw)
-            s += rng.uniform(*spacing)
-
-    def blocks(self, corner, far, rng, gap=4.0, heights=(8.0, 30.0)):
-        """One or two buildings in each quadrant of a crossing, from ``corner`` to at most ``far`` metres
-        out along both axes."""
-        for sx in (-1, 1):
-            for sy in (-1, 1):
-                x0, y0 = corner, corner
-                x1, y1 = rng.uniform(0.6 * far, far), rng.uniform(0.6 * far, far)
-                if rng.random() < 0.5:      # split along x into two buildings
-                    cut = rng.uniform(x0 + 0.3 * (x1 - x0), x0 + 0.7 * (x1 - x0))
-                    spans = [(x0, cut - gap / 2), (cut + gap / 2, x1)]
-                else:
-                    spans = [(x0, x1)]
-                for a, b in spans:
-                    self.add(sx * (a + b) / 2, sy * (y0 + y1) / 2, b - a, y1 - y0, rng.uniform(*heights),
-                             kind="building")
-
-
-def _intersection_layout(rng) -> _Statics:
-    statics = _Statics()
-    statics.blocks(corner=11.0, far=55.0, rng=rng)
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            statics.furniture_along((sx * 9.6, sy * 17.0), (sx * 9.6, sy * 100.0), rng)
-            statics.furniture_along((sx * 17.0, sy * 9.6), (sx * 100.0, sy * 9.6), rng)
-    return statics
-
-
-def _roundabout_layout(rng) -> _Statics:
-    statics = _Statics()
-    statics.add(0.0, 0.0, 22.0, 22.0, 1.5, yaw=np.pi / 4, kind="vegetation")      # planted central island
-    statics.add(0.0, 0.0, 3.0, 3.0, rng.uniform(5.0, 9.0), kind="building")        # a monument on it
-    statics.blocks(corner=32.0, far=80.0, rng=rng)
-    for sign in (-1, 1):
-        for side in (-1, 1):
-            statics.furniture_along((side * 7.0, sign * 46.0), (side * 7.0, sign * 165.0), rng)
-            statics.furniture_along((sign * 46.0, side * 7.0), (sign * 165.0, side * 7.0), rng)
-    return statics
-
-
-def _highway_layout(rng, length: float, lanes: int) -> _Statics:
-    statics = _Statics()
-    outer = -(lanes - 1) * 4.0 - 2.0        # the far edge of the road (internal y)
-    for y in (5.5, outer - 3.5):
-        x = rng.uniform(0, 20)
-        while x < length:
-            if rng.random() < 0.25:        # a noise barrier segment
-                barrier = rng.uniform(20, 60)
-                statics.add(x + barrier / 2, y, barrier, 0.4, 3.5, kind="building")
-                x += barrier
-            else:
-                statics.tree(x, y, rng)
-            x += rng.uniform(15, 40)
-    return statics
-
-
-def _merge_layout(rng) -> _Statics:
-    statics = _Statics()
-    # A noise barrier between the main road and the on-ramp hides merging traffic (a classic blind spot).
-    cut = rng.uniform(50, 90)
-    statics.add(cut / 2, -10.25, cut - 2, 0.4, 3.5, kind="building")
-    statics.add((cut + 145) / 2, -10.25, 145 - cut - 2, 0.4, 3.5, kind="building")
-    statics.furniture_along((0.0, 5.5), (600.0, 5.5), rng, spacing=(15.0, 40.0), trees=0.7)
-    statics.furniture_along((0.0, -20.0), (150.0, -20.0), rng, spacing=(15.0, 40.0), trees=0.7)
-    return statics
-
-
-# ------------------------------------------------------------------------------------------ pedestrians
-
-@dataclass(frozen=True)
-class _Sidewalks:
-    """A walking network: node positions (internal frame), undirected edges, and which edges are crosswalks."""
-
-    nodes: np.ndarray
-    edges: list[tuple[int, int]]
-    crosswalks: frozenset
-
-    def neighbours(self, node: int) -> list[int]:
-        return [b if a == node else a for a, b in self.edges if node in (a, b)]
-
-    def is_crosswalk(self, a: int, b: int) -> bool:
-        return (min(a, b), max(a, b)) in self.crosswalks
-
-
-def _intersection_sidewalks() -> _Sidewalks:
-    """Sidewalks 6.5 m off the road axes (the lanes span 4 m each side), crosswalks 13.5 m from the centre,
-    just outside the junction, joined around each corner."""
-    nodes, edges, crossings = [], [], set()
-    index = {}
-    for sx in (-1, 1):
-        for sy in (-1, 1):
-            for name, xy in (("far_v", (6.5 * sx, 95.0 * sy)), ("cross_v", (6.5 * sx, 13.5 * sy)),
-                             ("corner", (7.5 * sx, 7.5 * sy)), ("cross_h", (13.5 * sx, 6.5 * sy)),
-                             ("far_h", (95.0 * sx, 6.5 * sy))):
-                index[name, sx, sy] = len(nodes)
-                nodes.append(xy)
-            chain = [index[n, sx, sy] for n in ("far_v", "cross_v", "corner", "cross_h", "far_h")]
-            edges += list(zip(chain[:-1], chain[1:], strict=True))
-    for s in (-1, 1):
-        for pair in ((index["cross_v", -1, s], index["cross_v", 1, s]),
-                     (index["cross_h", s, -1], index["cross_h", s, 1])):
-            edges.append(pair)
-            crossings.add((min(pair), max(pair)))
-    return _Sidewalks(np.array(nodes, dtype=float), edges, frozenset(crossings))
-
-
-class _Pedestrians:
-    """Walkers on a :class:`_Sidewalks` network: along sidewalks at their own pace, turning at random at
-    junctions and at the ends; a crosswalk is entered only when no vehicle is on it or due within
-    ``gap`` seconds, and while on it the walker is an obstacle in highway-env's road."""
-
-    CROSSWALK_HALF_WIDTH = 1.5
-    ROAD_HALF_WIDTH = 5.0
-
-    def __init__(self, network: _Sidewalks, count: int, rng: np.random.Generator, road, gap: float = 4.0):
-        self.network, self.road, self.rng, self.gap = network, road, rng, gap
-        sidewalk_edges = [e for e in network.edges if not network.is_crosswalk(*e)]
-        chosen = rng.integers(len(sidewalk_edges), size=count)
-        self.source = np.empty(count, dtype=int)
-        self.target = np.empty(count, dtype=int)
-        self.position = np.empty((count, 2))
-        for i, edge in enumerate(chosen):
-            a, b = sidewalk_edges[edge] if rng.random() < 0.5 else sidewalk_edges[edge][::-1]
-            self.source[i], self.target[i] = a, b
-            self.position[i] = network.nodes[a] + rng.uniform(0, 1) * (network.nodes[b] - network.nodes[a])
-        self.speed = rng.uniform(1.1, 1.6, count)
-        self.waiting = np.zeros(count, dtype=bool)
-        self.obstacles: dict[int, Obstacle] = {}
-
-    @property
-    def heading(self) -> np.ndarray:
-        delta = self.network.nodes[self.target] - self.network.nodes[self.source]
-        return np.arctan2(delta[:, 1], delta[:, 0])
-
-    def boxes(self) -> np.ndarray:
-        length, width, height = PEDESTRIAN_SIZE
-        n = len(self.position)
-        return np.column_stack([self.position, np.full(n, height / 2), np.full(n, length), np.full(n, width),
-                                np.full(n, height), self.heading])
-
-    def step(self, dt: float, vehicle_xy: np.ndarray, vehicle_velocity: np.ndarray) -> None:
-        for i in range(len(self.position)):
-            if self.waiting[i]:
-                if not self._clear(self.source[i], self.target[i], vehicle_xy, vehicle_velocity):
-                    continue
-                self.waiting[i] = False
-                self._enter_road(i)
-            self._walk(i, self.speed[i] * dt, vehicle_xy, vehicle_velocity)
-            if i in self.obstacles:
-                self.obstacles[i].position = np.array([self.position[i, 0], -self.position[i, 1]])
-
-    def _walk(self, i: int, distance: float, vehicle_xy, vehicle_velocity) -> None:
-        nodes = self.network.nodes
-        while distance > 0:
-            to_target = nodes[self.target[i]] - self.position[i]
-            remaining = float(np.hypot(*to_target))
-            if distance < remaining:
-                self.position[i] += to_target * (distance / remaining)
-                return
-            self.position[i] = nodes[self.target[i]]
-            distance -= remaining
-            if i in self.obstacles:
-                self.road.objects.remove(self.obstacles.pop(i))
-            options = self.network.neighbours(self.target[i])
-            forward = [n for n in options if n != self.source[i]] or options
-            self.source[i], self.target[i] = self.target[i], forward[self.rng.integers(len(forward))]
-            if self.network.is_crosswalk(self.source[i], self.target[i]):
-                if not self._clear(self.source[i], self.target[i], vehicle_xy, vehicle_velocity):
-                    self.waiting[i] = True
-                    return
-                self._enter_road(i)
-
-    def _enter_road(self, i: int) -> None:
-        obstacle = Obstacle(self.road, [self.position[i, 0], -self.position[i, 1]])
-        obstacle.check_collisions = False
-        self.road.objects.append(obstacle)
-        self.obstacles[i] = obstacle
-
-    def _clear(self, a: int, b: int, vehicle_xy: np.ndarray, vehicle_velocity: np.ndarray) -> bool:
-        """No vehicle on the crosswalk from node ``a`` to ``b``, and none due there within ``gap`` seconds."""
-        if len(vehicle_xy) == 0:
-            return True
-        start, end = self.network.nodes[a], self.network.nodes[b]
-        across = (end - start) / np.linalg.norm(end - start)
-        along = np.array([-across[1], across[0]])        # the road's direction at the crosswalk
-        offset = vehicle_xy - (start + end) / 2
-        u, w = offset @ across, offset @ along
-        closing = -(vehicle_velocity @ along) * np.sign(w)
-        on_road = np.abs(u) <= self.ROAD_HALF_WIDTH
-        on_crossing = np.abs(w) <= self.CROSSWALK_HALF_WIDTH + 4.0
-        due = (closing > 0.1) & ((np.abs(w) - 4.0) / np.maximum(closing, 0.1) < self.gap) & (np.abs(w) < 60)
-        return not np.any(on_road & (on_crossing | due))
-
-
-# ------------------------------------------------------------------------------------------- scenarios
-
-@dataclass(frozen=True)
-class _Scenario:
-    """A highway-env scenario, the static layout added to it (built from the env and a generator), its
-    sidewalk network if it has one, and how many pedestrians walk there by default."""
-
-    env_id: str
-    layout: Callable[[object, np.random.Generator], _Statics]
-    sidewalks: Callable[[], _Sidewalks] | None = None
-    pedestrians: int = 0
-
-
-def _highway_env_layout(env, rng) -> _Statics:
-    length = float(env.road.network.get_lane(("0", "1", 0)).length)
-    return _highway_layout(rng, length, env.config["lanes_count"])
-
-
-SCENARIOS: dict[str, _Scenario] = {
-    "intersection": _Scenario("intersection-v0", lambda env, rng: _intersection_layout(rng),
-                              _intersection_sidewalks, pedestrians=12),
-    "highway": _Scenario("highway-v0", _highway_env_layout),
-    "roundabout": _Scenario("roundabout-v0", lambda env, rng: _roundabout_layout(rng)),
-    "merge": _Scenario("merge-v0", lambda env, rng: _merge_layout(rng)),
-}
-_DRIVERS = {name: _driver_class(f"{name.capitalize()}Driver") for name in SCENARIOS}
 
 
 def _check_int(value, name: str, low: int) -> int:
@@ -351,7 +89,7 @@ class HighwaySource:
             raise ValueError(f"env_config must be a dict, got {type(env_config).__name__}")
         config = {**(env_config or {}),
                   "simulation_frequency": frame_rate * self.substeps,
-                  "other_vehicles_type": f"{__name__}.{_DRIVERS[scenario].__name__}"}
+                  "other_vehicles_type": class_path(spec.driver)}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.env = gym.make(spec.env_id, config=config, render_mode=None).unwrapped
@@ -409,7 +147,7 @@ class HighwaySource:
 
         self._pedestrians = None
         if spec.sidewalks is not None and self.n_pedestrians:
-            self._pedestrians = _Pedestrians(spec.sidewalks(), self.n_pedestrians, np.random.default_rng(walk_seed),
+            self._pedestrians = Pedestrians(spec.sidewalks(), self.n_pedestrians, np.random.default_rng(walk_seed),
                                              road)
         self._ids: dict[int, tuple[object, int]] = {}
         self._next_id = 0
@@ -453,7 +191,7 @@ class HighwaySource:
     def _choose_cavs(self, rng: np.random.Generator) -> list:
         """The scenario's egos, turned into IDM vehicles, then vehicles near the first one (a random pick
         among the nearest)."""
-        road, driver = self.env.road, _DRIVERS[self.scenario]
+        road, driver = self.env.road, SCENARIOS[self.scenario].driver
         cavs = []
         for ego in self.env.controlled_vehicles:
             replacement = driver.create_from(ego)
@@ -499,37 +237,26 @@ class HighwaySource:
         object_boxes = np.vstack([vehicle_boxes, pedestrian_boxes])
         classes = np.r_[np.full(len(vehicle_boxes), VEHICLE), np.full(len(pedestrian_boxes), PEDESTRIAN)]
         ids = np.r_[vehicle_ids, self._pedestrian_ids[: len(pedestrian_boxes)]]
-
         present = [(name, vehicles.index(v)) for name, v in zip(self._cav_names, self._cav_vehicles, strict=True)
                    if any(v is other for other in vehicles)]
-        rows = np.array([row for _, row in present], dtype=int)
-        poses = self._cav_poses(object_boxes[rows]) if len(rows) else np.zeros((0, 4, 4))
-        all_boxes = np.vstack([object_boxes, self.static_boxes])
-        reflectivity = np.r_[np.where(classes == VEHICLE, REFLECTIVITY["vehicle"], REFLECTIVITY["pedestrian"]),
-                             self._static_reflectivity]
-        near = self._near_sensors(all_boxes, poses)
-        scans = self.lidar.scan_many(poses, all_boxes[near], own_boxes=np.searchsorted(near, rows),
-                                     reflectivity=reflectivity[near], rng=self._noise)
-        num_points = np.zeros((len(object_boxes), len(present)), dtype=np.int64)
-        for column, scan in enumerate(scans):
-            counts = np.zeros(len(all_boxes), dtype=np.int64)
-            counts[near] = scan.counts(len(near))
-            num_points[:, column] = counts[: len(object_boxes)]
-        cavs = {}
-        for (name, row), pose, scan in zip(present, poses, scans, strict=True):
-            cavs[name] = CAV(name, pose, scan.points, speed=float(vehicles[row].speed), object_id=int(ids[row]))
-        objects = Objects(object_boxes, classes, ids, num_points)
-        return Frame(self._frame_index / self.frame_rate, cavs, objects)
+        carriers = [Carrier(name, row, float(vehicles[row].speed)) for name, row in present]
+        return assemble_frame(self._frame_index / self.frame_rate, object_boxes, classes, ids, carriers,
+                              self.static_boxes, self._static_reflectivity, self.lidar, self._noise)
 
-    def _cav_poses(self, boxes: np.ndarray) -> np.ndarray:
-        """LiDAR poses: above each CAV's box centre at the mount height, or just above a taller roof."""
-        height = np.maximum(self.lidar.mount_height, boxes[:, 5] + 0.2)
-        return pose_matrix(boxes[:, 0], boxes[:, 1], height, yaw=boxes[:, 6])
 
-    def _near_sensors(self, boxes: np.ndarray, poses: np.ndarray) -> np.ndarray:
-        """Sorted indices of the boxes that any sensor could reach (centre within range plus the box's reach)."""
-        if len(poses) == 0:
-            return np.zeros(0, dtype=np.int64)
-        reach = self.lidar.max_range + 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
-        gap = np.linalg.norm(boxes[None, :, :2] - poses[:, None, :2, 3], axis=2)
-        return np.flatnonzero(np.any(gap <= reach, axis=0))
+@register_source("highway", claims=lambda request: request.data_dir is None, priority=FALLBACK)
+def open_highway(request: SceneRequest):
+    """Live ``request.scenario`` traffic with CAVs ``cav0 .. cav{n_cavs - 1}`` (at least two), episodes of
+    ``max_cycles`` frames, the LiDAR a preset name or a :class:`LidarSimulator`. The scenario is checked when
+    the first source is built."""
+    n_cavs = request.n_cavs
+    if not isinstance(n_cavs, int | np.integer) or n_cavs < 2:
+        raise ValueError(f"n_cavs must be an integer >= 2, got {n_cavs!r}")
+    lidar = request.lidar
+    sensor = lidar if isinstance(lidar, LidarSimulator) else LidarSimulator.preset(str(lidar))
+
+    def make():
+        return HighwaySource(scenario=request.scenario, n_cavs=int(n_cavs), lidar=sensor,
+                             episode_frames=request.max_cycles)
+
+    return make, [f"cav{k}" for k in range(int(n_cavs))]

@@ -1,9 +1,12 @@
 """Recorded frames served like live traffic: OPV2V folders, CODD snippets and ``coopenv export`` output.
 
-:class:`ReplaySource` follows :class:`~coopenv.sources.FrameSource`. Its episodes are the dataset's scenarios
+:class:`ReplaySource` follows :class:`~coopenv.sources.base.EpisodicSource`. Its episodes are the dataset's scenarios
 (OPV2V, exports) or snippets (CODD); ``reset(seed)`` picks one with a generator seeded by ``seed`` (or the
 one asked for) and serves its frames in order. A CAV missing from a frame is gone for the rest of the
 episode, even if the recording has it again later, so the CAV ids of an episode only shrink.
+
+This module registers the ``replay`` source kind (:mod:`coopenv.sources.registry`): every scene with a
+``data_dir``.
 """
 
 from __future__ import annotations
@@ -13,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from coopenv.sources.registry import FALLBACK, SceneRequest, register_source
 from perception.datasets.codd import CODD, SUFFIXES
 from perception.datasets.common import DatasetError
 from perception.datasets.opv2v import OPV2V
 from perception.scene import Frame, Objects
 
-__all__ = ["ReplaySource", "open_recording"]
+__all__ = ["ReplaySource", "open_recording", "open_replay"]
 
 
 def open_recording(path: str | os.PathLike) -> tuple[str, OPV2V | CODD, list[str]]:
@@ -122,3 +126,17 @@ class ReplaySource:
         if episode not in self._episodes:
             raise ValueError(f"no episode {episode!r}; episodes are {self._episodes}")
         return str(episode)
+
+
+@register_source("replay", claims=lambda request: request.data_dir is not None, priority=FALLBACK)
+def open_replay(request: SceneRequest):
+    """The recording in ``request.data_dir``; its agents are the CAV ids of the first frame of every episode,
+    in the order they are first met."""
+    data_dir = request.data_dir
+    probe = ReplaySource(data_dir)
+    agents: list[str] = []
+    for episode in probe.episodes:
+        for cav_id in probe.reset(episode=episode).cavs:
+            if cav_id not in agents:
+                agents.append(cav_id)
+    return (lambda: ReplaySource(data_dir)), agents
