@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from perception.boxes import bev_iou, nms  # noqa: E402
 from perception.metrics import APEvaluator  # noqa: E402
-from tests import shapely_reference as ref  # noqa: E402
+from tests.perception import shapely_reference as ref  # noqa: E402
 
 
 def median_time(function, repeats: int, warm_up: bool = True) -> tuple[float, object]:

@@ -86,9 +86,9 @@ def frame_row(detector: CooperativeDetector, rng: np.random.Generator, n: int, p
     boxes, poses, clouds = make_frame(rng, n, points, extent)
     tensors = detector._clouds(clouds)
     detector.encode(tensors, poses)  # warm-up
-    t_encode, (maps, _) = timed(lambda: detector._maps(tensors), repeats, device)
+    t_encode, (maps, _) = timed(lambda: detector._local_maps(tensors), repeats, device)
     encoding = detector.encode(tensors, poses, solo=False)
-    t_solo_head, _ = timed(lambda: detector._head(detector._solo_maps(encoding)), repeats, device)
+    t_solo_head, _ = timed(lambda: detector.head_outputs(detector._solo_maps(encoding)), repeats, device)
     x0, y0, _, x1, y1, _ = config.point_range
     mask = torch.ones(1, 1, *maps.shape[2:], dtype=torch.bool, device=device)
     stack, t_warp = maps[:1][None], 0.0
@@ -100,7 +100,7 @@ def frame_row(detector: CooperativeDetector, rng: np.random.Generator, n: int, p
     fused, t_fuse = maps[:1], 0.0
     if detector.fusion is not None:
         t_fuse, fused = timed(lambda: detector.fusion(stack, mask), repeats, device)
-    t_head, (logits, residuals) = timed(lambda: detector._head(fused), repeats, device)
+    t_head, (logits, residuals) = timed(lambda: detector.head_outputs(fused), repeats, device)
     in_frame = (boxes[:, :2] - poses[0][:2, 3]) @ poses[0][:2, :2]
     planted = planted_logits(detector, logits[0], np.column_stack([in_frame, boxes[:, 2:]]))
     t_nms, detections = timed(lambda: decode_detections(planted, residuals[0], detector.anchors, config),

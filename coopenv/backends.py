@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -20,6 +19,7 @@ from coopenv.oracle import OracleDetector
 from perception.config import DetectorConfig, load_preset
 from perception.detector import CooperativeDetector
 from perception.head import Detections
+from perception.resolve import resolve_detector
 from perception.scene import Frame
 from perception.structures import Encoding, Request
 
@@ -112,10 +112,7 @@ class LearnedBackend(Backend):
         if any(kind in ("full", "sparse") for r in requests for kind in r.partners.values()):
             encoding.local = state.local.float()
             encoding.stages = None if state.stages is None else [s.float() for s in state.stages]
-            encoding.sent = encoding.received = encoding.local
-            if self.detector.compressor is not None:
-                encoding.sent = self.detector.compressor.encoder(encoding.local)
-                encoding.received = self.detector.compressor.decoder(encoding.sent)
+            encoding.sent, encoding.received = self.detector.transmit(encoding.local)
         return encoding
 
 
@@ -161,10 +158,4 @@ def make_backend(detector: str | CooperativeDetector | Backend, device: str | No
     if not isinstance(detector, str):
         raise ValueError(f"detector must be 'oracle', a shipped name, a checkpoint path or a CooperativeDetector, "
                          f"got {type(detector).__name__}")
-    path = Path(detector)
-    if path.suffix in (".pt", ".pth") or path.exists():
-        if not path.is_file():
-            raise FileNotFoundError(f"detector checkpoint {path} does not exist")
-        return LearnedBackend(CooperativeDetector.load(path, device=device), bytes_per_value, sparse_fraction)
-    return LearnedBackend(CooperativeDetector.from_pretrained(detector, device=device), bytes_per_value,
-                          sparse_fraction)
+    return LearnedBackend(resolve_detector(detector, device=device), bytes_per_value, sparse_fraction)

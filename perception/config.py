@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 __all__ = ["AnchorClass", "BackboneConfig", "DetectorConfig", "load_preset", "preset_names"]
@@ -131,6 +132,18 @@ class DetectorConfig:
         """(N,) bool: which of the (N, >= 2) boxes (or points) have their x, y inside the preset's range."""
         x0, y0, _, x1, y1, _ = self.point_range
         return (boxes[:, 0] >= x0) & (boxes[:, 0] <= x1) & (boxes[:, 1] >= y0) & (boxes[:, 1] <= y1)
+
+    def on_own_vehicle(self, xy):
+        """(N,) bool: which of the (N, >= 2) points (or boxes) have their x, y on the sensor vehicle's own
+        footprint ``own_vehicle`` (bounds included); none when it is None. Numpy arrays or torch tensors."""
+        if self.own_vehicle is None:
+            if not isinstance(xy, np.ndarray):
+                import torch  # tensors only: the config itself does not load torch
+
+                return torch.zeros(len(xy), dtype=torch.bool, device=xy.device)
+            return np.zeros(len(xy), dtype=bool)
+        x0, y0, x1, y1 = self.own_vehicle
+        return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
 
     @property
     def num_anchors_per_cell(self) -> int:

@@ -10,6 +10,14 @@ A receiver then asks each partner for one of:
 
 The fusion name picks the model: ``"none"`` and ``"late"`` (single-vehicle networks; late merges partners'
 boxes), ``"early"``, or any intermediate model of :mod:`perception.fusion`. Receivers are batched.
+
+The steps, in the order of this file: encode (:meth:`~CooperativeDetector.encode`, with
+:meth:`~CooperativeDetector.transmit` for the channel compressor) -> warp (partners' maps into each receiver's
+grid: :mod:`perception.stacking`) -> fuse (:meth:`~CooperativeDetector.fuse`) -> head
+(:meth:`~CooperativeDetector.head_outputs`) -> decode, then late fusion's box merge (:mod:`perception.merging`,
+which also holds early fusion's merged cloud). Training (:meth:`~CooperativeDetector.loss`,
+:meth:`~CooperativeDetector.loss_from_encoding`) runs the same path; checkpoint files are
+:mod:`perception.checkpoint`'s.
 """
 
 from __future__ import annotations
@@ -19,24 +27,30 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from perception.backbone import BEVBackbone, ChannelCompressor, ShrinkHeader
-from perception.boxes import nms
+from perception.checkpoint import (
+    check_compatible,
+    checkpoint_config,
+    checkpoint_header,
+    load_state,
+    read_checkpoint,
+    write_checkpoint,
+)
 from perception.config import DetectorConfig, load_preset
-from perception.fusion import FUSION_MODELS, build_fusion, fusion_names
-from perception.geometry import as_pose, relative, transform_boxes
+from perception.fusion.registry import build_fusion, fusion_class, fusion_names
+from perception.geometry import as_pose, relative
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
-from perception.io import atomic_write
 from perception.loss import detection_loss
+from perception.merging import in_view, merge_boxes, merged_cloud
 from perception.pillars import PillarEncoder
-from perception.structures import REQUEST_KINDS, SINGLE_VEHICLE_MODES, Encoding, Request, Sample
-from perception.warp import bev_affine, warp
-
-CHECKPOINT_FORMAT = "coopenv-detector/1"
+from perception.pretrained import pretrained_path
+from perception.stacking import fusion_stack, plan_slots
+from perception.structures import SINGLE_VEHICLE_MODES, Encoding, Request, Sample, check_request
 
 __all__ = ["CooperativeDetector"]
+
 
 class CooperativeDetector(nn.Module):
     """encode -> warp -> fuse -> head -> decode, on CPU or CUDA (``device``)."""
@@ -51,8 +65,8 @@ class CooperativeDetector(nn.Module):
         self.fusion_name = fusion
         self.fusion_options = dict(fusion_options)
         self.intermediate = fusion not in SINGLE_VEHICLE_MODES
-        model_cls = FUSION_MODELS.get(fusion)
-        self.fuses_stages = bool(getattr(model_cls, "fuses_stages", False))
+        model_cls = fusion_class(fusion) if self.intermediate else None
+        self.fuses_stages = self.intermediate and model_cls.fuses_stages
         c = self.config
 
         self.encoder = PillarEncoder(c)
@@ -60,9 +74,8 @@ class CooperativeDetector(nn.Module):
         channels = self.backbone.out_channels
         self.shrink = None
         stride = c.backbone.out_stride
-        if self.intermediate and getattr(model_cls, "uses_shrink_header", True) and c.shrink_channels:
-            self.shrink = ShrinkHeader(channels, c.shrink_channels, getattr(model_cls, "shrink_kernel", 1),
-                                       getattr(model_cls, "shrink_stride", 1))
+        if self.intermediate and not self.fuses_stages and model_cls.uses_shrink_header and c.shrink_channels:
+            self.shrink = ShrinkHeader(channels, c.shrink_channels, model_cls.shrink_kernel, model_cls.shrink_stride)
             channels, stride = c.shrink_channels, stride * self.shrink.stride
         rows, cols = c.grid_size
         if rows % stride or cols % stride:
@@ -93,7 +106,45 @@ class CooperativeDetector(nn.Module):
         """What :meth:`detect` asks every partner for when no request is given."""
         return {"none": None, "late": "boxes", "early": "points"}.get(self.fusion_name, "full")
 
-    # ------------------------------------------------------------------ encoding, once per vehicle
+    # ------------------------------------------------------------------ encode, once per vehicle
+    def encode(self, clouds: Sequence, poses, solo: bool = True) -> Encoding:
+        """Encode every vehicle's cloud ``(N, 4)`` in its own frame; ``poses`` ``(n, 4, 4)`` world_from_sensor.
+        With ``solo``, also each vehicle's own detections and confidence map."""
+        poses = as_pose(poses, "poses").reshape(-1, 4, 4)
+        tensors = self._clouds(clouds)
+        if len(tensors) != len(poses):
+            raise ValueError(f"got {len(tensors)} clouds but {len(poses)} poses")
+        encoding = Encoding(tensors, poses)
+        if not tensors:
+            return encoding
+        encoding.local, encoding.stages = self._local_maps(tensors)
+        encoding.sent, encoding.received = self.transmit(encoding.local)
+        if solo:
+            logits, residuals = self.head_outputs(self._solo_maps(encoding))
+            encoding.confidence = torch.sigmoid(logits.view(len(tensors), *self.feature_size, -1)).amax(-1)
+            encoding.solo = [in_view(self.config, d) for d in self._decode(logits, residuals)]
+        return encoding
+
+    def encode_stages(self, stages: Sequence[torch.Tensor], poses) -> Encoding:
+        """The encoding of vehicles whose backbone stage maps (per stage, (n, C, H, W)) are given, as a stage
+        cache stores them: the stages themselves for stage-fusing models, else the decoded (and shrunk) maps
+        and what they transmit. No clouds, no solo detections."""
+        encoding = Encoding([], as_pose(poses, "poses").reshape(-1, 4, 4))
+        if self.fuses_stages:
+            encoding.stages = list(stages)
+        else:
+            encoding.local = self._head_input(stages)
+            encoding.sent, encoding.received = self.transmit(encoding.local)
+        return encoding
+
+    def transmit(self, local: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(sent, received) of vehicles' maps ``local``: the channel compressor's encoding, as transmitted,
+        and its decoding, as a receiver fuses it; both ``local`` itself without a compressor."""
+        if self.compressor is None:
+            return local, local
+        sent = self.compressor.encoder(local)
+        return sent, self.compressor.decoder(sent)
+
     def _clouds(self, clouds: Sequence) -> list[torch.Tensor]:
         out = []
         for k, cloud in enumerate(clouds):
@@ -106,38 +157,30 @@ class CooperativeDetector(nn.Module):
             out.append(tensor)
         return out
 
-    def _maps(self, clouds: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
-        """Per cloud: the map the head or fusion takes (after the shrink header) and the stage maps."""
+    def _local_maps(self, clouds: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """Per cloud: the map the head or fusion takes (after the shrink header) and, for stage-fusing models,
+        the stage maps."""
         stages = self.backbone.stages(self.encoder(clouds))
         if self.fuses_stages:
             return self.backbone.decode(stages), stages
-        maps = self.backbone.decode(stages)
-        return (self.shrink(maps) if self.shrink is not None else maps), None
+        return self._head_input(stages), None
 
-    def encode(self, clouds: Sequence, poses, solo: bool = True) -> Encoding:
-        """Encode every vehicle's cloud ``(N, 4)`` in its own frame; ``poses`` ``(n, 4, 4)`` world_from_sensor.
-        With ``solo``, also each vehicle's own detections and confidence map."""
-        poses = as_pose(poses, "poses").reshape(-1, 4, 4)
-        tensors = self._clouds(clouds)
-        if len(tensors) != len(poses):
-            raise ValueError(f"got {len(tensors)} clouds but {len(poses)} poses")
-        encoding = Encoding(tensors, poses)
-        if not tensors:
-            return encoding
-        if self.fusion_name == "early":
-            encoding.local, _ = self._maps(tensors)
-        else:
-            encoding.local, encoding.stages = self._maps(tensors)
-        encoding.sent = encoding.received = encoding.local
-        if self.compressor is not None:
-            encoding.sent = self.compressor.encoder(encoding.local)
-            encoding.received = self.compressor.decoder(encoding.sent)
-        if solo:
-            logits, residuals = self._head(self._solo_maps(encoding))
-            encoding.confidence = torch.sigmoid(logits.view(len(tensors), *self.feature_size, -1)).amax(-1)
-            encoding.solo = [self._in_view(decode_detections(logits[k], residuals[k], self.anchors, self.config))
-                             for k in range(len(tensors))]
-        return encoding
+    def _head_input(self, stages: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The backbone's stage maps decoded to one map, through the shrink header if there is one."""
+        maps = self.backbone.decode(stages)
+        return self.shrink(maps) if self.shrink is not None else maps
+
+    # ------------------------------------------------------------------ fuse
+    def fuse(self, encoding: Encoding, requests: Sequence[Request], speeds=None) -> torch.Tensor:
+        """(B, C, H, W) fused maps, one per request, from the receivers' own maps and the partners' full or
+        sparse maps warped into each receiver's grid (every stage, then decoded, for stage-fusing models).
+        ``speeds`` (n,) m/s become the fusion priors. Requests are not checked here (:meth:`detect_batch`
+        does)."""
+        plan = plan_slots(self.config, encoding, requests, speeds, self.device)
+        if self.fuses_stages:
+            return self.backbone.decode([fusion(*fusion_stack(plan, s, s), plan.priors)
+                                         for s, fusion in zip(encoding.stages, self.stage_fusions, strict=True)])
+        return self.fusion(*fusion_stack(plan, encoding.local, encoding.received), plan.priors)
 
     def _solo_maps(self, encoding: Encoding) -> torch.Tensor:
         """Each vehicle's map fused with nobody else's: what it detects on its own."""
@@ -151,126 +194,35 @@ class CooperativeDetector(nn.Module):
         ones = torch.ones(n, 1, *encoding.local.shape[2:], dtype=torch.bool, device=self.device)
         return self.fusion(encoding.local[:, None], ones, None)
 
-    def _head(self, maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # ------------------------------------------------------------------ head and decode
+    def head_outputs(self, maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The head on (B, C, H, W) maps: per map, class logits (A, classes) and box residuals (A, 7) over the
+        flattened anchors."""
         return AnchorHead.flatten(*self.head(maps))
 
-    # ------------------------------------------------------------------ fusion for a batch of receivers
-    def _check(self, request: Request, n: int) -> None:
-        if not 0 <= request.receiver < n:
-            raise ValueError(f"receiver {request.receiver} is not one of the frame's {n} vehicles")
-        for partner, kind in request.partners.items():
-            if kind not in REQUEST_KINDS:
-                raise ValueError(f"request kind {kind!r} for partner {partner}; choose from {REQUEST_KINDS}")
-            if not 0 <= partner < n or partner == request.receiver:
-                raise ValueError(f"partner {partner} is not another of the frame's {n} vehicles")
-            if kind in ("full", "sparse") and not self.intermediate:
-                raise ValueError(f"a {self.fusion_name!r} detector cannot fuse {kind!r} feature maps; it takes "
-                                 f"'boxes'{' or points' if self.fusion_name == 'early' else ''}")
-            if kind == "points" and self.fusion_name != "early":
-                raise ValueError(f"only an 'early' detector takes 'points', this one is {self.fusion_name!r}")
-        if not 0 < request.sparse_fraction <= 1:
-            raise ValueError(f"sparse_fraction must be in (0, 1], got {request.sparse_fraction}")
-        slots = 1 + sum(kind in ("full", "sparse") for kind in request.partners.values())
-        if slots > self.config.max_cav:
-            raise ValueError(f"{slots} vehicles exceed max_cav = {self.config.max_cav}")
-
-    def _sparse_mask(self, confidence: torch.Tensor, fraction: float) -> torch.Tensor:
-        """(H, W) mask of the ``fraction`` of cells where the sender's own confidence is highest."""
-        flat = confidence.flatten()
-        k = max(1, int(round(fraction * flat.numel())))
-        mask = torch.zeros_like(flat, dtype=torch.bool)
-        mask[torch.topk(flat, k).indices] = True
-        return mask.view_as(confidence)
-
-    def _fused(self, encoding: Encoding, requests: Sequence[Request],
-               speeds: np.ndarray | None = None) -> torch.Tensor:
-        """(B, C, H, W) fused maps, one per request, from the receivers' own maps and the partners'
-        full or sparse maps warped into each receiver's grid."""
-        slots = [[(r.receiver, None)] + [(p, k) for p, k in r.partners.items() if k in ("full", "sparse")]
-                 for r in requests]
-        depth = max(len(s) for s in slots)
-        senders = [(b, k, sender, kind) for b, s in enumerate(slots) for k, (sender, kind) in enumerate(s) if k]
-        x_min, y_min, _, x_max, y_max, _ = self.config.point_range
-        if senders:
-            transforms = np.stack([relative(encoding.poses[requests[b].receiver], encoding.poses[sender])
-                                   for b, _, sender, _ in senders])
-            theta = bev_affine(transforms, (x_min, y_min, x_max, y_max))
-            sender_index = torch.tensor([s for _, _, s, _ in senders], device=self.device)
-            sparse = [(i, requests[b].sparse_fraction) for i, (b, _, _, kind) in enumerate(senders)
-                      if kind == "sparse"]
-        priors = None
-        if speeds is not None:
-            priors = torch.zeros(len(requests), depth, 3, device=self.device)
-            for b, s in enumerate(slots):
-                priors[b, :len(s), 0] = torch.as_tensor([float(speeds[v]) for v, _ in s])
-
-        def fuse_level(own: torch.Tensor, received: torch.Tensor, fusion: nn.Module) -> torch.Tensor:
-            b, (c, h, w) = len(requests), own.shape[1:]
-            stack = own.new_zeros(b, depth, c, h, w)
-            mask = torch.zeros(b, depth, h, w, dtype=torch.bool, device=own.device)
-            receivers = torch.tensor([r.receiver for r in requests], device=own.device)
-            stack[:, 0] = own[receivers]
-            mask[:, 0] = True
-            if senders:
-                maps = received[sender_index]
-                sent_mask = None
-                if sparse:
-                    sent_mask = torch.ones(len(senders), h, w, dtype=torch.bool, device=own.device)
-                    for i, fraction in sparse:
-                        cell_mask = self._sparse_mask(encoding.confidence[senders[i][2]], fraction)
-                        sent_mask[i] = _resize_mask(cell_mask, (h, w))
-                    maps = maps * sent_mask[:, None].to(maps.dtype)
-                warped, valid = warp(maps, theta, sent_mask)
-                rows = torch.tensor([b for b, _, _, _ in senders], device=own.device)
-                cols = torch.tensor([k for _, k, _, _ in senders], device=own.device)
-                stack[rows, cols] = warped * valid[:, None].to(warped.dtype)
-                mask[rows, cols] = valid
-            return fusion(stack, mask, priors)
-
-        if senders and sparse and encoding.confidence is None:
-            raise ValueError("sparse requests need an encoding made with solo=True (the partners' confidence)")
-        if self.fuses_stages:
-            fused = [fuse_level(s, s, f) for s, f in zip(encoding.stages, self.stage_fusions, strict=True)]
-            return self.backbone.decode(fused)
-        return fuse_level(encoding.local, encoding.received, self.fusion)
+    def _decode(self, logits: torch.Tensor, residuals: torch.Tensor) -> list[Detections]:
+        return [decode_detections(logits[k], residuals[k], self.anchors, self.config) for k in range(len(logits))]
 
     # ------------------------------------------------------------------ detection
     @torch.no_grad()
     def detect_batch(self, encoding: Encoding, requests: Sequence[Request], speeds=None) -> list[Detections]:
         """Detections for every request, in each receiver's frame. Receivers are fused in one batch."""
-        n = len(encoding)
         for request in requests:
-            self._check(request, n)
+            check_request(request, len(encoding), self.fusion_name, self.config.max_cav)
         if not requests:
             return []
         if not encoding.solo:
             raise ValueError("detect needs an encoding made with solo=True")
-        own: list[Detections]
+        own = [encoding.solo[r.receiver] for r in requests]
         if self.intermediate:
-            needs_fusion = [k for k, r in enumerate(requests) if any(v in ("full", "sparse")
-                                                                     for v in r.partners.values())]
-            own = [encoding.solo[r.receiver] for r in requests]
-            if needs_fusion:
-                logits, residuals = self._head(self._fused(encoding, [requests[k] for k in needs_fusion], speeds))
-                for row, k in enumerate(needs_fusion):
-                    own[k] = decode_detections(logits[row], residuals[row], self.anchors, self.config)
+            fused = [k for k, r in enumerate(requests) if any(v in ("full", "sparse") for v in r.partners.values())]
+            if fused:
+                maps = self.fuse(encoding, [requests[k] for k in fused], speeds)
+                for k, detections in zip(fused, self._decode(*self.head_outputs(maps)), strict=True):
+                    own[k] = detections
         elif self.fusion_name == "early":
             own = self._early(encoding, requests)
-        else:
-            own = [encoding.solo[r.receiver] for r in requests]
-        return [self._in_view(self._merge_boxes(encoding, r, d)) for r, d in zip(requests, own, strict=True)]
-
-    def _in_view(self, detections: Detections) -> Detections:
-        """What a receiver reports: boxes centred inside its range and not on its own footprint (partners'
-        maps and boxes show the receiver itself, which it never detects)."""
-        b = detections.boxes
-        keep = self.config.in_range(b)
-        if self.config.own_vehicle is not None:
-            ox0, oy0, ox1, oy1 = self.config.own_vehicle
-            keep &= ~((b[:, 0] >= ox0) & (b[:, 0] <= ox1) & (b[:, 1] >= oy0) & (b[:, 1] <= oy1))
-        if keep.all():
-            return detections
-        return Detections(b[keep], detections.scores[keep], detections.labels[keep])
+        return [in_view(self.config, self._late(encoding, r, d)) for r, d in zip(requests, own, strict=True)]
 
     def detect(self, encoding: Encoding, receiver: int, partners: Mapping[int, str] | None = None,
                sparse_fraction: float = 0.1, speeds=None) -> Detections:
@@ -282,47 +234,19 @@ class CooperativeDetector(nn.Module):
         return self.detect_batch(encoding, [Request(receiver, dict(partners), sparse_fraction)], speeds)[0]
 
     def _early(self, encoding: Encoding, requests: Sequence[Request]) -> list[Detections]:
-        merged = [self._merged_cloud(encoding.clouds, encoding.poses, r.receiver,
-                                     [p for p, k in r.partners.items() if k == "points"]) for r in requests]
+        """Early fusion: each receiver's detections on its cloud merged with the partners' it asked for."""
+        merged = [merged_cloud(self.config, encoding.clouds, encoding.poses, r.receiver,
+                               [p for p, k in r.partners.items() if k == "points"]) for r in requests]
         if all(len(m) == len(encoding.clouds[r.receiver]) for m, r in zip(merged, requests, strict=True)):
             return [encoding.solo[r.receiver] for r in requests]
-        maps, _ = self._maps(merged)
-        logits, residuals = self._head(maps)
-        return [decode_detections(logits[k], residuals[k], self.anchors, self.config) for k in range(len(merged))]
+        maps, _ = self._local_maps(merged)
+        return self._decode(*self.head_outputs(maps))
 
-    def _merged_cloud(self, clouds: Sequence[torch.Tensor], poses: np.ndarray, receiver: int,
-                      partners: Sequence[int]) -> torch.Tensor:
-        """The receiver's cloud plus its partners' (each without its own vehicle's points) in its frame."""
-        parts = [clouds[receiver]]
-        for p in partners:
-            cloud = clouds[p]
-            if self.config.own_vehicle is not None:
-                x0, y0, x1, y1 = self.config.own_vehicle
-                own = (cloud[:, 0] >= x0) & (cloud[:, 0] <= x1) & (cloud[:, 1] >= y0) & (cloud[:, 1] <= y1)
-                cloud = cloud[~own]
-            transform = torch.as_tensor(relative(poses[receiver], poses[p]), dtype=torch.float32,
-                                        device=cloud.device)
-            moved = cloud.clone()
-            moved[:, :3] = cloud[:, :3] @ transform[:3, :3].T + transform[:3, 3]
-            parts.append(moved)
-        return torch.cat(parts)
-
-    def _merge_boxes(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
-        """Late fusion: the partners' own boxes asked for, moved into the receiver's frame (those in its view),
-        merged by NMS."""
-        partners = [p for p, k in request.partners.items() if k == "boxes"]
-        if not partners:
-            return own
-        parts = [own]
-        for p in partners:
-            receiver_from_partner = relative(encoding.poses[request.receiver], encoding.poses[p])
-            moved = transform_boxes(encoding.solo[p].boxes, receiver_from_partner)
-            parts.append(self._in_view(Detections(moved, encoding.solo[p].scores, encoding.solo[p].labels)))
-        boxes = np.concatenate([d.boxes for d in parts])
-        scores = np.concatenate([d.scores for d in parts])
-        labels = np.concatenate([d.labels for d in parts])
-        keep = nms(boxes, scores, self.config.nms_threshold, labels=labels)[:self.config.max_detections]
-        return Detections(boxes[keep], scores[keep], labels[keep])
+    def _late(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
+        """Late fusion: ``own`` merged with the solo detections of the partners asked for their boxes."""
+        return merge_boxes(self.config, own, [(encoding.solo[p], relative(encoding.poses[request.receiver],
+                                                                          encoding.poses[p]))
+                                              for p, k in request.partners.items() if k == "boxes"])
 
     # ------------------------------------------------------------------ training
     def loss(self, samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
@@ -339,7 +263,8 @@ class CooperativeDetector(nn.Module):
             if len(sample_clouds) != len(sample_poses):
                 raise ValueError(f"a sample has {len(sample_clouds)} clouds but {len(sample_poses)} poses")
             if self.fusion_name == "early":
-                sample_clouds = [self._merged_cloud(sample_clouds, sample_poses, 0, range(1, len(sample_clouds)))]
+                sample_clouds = [merged_cloud(self.config, sample_clouds, sample_poses, 0,
+                                              range(1, len(sample_clouds)))]
                 sample_poses = sample_poses[:1]
             elif not self.intermediate:
                 sample_clouds, sample_poses = sample_clouds[:1], sample_poses[:1]
@@ -347,12 +272,17 @@ class CooperativeDetector(nn.Module):
             requests.append(Request(base, {base + k: "full" for k in range(1, len(sample_clouds))}))
             clouds += sample_clouds
             poses.append(sample_poses)
-        encoding = self.encode(clouds, np.concatenate(poses), solo=False)
+        return self.loss_from_encoding(self.encode(clouds, np.concatenate(poses), solo=False), requests, samples)
+
+    def loss_from_encoding(self, encoding: Encoding, requests: Sequence[Request],
+                           samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
+        """Training loss of ``encoding``'s receivers, one per request and sample, against each sample's ground
+        truth: the receiver's map fused with its partners' full maps (intermediate) or its own map alone."""
         if self.intermediate:
-            maps = self._fused(encoding, requests)
+            maps = self.fuse(encoding, requests)
         else:
             maps = encoding.local[[r.receiver for r in requests]]
-        logits, residuals = self._head(maps)
+        logits, residuals = self.head_outputs(maps)
         labels, deltas = zip(*(assign_targets(self.anchors, torch.as_tensor(np.asarray(s.gt_boxes, np.float32),
                                                                             device=self.device).reshape(-1, 7),
                                               torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
@@ -378,99 +308,38 @@ class CooperativeDetector(nn.Module):
                 m.momentum = momentum
             self.eval()
 
-    # ------------------------------------------------------------------ checkpoints
+    # ------------------------------------------------------------------ checkpoints (perception.checkpoint)
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
     def describe(self) -> dict:
         """What a checkpoint records of this detector besides its weights."""
-        return {"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "fusion": self.fusion_name,
-                "fusion_options": dict(self.fusion_options)}
+        return checkpoint_header(self.config, self.fusion_name, self.fusion_options)
 
     def save(self, path: str | Path, **extra) -> None:
         """Write weights, preset and fusion name to ``path`` atomically (temp file, then rename)."""
-        path = Path(path)
-        payload = {**self.describe(), "state_dict": self.state_dict(), "extra": extra}
-        atomic_write(path, lambda handle: torch.save(payload, handle))
+        write_checkpoint(path, {**self.describe(), "state_dict": self.state_dict(), "extra": extra})
 
     @classmethod
     def from_pretrained(cls, name: str, device: str | None = None) -> CooperativeDetector:
         """A shipped detector by name (``perception.pretrained_names()`` lists them, e.g. ``"lite-sada"``),
-        its checksum verified."""
-        from perception.pretrained import load_pretrained
-
-        return load_pretrained(name, device=device)
+        its checksum verified, in eval mode."""
+        return cls.load(pretrained_path(name), device=device).eval()
 
     @classmethod
     def load(cls, path: str | Path, device: str | None = None) -> CooperativeDetector:
         """A detector rebuilt from a checkpoint's preset and fusion name, with its weights."""
-        checkpoint = _read_checkpoint(path)
-        try:
-            config = DetectorConfig.from_dict(checkpoint["config"])
-        except ValueError as error:
-            raise ValueError(f"{path}: {error}") from error
-        detector = cls(config, checkpoint["fusion"], device=device, **checkpoint.get("fusion_options", {}))
-        detector._load_state(checkpoint, path)
+        checkpoint = read_checkpoint(path)
+        detector = cls(checkpoint_config(checkpoint, path), checkpoint["fusion"], device=device,
+                       **checkpoint.get("fusion_options", {}))
+        load_state(detector, checkpoint, path)
         return detector
 
     def load_weights(self, path: str | Path) -> dict:
         """Load a checkpoint into this detector; fails, naming the part, if it was saved for another preset
         or fusion model. Returns the checkpoint's ``extra`` entries."""
-        checkpoint = _read_checkpoint(path)
-        mismatches = _differences(checkpoint["config"], self.config.to_dict())
-        if checkpoint["fusion"] != self.fusion_name:
-            mismatches.insert(0, f"fusion {checkpoint['fusion']!r} vs {self.fusion_name!r}")
-        if checkpoint.get("fusion_options", {}) != self.fusion_options:
-            mismatches.append(f"fusion options {checkpoint.get('fusion_options')} vs {self.fusion_options}")
-        if mismatches:
-            raise ValueError(f"{path} was saved for preset {checkpoint['config'].get('name')!r}, fusion "
-                             f"{checkpoint['fusion']!r}; this detector differs in: " + "; ".join(mismatches))
-        self._load_state(checkpoint, path)
+        checkpoint = read_checkpoint(path)
+        check_compatible(checkpoint, self.config, self.fusion_name, self.fusion_options, path)
+        load_state(self, checkpoint, path)
         return checkpoint.get("extra", {})
 
-    def _load_state(self, checkpoint: dict, path) -> None:
-        try:
-            self.load_state_dict(checkpoint["state_dict"])
-        except RuntimeError as error:
-            raise ValueError(f"{path}: weights do not fit this detector: {error}") from error
-
-
-def _resize_mask(mask: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """A cell mask at another resolution: a coarser cell is sent if any of its finer cells is."""
-    if tuple(mask.shape) == tuple(size):
-        return mask
-    return F.adaptive_max_pool2d(mask[None, None].float(), size)[0, 0] > 0
-
-
-
-def _read_checkpoint(path: str | Path) -> dict:
-    """A checkpoint's contents, read without unpickling arbitrary objects."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as error:  # torch raises many kinds for a corrupt or foreign file
-        raise ValueError(f"{path}: not a readable detector checkpoint ({error})") from error
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a coopenv detector checkpoint (format {CHECKPOINT_FORMAT!r} expected)")
-    for key in ("config", "fusion", "state_dict"):
-        if key not in checkpoint:
-            raise ValueError(f"{path}: checkpoint lacks {key!r}")
-    return checkpoint
-
-
-def _differences(saved, current, prefix: str = "") -> list[str]:
-    """Human-readable differences between two nested config mappings."""
-    if isinstance(saved, dict) and isinstance(current, dict):
-        out = []
-        for key in sorted(set(saved) | set(current)):
-            if key == "name":
-                continue
-            out += _differences(saved.get(key), current.get(key), f"{prefix}{key}.")
-        return out
-    if isinstance(saved, (list, tuple)) and isinstance(current, (list, tuple)) and len(saved) == len(current):
-        if all(isinstance(a, dict) for a in saved):
-            return [d for k, (a, b) in enumerate(zip(saved, current, strict=True))
-                    for d in _differences(a, b, f"{prefix}{k}.")]
-        saved, current = list(saved), list(current)
-    return [] if saved == current else [f"{prefix.rstrip('.')} {saved} vs {current}"]

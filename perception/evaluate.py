@@ -30,6 +30,8 @@ import torch
 from perception.datasets.common import EpisodeSequence
 from perception.detector import CooperativeDetector
 from perception.metrics import APEvaluator
+from perception.pretrained import pretrained_names
+from perception.resolve import resolve_detector
 from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
 from perception.structures import Request
 
@@ -115,17 +117,8 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     }
 
 
-def load_detector(name_or_path: str, device: str | None = None) -> CooperativeDetector:
-    """A checkpoint file, or a shipped detector by name (``perception.pretrained_names()``)."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return CooperativeDetector.load(path, device=device)
-    from perception.pretrained import pretrained_names
-
-    if name_or_path in pretrained_names():
-        return CooperativeDetector.from_pretrained(name_or_path, device=device)
-    raise FileNotFoundError(f"{name_or_path} is neither a checkpoint file nor a shipped detector "
-                            f"({', '.join(pretrained_names())})")
+# A checkpoint file, or a shipped detector by name: the one resolution the package has.
+load_detector = resolve_detector
 
 
 def _percent(value) -> str:
@@ -190,8 +183,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     names = list(args.checkpoint)
     if args.all_pretrained:
-        from perception.pretrained import pretrained_names
-
         names += [n for n in pretrained_names() if n not in names]
     if not names:
         parser.error("give --checkpoint or --all-pretrained")

@@ -270,9 +270,7 @@ def _without_own_vehicle(points: np.ndarray, config: DetectorConfig) -> np.ndarr
     """The cloud without the sensor vehicle's own footprint (dropped before augmentation turns it)."""
     if config.own_vehicle is None:
         return points
-    x0, y0, x1, y1 = config.own_vehicle
-    own = (points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)
-    return points[~own]
+    return points[~config.on_own_vehicle(points)]
 
 
 def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, visibility: str = "group",

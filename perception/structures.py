@@ -11,7 +11,7 @@ import torch
 
 from perception.head import Detections
 
-__all__ = ["Encoding", "Request", "Sample", "REQUEST_KINDS", "SINGLE_VEHICLE_MODES"]
+__all__ = ["Encoding", "Request", "Sample", "REQUEST_KINDS", "SINGLE_VEHICLE_MODES", "check_request"]
 
 SINGLE_VEHICLE_MODES = ("none", "late", "early")
 REQUEST_KINDS = ("boxes", "sparse", "full", "points")
@@ -24,6 +24,30 @@ class Request:
     receiver: int
     partners: Mapping[int, str] = field(default_factory=dict)
     sparse_fraction: float = 0.1
+
+
+def check_request(request: Request, n: int, fusion: str, max_cav: int) -> None:
+    """``ValueError`` unless ``request`` is one a ``fusion`` detector can serve in a frame of ``n`` vehicles:
+    a receiver and distinct partners among them, kinds that the fusion mode takes, a sparse fraction in
+    (0, 1], and at most ``max_cav`` vehicles whose maps are fused."""
+    intermediate = fusion not in SINGLE_VEHICLE_MODES
+    if not 0 <= request.receiver < n:
+        raise ValueError(f"receiver {request.receiver} is not one of the frame's {n} vehicles")
+    for partner, kind in request.partners.items():
+        if kind not in REQUEST_KINDS:
+            raise ValueError(f"request kind {kind!r} for partner {partner}; choose from {REQUEST_KINDS}")
+        if not 0 <= partner < n or partner == request.receiver:
+            raise ValueError(f"partner {partner} is not another of the frame's {n} vehicles")
+        if kind in ("full", "sparse") and not intermediate:
+            raise ValueError(f"a {fusion!r} detector cannot fuse {kind!r} feature maps; it takes "
+                             f"'boxes'{' or points' if fusion == 'early' else ''}")
+        if kind == "points" and fusion != "early":
+            raise ValueError(f"only an 'early' detector takes 'points', this one is {fusion!r}")
+    if not 0 < request.sparse_fraction <= 1:
+        raise ValueError(f"sparse_fraction must be in (0, 1], got {request.sparse_fraction}")
+    slots = 1 + sum(kind in ("full", "sparse") for kind in request.partners.values())
+    if slots > max_cav:
+        raise ValueError(f"{slots} vehicles exceed max_cav = {max_cav}")
 
 
 @dataclass

@@ -42,9 +42,7 @@ from torch import nn
 
 from perception.config import load_preset
 from perception.detector import CooperativeDetector
-from perception.head import assign_targets
 from perception.io import atomic_write
-from perception.loss import detection_loss
 from perception.samples import (
     Augmentation,
     CachedSample,
@@ -53,7 +51,7 @@ from perception.samples import (
     StageCache,
     open_frames,
 )
-from perception.structures import SINGLE_VEHICLE_MODES, Encoding, Request
+from perception.structures import SINGLE_VEHICLE_MODES, Request
 
 __all__ = ["TrainSettings", "Trainer", "loss_from_stages", "load_matching_weights", "backbone_fingerprint",
            "validation_score", "main"]
@@ -173,7 +171,8 @@ def frozen_modules(detector: CooperativeDetector) -> list[nn.Module]:
 
 def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample]) -> dict[str, torch.Tensor]:
     """:meth:`CooperativeDetector.loss` for samples whose backbone stage maps are cached: the same decoding,
-    shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps."""
+    shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps
+    (:meth:`CooperativeDetector.encode_stages`, then :meth:`CooperativeDetector.loss_from_encoding`)."""
     if not samples:
         raise ValueError("loss_from_stages needs at least one sample")
     device = detector.device
@@ -183,25 +182,7 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
     poses = np.concatenate([s.poses[:m] for s, m in zip(samples, members, strict=True)])
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
-    encoding = Encoding([], poses)
-    if detector.fuses_stages:
-        encoding.stages = stages
-    else:
-        maps = detector.backbone.decode(stages)
-        encoding.local = detector.shrink(maps) if detector.shrink is not None else maps
-        encoding.received = encoding.local
-        if detector.compressor is not None:
-            encoding.received = detector.compressor.decoder(detector.compressor.encoder(encoding.local))
-    if detector.intermediate:
-        fused = detector._fused(encoding, requests)
-    else:
-        fused = encoding.local[starts]
-    logits, residuals = detector._head(fused)
-    targets = [assign_targets(detector.anchors, torch.as_tensor(s.gt_boxes, dtype=torch.float32,
-                                                                device=device).reshape(-1, 7),
-                              torch.as_tensor(s.gt_labels, dtype=torch.long, device=device).reshape(-1))
-               for s in samples]
-    return detection_loss(logits, residuals, torch.stack([t[0] for t in targets]), torch.stack([t[1] for t in targets]))
+    return detector.loss_from_encoding(detector.encode_stages(stages, poses), requests, samples)
 
 
 def _atomic_torch_save(payload: dict, path: Path) -> None:

@@ -7,15 +7,15 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
 
-from perception.fusion import register
+from perception.fusion.base import FusionModel
+from perception.fusion.registry import register
 
 __all__ = ["AttentionFusion"]
 
 
 @register("att")
-class AttentionFusion(nn.Module):
+class AttentionFusion(FusionModel):
     """softmax over valid vehicles j of <x_ego, x_j> / sqrt(C), times x_j; cells no vehicle covers are 0."""
 
     uses_shrink_header = False

@@ -4,10 +4,10 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from perception.fusion import register
 from perception.fusion._conv3d import SingleOutputConv3d
+from perception.fusion.base import FusionModel
+from perception.fusion.registry import register
 
 __all__ = ["Channel3DFusion", "pad_slots"]
 
@@ -25,10 +25,8 @@ def pad_slots(features: torch.Tensor, mask: torch.Tensor, max_cav: int) -> torch
 
 
 @register("c3d")
-class Channel3DFusion(nn.Module):
+class Channel3DFusion(FusionModel):
     """Conv3d(max_cav -> 1, kernel k, padding k // 2) + ReLU; ``kernel_size`` 3 (paper) or 1 (ablation)."""
-
-    uses_shrink_header = True
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()

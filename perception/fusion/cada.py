@@ -6,19 +6,18 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from perception.fusion import register
 from perception.fusion._conv3d import SingleOutputConv3d
+from perception.fusion.base import FusionModel
 from perception.fusion.c3d import pad_slots
+from perception.fusion.registry import register
 
 __all__ = ["ChannelAdaFusion"]
 
 
 @register("cada")
-class ChannelAdaFusion(nn.Module):
+class ChannelAdaFusion(FusionModel):
     """Linear(2M -> M) -> Sigmoid -> Linear(M -> M) -> ReLU on [avg, max] (the order of the public code; the
     paper's text has ReLU before Sigmoid), then Conv3d(M -> 1, kernel 1) + ReLU; M = max_cav."""
-
-    uses_shrink_header = True
 
     def __init__(self, channels: int, max_cav: int):
         super().__init__()

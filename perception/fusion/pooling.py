@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from perception.fusion import register
+from perception.fusion.base import FusionModel
+from perception.fusion.registry import register
 
 __all__ = ["MaxFusion", "AvgFusion", "masked_max", "masked_mean"]
 
@@ -24,10 +24,8 @@ def masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 @register("max")
-class MaxFusion(nn.Module):
+class MaxFusion(FusionModel):
     """F-Cooper: the element-wise maximum over vehicles."""
-
-    uses_shrink_header = True
 
     def __init__(self, channels: int, max_cav: int):
         super().__init__()
@@ -37,10 +35,8 @@ class MaxFusion(nn.Module):
 
 
 @register("avg")
-class AvgFusion(nn.Module):
+class AvgFusion(FusionModel):
     """AvgFusion: the mean at the overlaps (where summation would weight overlaps more)."""
-
-    uses_shrink_header = True
 
     def __init__(self, channels: int, max_cav: int):
         super().__init__()

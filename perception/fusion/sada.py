@@ -4,20 +4,18 @@ channels of a Conv3d that learns, per cell and feature, how to combine them (55 
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from perception.fusion import register
 from perception.fusion._conv3d import SingleOutputConv3d
+from perception.fusion.base import FusionModel
 from perception.fusion.pooling import masked_max, masked_mean
+from perception.fusion.registry import register
 
 __all__ = ["SpatialAdaFusion"]
 
 
 @register("sada")
-class SpatialAdaFusion(nn.Module):
+class SpatialAdaFusion(FusionModel):
     """Conv3d(2 -> 1, kernel k over C, H, W) + ReLU on [max, mean]; ``kernel_size`` 3 (paper) or 1 (ablation)."""
-
-    uses_shrink_header = True
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()

@@ -21,15 +21,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from perception.fusion import register
 from perception.fusion._convgru import ConvGRUCell
 from perception.fusion._inputs import check_fusion_inputs
+from perception.fusion.base import FusionModel
+from perception.fusion.registry import register
 
 __all__ = ["V2VNetFusion"]
 
 
 @register("v2vnet")
-class V2VNetFusion(nn.Module):
+class V2VNetFusion(FusionModel):
     """V2VNet fusion; defaults are OpenCOOD's point_pillar_v2vnet.yaml (2 rounds, 3x3 kernels, mean)."""
 
     # OpenCOOD's shrink header for V2VNet: Conv3x3(384 -> 256, stride 2, padding 1) + ReLU + Conv3x3 + ReLU,
@@ -37,7 +38,6 @@ class V2VNetFusion(nn.Module):
     uses_shrink_header = True
     shrink_kernel = 3
     shrink_stride = 2
-    fuses_stages = False
 
     def __init__(self, channels: int, max_cav: int, num_iterations: int = 2, kernel_size: int = 3,
                  aggregation: str = "avg", gru_hidden: str = "state"):

@@ -25,10 +25,11 @@ import math
 import torch
 from torch import nn
 
-from perception.fusion import register
 from perception.fusion._agent_attention import HeterogeneousAgentAttention
 from perception.fusion._inputs import check_fusion_inputs
 from perception.fusion._window_attention import PyramidWindowAttention
+from perception.fusion.base import FusionModel
+from perception.fusion.registry import register
 
 __all__ = ["V2XViTFusion", "DelayEncoding"]
 
@@ -82,7 +83,7 @@ class EncoderLayer(nn.Module):
 
 
 @register("v2xvit")
-class V2XViTFusion(nn.Module):
+class V2XViTFusion(FusionModel):
     """V2X-ViT fusion; defaults are OpenCOOD's point_pillar_v2xvit.yaml (at 256 channels: agent attention
     8 heads x 32, windows 4 / 8 / 16 with 16 / 8 / 4 heads of 16 / 32 / 64, FFN 256, dropout 0.3).
 
@@ -94,7 +95,6 @@ class V2XViTFusion(nn.Module):
     uses_shrink_header = True
     shrink_kernel = 3
     shrink_stride = 2
-    fuses_stages = False
 
     def __init__(self, channels: int, max_cav: int, depth: int = 3, agent_heads: int = 8,
                  agent_dim_head: int | None = None, window_heads: tuple[int, ...] = (16, 8, 4),

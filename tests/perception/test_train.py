@@ -8,7 +8,7 @@ import yaml
 from perception.detector import CooperativeDetector
 from perception.samples import CachedStageDataset, CooperativeDataset, StageCache, open_frames
 from perception.train import Trainer, TrainSettings, epoch_order, loss_from_stages, multistep_lr
-from tests.test_samples import TINY, synthetic_frame, write_recording
+from tests.perception.test_samples import TINY, synthetic_frame, write_recording
 
 
 @pytest.fixture(scope="module")

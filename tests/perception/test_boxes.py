@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from perception.boxes import axis_aligned_bev_iou, bev_corners, bev_iou, box_corners, iou_3d, nms
-from tests import shapely_reference as ref
+from tests.perception import shapely_reference as ref
 
 
 def random_boxes(rng, n, spread=4.0):

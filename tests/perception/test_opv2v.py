@@ -289,7 +289,7 @@ def test_package_exports_the_readers():
 
 
 def test_readers_benchmark_runs_small():
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "readers.py"
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "readers.py"
     arguments = ["--frames", "2", "--repeats", "1", "--points", "500", "--codd-points", "500", "--ascii"]
     result = subprocess.run([sys.executable, str(script), *arguments], capture_output=True, text=True, timeout=300,
                             check=True)

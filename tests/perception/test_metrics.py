@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from perception.metrics import APEvaluator, FrameQuality, format_ap_table, frame_quality, voc_ap
-from tests import shapely_reference as ref
+from tests.perception import shapely_reference as ref
 
 
 def car(x, y=0.0, yaw=0.0):

@@ -6,7 +6,7 @@ import pytest
 
 from policies.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_demo_runs_and_writes_its_results(tmp_path, capsys):

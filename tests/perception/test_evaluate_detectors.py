@@ -11,7 +11,7 @@ from perception.head import Detections
 from perception.samples import open_frames
 from perception.scene import CAV, Frame, Objects
 from perception.synthetic import surface_points
-from tests.test_samples import TINY, write_recording
+from tests.perception.test_samples import TINY, write_recording
 
 # Ego at the origin, partners 1 (8 m ahead) and 2 (8 m to the left). Vehicles 0-3 and pedestrian 4 lie in
 # the ego's range; each CAV's cloud holds points on the objects listed for it only (occlusion by hand).
@@ -99,6 +99,25 @@ def test_the_command_evaluates_a_checkpoint_and_writes_json(recording, tmp_path,
     assert "tiny.pt" in format_table(report["runs"])
     with pytest.raises(FileNotFoundError, match="neither a checkpoint"):
         main(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(recording)])
+
+
+def test_checkpoints_and_shipped_names_resolve_the_same_everywhere(tmp_path):
+    from coopenv.backends import make_backend
+    from perception.evaluate import load_detector
+    from perception.resolve import resolve_detector
+
+    CooperativeDetector(TINY, "none").save(tmp_path / "tiny.pt")
+    assert resolve_detector(tmp_path / "tiny.pt").fusion_name == "none"
+    assert resolve_detector("lite-late").fusion_name == "late"
+    assert load_detector is resolve_detector
+    assert make_backend(str(tmp_path / "tiny.pt")).detector.config == TINY
+    for missing in (str(tmp_path / "missing.pt"), str(tmp_path), "lite-nothing"):
+        # a missing file and an unknown name at once: callers catching either error keep working
+        for error in (FileNotFoundError, ValueError):
+            with pytest.raises(error, match="neither a checkpoint file nor a shipped detector"):
+                resolve_detector(missing)
+        with pytest.raises(FileNotFoundError):
+            make_backend(missing)
 
 
 def test_the_plot_draws_every_run_with_a_sweep(recording, tmp_path):

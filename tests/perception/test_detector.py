@@ -8,7 +8,8 @@ from perception.config import BackboneConfig, load_preset
 from perception.detector import CooperativeDetector
 from perception.fusion import fusion_names
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
-from perception.head import Detections
+from perception.head import Detections, decode_detections
+from perception.merging import in_view, merged_cloud
 from perception.metrics import APEvaluator
 from perception.structures import Request, Sample
 from perception.synthetic import synthetic_cloud
@@ -126,7 +127,7 @@ def test_late_fusion_moves_partner_boxes_into_the_receiver_frame(frame):
 def test_early_fusion_merges_partner_points(frame):
     detector = CooperativeDetector(TINY, "early").eval()
     encoding = detector.encode(frame, POSES)
-    merged = detector._merged_cloud(encoding.clouds, POSES, 0, [1])
+    merged = merged_cloud(detector.config, encoding.clouds, POSES, 0, [1])
     assert len(merged) > len(frame[0])
     moved = merged[len(frame[0]):, :3].numpy()
     back = (moved - relative(POSES[0], POSES[1])[:3, 3]) @ relative(POSES[0], POSES[1])[:3, :3]
@@ -224,5 +225,44 @@ def test_receivers_report_only_their_view():
     boxes = np.array([[0.5, 0.2, -1.0, 4.0, 1.7, 1.5, 0.0],  # on its own footprint
                       [20.0, 0.0, -1.0, 4.0, 1.7, 1.5, 0.0],  # beyond its range
                       [5.0, 5.0, -1.0, 4.0, 1.7, 1.5, 0.0]])
-    kept = detector._in_view(Detections(boxes, np.array([0.9, 0.8, 0.7]), np.zeros(3, np.int64)))
+    kept = in_view(detector.config, Detections(boxes, np.array([0.9, 0.8, 0.7]), np.zeros(3, np.int64)))
     np.testing.assert_array_equal(kept.boxes, boxes[2:])
+
+
+def test_the_own_vehicle_footprint_test_takes_arrays_and_tensors():
+    points = np.array([[0.5, 0.2, 0.0, 1.0], [2.95, -1.1, 0.0, 1.0], [3.0, 0.0, 0.0, 1.0], [0.0, 1.2, 0.0, 1.0]],
+                      np.float32)
+    expected = [True, True, False, False]
+    np.testing.assert_array_equal(TINY.on_own_vehicle(points), expected)
+    assert TINY.on_own_vehicle(torch.from_numpy(points)).tolist() == expected
+    bare = dataclasses.replace(TINY, own_vehicle=None)
+    assert not bare.on_own_vehicle(points).any() and not bare.on_own_vehicle(torch.from_numpy(points)).any()
+
+
+def test_transmit_is_the_compressor_round_trip_or_the_identity(frame):
+    torch.manual_seed(0)
+    plain = CooperativeDetector(TINY, "sada").eval()
+    local = torch.rand(2, TINY.shrink_channels, *plain.feature_size)
+    sent, received = plain.transmit(local)
+    assert sent is local and received is local
+    compressed = CooperativeDetector(dataclasses.replace(TINY, compression_ratio=4), "sada").eval()
+    with torch.no_grad():
+        sent, received = compressed.transmit(local)
+        assert sent.shape[1] == TINY.shrink_channels // 4 and received.shape == local.shape
+        encoding = compressed.encode(frame, POSES)
+        again = compressed.transmit(encoding.local)
+    assert torch.equal(again[0], encoding.sent) and torch.equal(again[1], encoding.received)
+
+
+def test_fuse_and_head_outputs_are_the_detection_path(frame):
+    torch.manual_seed(0)
+    detector = CooperativeDetector(TINY, "sada").eval()
+    with torch.no_grad():
+        detector.head.cls.bias.fill_(0.0)
+        encoding = detector.encode(frame, POSES)
+        request = Request(0, {1: "full", 2: "sparse"}, 0.3)
+        logits, residuals = detector.head_outputs(detector.fuse(encoding, [request]))
+    expected = in_view(TINY, decode_detections(logits[0], residuals[0], detector.anchors, TINY))
+    got = detector.detect_batch(encoding, [request])[0]
+    np.testing.assert_array_equal(got.boxes, expected.boxes)
+    np.testing.assert_array_equal(got.scores, expected.scores)

@@ -9,9 +9,9 @@ from coopenv.sources import FrameSource
 from coopenv.sources.replay import ReplaySource
 from perception.datasets.common import DatasetError
 from perception.datasets.opv2v import OPV2V, write_frame
-from tests.test_codd import FRAMES, write_snippet
-from tests.test_export import FakeSource, frames_of
-from tests.test_opv2v import assert_frames_match
+from tests.coopenv.test_export import FakeSource, frames_of
+from tests.perception.test_codd import FRAMES, write_snippet
+from tests.perception.test_opv2v import assert_frames_match
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ from coopenv.sources.base import EpisodicSource, FrameSource
 from coopenv.sources.highway import HighwaySource
 from coopenv.sources.registry import open_source, register_source, source_kinds, unregister_source
 from coopenv.sources.replay import ReplaySource
-from tests.test_export import FakeSource
+from tests.coopenv.test_export import FakeSource
 
 
 @pytest.fixture

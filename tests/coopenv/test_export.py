@@ -12,9 +12,9 @@ from coopenv.export import MANIFEST, ExportError, export, object_speeds
 from perception.datasets.opv2v import OPV2V
 from perception.geometry import pose_matrix
 from perception.scene import CAV, Frame, Objects
-from tests.test_opv2v import assert_frames_match
+from tests.perception.test_opv2v import assert_frames_match
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class FakeSource:
@@ -145,7 +145,7 @@ import os, signal, sys
 sys.path.insert(0, {root!r})
 import perception.datasets.opv2v as opv2v
 from coopenv.export import export
-from tests.test_export import FakeSource
+from tests.coopenv.test_export import FakeSource
 
 real_write, calls = opv2v.atomic_write, []
 

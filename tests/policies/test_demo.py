@@ -10,12 +10,12 @@ from policies.demo import BASELINES, BUDGETS, run_demo
 def test_demo_writes_its_table_and_plot(tmp_path, monkeypatch):
     import coopenv.coop_perception as env_module
 
-    original = env_module._scene
+    original = env_module.open_source
 
-    def small_scene(scenario, n_cavs, data_dir, lidar, max_cycles):  # a cheap LiDAR keeps the test short
-        return original(scenario, n_cavs, data_dir, LidarSimulator(8, 256), max_cycles)
+    def small_scene(**scene):  # a cheap LiDAR keeps the test short
+        return original(**{**scene, "lidar": LidarSimulator(8, 256)})
 
-    monkeypatch.setattr(env_module, "_scene", small_scene)
+    monkeypatch.setattr(env_module, "open_source", small_scene)
     results = run_demo("oracle", policy=None, episodes=1, frames=4, out=tmp_path, progress=False)
     assert [(r.policy, r.budget) for r in results] == [(p, b) for b in BUDGETS for p in BASELINES]
     assert (tmp_path / "pareto.png").stat().st_size > 1000

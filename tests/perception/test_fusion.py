@@ -1,15 +1,21 @@
 import pytest
 import torch
+from torch import nn
 
-from perception.fusion import build_fusion, fusion_names
+from perception.fusion import FusionModel, build_fusion, fusion_names
 from perception.fusion.pooling import masked_max, masked_mean
+from perception.fusion.registry import FUSION_MODELS, register
 
-SIMPLE = ["max", "avg", "sada", "c3d", "cada", "att"]
+PAPER = ["max", "avg", "sada", "c3d", "cada", "att"]
 SYMMETRIC = ["max", "avg", "sada"]  # no slot is special
 EGO_CENTRED = ["att"]  # the receiver's slot is special, the partners' order is not
+C = 8
+# Small builds of the models whose defaults are sized for 256 channels; any other registered model is built
+# with its defaults at C channels, so that registering a model is enough to put it under the contract tests.
+SMALL = {"v2xvit": {"depth": 1, "agent_heads": 2, "window_heads": (2, 1), "windows": (2, 4)}}
 
 
-def inputs(b=2, n=3, c=4, h=5, w=6, seed=0):
+def inputs(b=2, n=3, c=C, h=5, w=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     features = torch.rand(b, n, c, h, w, generator=g)
     mask = torch.rand(b, n, h, w, generator=g) > 0.3
@@ -17,35 +23,63 @@ def inputs(b=2, n=3, c=4, h=5, w=6, seed=0):
     return features * mask[:, :, None], mask
 
 
-def model(name, c=4, max_cav=5):
+def model(name, c=C, max_cav=5):
     torch.manual_seed(0)
-    return build_fusion(name, c, max_cav).eval()
+    return build_fusion(name, c, max_cav, **SMALL.get(name, {})).eval()
 
 
 def test_registry_lists_the_paper_models():
-    assert set(SIMPLE) <= set(fusion_names())
+    assert set(PAPER) <= set(fusion_names())
     with pytest.raises(ValueError, match="unknown fusion model 'nope'"):
         build_fusion("nope", 4, 5)
 
 
-@pytest.mark.parametrize("name", SIMPLE)
+def test_every_registered_model_is_a_fusion_model_and_register_refuses_others():
+    assert all(issubclass(FUSION_MODELS[name], FusionModel) for name in fusion_names())
+    with pytest.raises(TypeError, match="must subclass"):
+        register("plain")(nn.Module)
+    with pytest.raises(ValueError, match="registered twice"):
+        register("max")(FusionModel)
+    assert "plain" not in fusion_names()
+
+
+def test_a_registered_model_enters_the_registry_and_the_contract_tests():
+    @register("_probe")
+    class Probe(FusionModel):
+        def __init__(self, channels, max_cav):
+            super().__init__()
+
+        def forward(self, features, mask, priors=None):
+            return masked_max(features, mask)
+
+    try:
+        assert "_probe" in fusion_names()
+        assert (Probe.fuses_stages, Probe.uses_shrink_header, Probe.shrink_kernel, Probe.shrink_stride) == \
+            (False, True, 1, 1)
+        features, mask = inputs()
+        torch.testing.assert_close(model("_probe")(features, mask), masked_max(features, mask))
+    finally:
+        del FUSION_MODELS["_probe"]
+
+
+@pytest.mark.parametrize("name", fusion_names())
 def test_shapes_and_single_vehicle(name):
     features, mask = inputs()
     fusion = model(name)
-    assert fusion(features, mask).shape == (2, 4, 5, 6)
-    assert fusion(features[:, :1], mask[:, :1]).shape == (2, 4, 5, 6)
+    assert fusion(features, mask).shape == (2, C, 5, 6)
+    assert fusion(features[:, :1], mask[:, :1]).shape == (2, C, 5, 6)
 
 
-@pytest.mark.parametrize("name", SIMPLE)
+@pytest.mark.parametrize("name", fusion_names())
 def test_padded_slots_change_nothing(name):
     features, mask = inputs()
     fusion = model(name)
-    padded = torch.cat([features, torch.zeros(2, 2, 4, 5, 6)], dim=1)
+    padded = torch.cat([features, torch.zeros(2, 2, C, 5, 6)], dim=1)
     padded_mask = torch.cat([mask, torch.zeros(2, 2, 5, 6, dtype=torch.bool)], dim=1)
     torch.testing.assert_close(fusion(padded, padded_mask), fusion(features, mask))
 
 
-@pytest.mark.parametrize("name", SIMPLE)
+@pytest.mark.parametrize("name", fusion_names())
 def test_masked_cells_change_nothing(name):
     features, mask = inputs()
     fusion = model(name)
@@ -100,13 +134,13 @@ def test_parameter_counts(name, kwargs, count):
 def test_slot_models_refuse_more_vehicles_than_max_cav():
     features, mask = inputs(n=3)
     with pytest.raises(ValueError, match="max_cav"):
-        build_fusion("c3d", 4, 2)(features, mask)
+        build_fusion("c3d", C, 2)(features, mask)
 
 
 def test_gradients_flow():
     features, mask = inputs()
     features.requires_grad_(True)
-    fusion = build_fusion("sada", 4, 5)
+    fusion = build_fusion("sada", C, 5)
     fusion(features, mask).sum().backward()
     assert features.grad.abs().sum() > 0 and fusion.conv.weight.grad.abs().sum() > 0
 

@@ -1,13 +1,18 @@
+import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 import torch
 
 import perception
+from perception.config import BackboneConfig, load_preset
 from perception.detector import CooperativeDetector
 from perception.evaluate import evaluate
-from perception.pretrained import PRETRAINED_DIR, ChecksumError, pretrained_info, verify_file
+from perception.pack import pack
+from perception.pretrained import PRETRAINED_DIR, ChecksumError, main, pretrained_info, pretrained_path, verify_file
 from perception.samples import open_frames
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
@@ -38,6 +43,33 @@ def test_a_corrupt_or_unknown_checkpoint_is_refused(tmp_path):
         verify_file(copy, info["sha256"])
     with pytest.raises(ValueError, match="no shipped detector"):
         CooperativeDetector.from_pretrained("lite-nothing")
+
+
+def test_the_shipped_files_verify_without_the_detector(capsys):
+    assert pretrained_path("lite-sada") == PRETRAINED_DIR / pretrained_info("lite-sada")["file"]
+    assert main(["verify"]) == 0
+    assert "lite-sada: ok" in capsys.readouterr().out
+    # the manifest and checkpoint modules stand alone: loading them does not load the detector
+    code = ("import sys, perception.pretrained, perception.checkpoint; "
+            "sys.exit(any(m in sys.modules for m in ('perception.detector', 'perception.evaluate')))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_pack_ships_a_checkpoint_in_float16(tmp_path):
+    tiny = dataclasses.replace(load_preset("lite"), point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0),
+                               pfn_channels=8, backbone=BackboneConfig((1, 1, 1), (2, 2, 2), (8, 16, 16), (1, 2, 4),
+                                                                       (8, 8, 8)))
+    torch.manual_seed(0)
+    CooperativeDetector(tiny, "none").save(tmp_path / "none.pt")
+    entry = pack(tmp_path / "none.pt", "tiny-late", fusion="late", directory=tmp_path / "weights")
+    assert entry["fusion"] == "late" and entry["file"] == "tiny-late.pt" and "slice_ap" not in entry
+    manifest = json.loads((tmp_path / "weights" / "manifest.json").read_text())
+    assert manifest["models"]["tiny-late"] == entry
+    saved = torch.load(tmp_path / "weights" / "tiny-late.pt", weights_only=True)
+    assert all(v.dtype == torch.float16 for v in saved["state_dict"].values() if v.is_floating_point())
+    verify_file(tmp_path / "weights" / "tiny-late.pt", entry["sha256"])
+    with pytest.raises(ValueError, match="only none and late"):
+        pack(tmp_path / "none.pt", "tiny-sada", fusion="sada", directory=tmp_path / "weights")
 
 
 @pytest.fixture(scope="module")

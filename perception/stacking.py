@@ -1,0 +1,105 @@
+"""The fusion stack of a batch of requests: each receiver's own map in slot 0, the maps of the partners it asked
+for (``"full"``, or ``"sparse"``: only the cells where the partner's own confidence is highest) warped into its
+grid in the next slots, padded slots zero with an all-False mask. :func:`plan_slots` lays the batch out once
+(warps, sparse cell masks, priors); :func:`fusion_stack` fills the stack for one map resolution (once per
+backbone stage for stage-fusing models)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from perception.config import DetectorConfig
+from perception.geometry import relative
+from perception.structures import Encoding, Request
+from perception.warp import bev_affine, warp
+
+__all__ = ["FusionSlots", "plan_slots", "fusion_stack", "sparse_mask", "resize_mask"]
+
+
+@dataclass
+class FusionSlots:
+    """A batch of requests laid out for fusion: slot 0 of row b is request b's receiver, then the partners whose
+    maps it asked for. Per sender (a partner in a slot): its ``rows`` (batch row), ``cols`` (slot) and
+    ``senders`` (vehicle index), and ``theta`` its warps into the receivers' grids; ``cells``: (sender position,
+    (H, W) cell mask) of the sparse messages; ``priors`` (B, depth, 3) or None."""
+
+    receivers: list[int]
+    depth: int
+    rows: list[int]
+    cols: list[int]
+    senders: list[int]
+    theta: np.ndarray | None = None
+    cells: list[tuple[int, torch.Tensor]] = field(default_factory=list)
+    priors: torch.Tensor | None = None
+
+
+def plan_slots(config: DetectorConfig, encoding: Encoding, requests: Sequence[Request], speeds=None,
+               device: torch.device | str | None = None) -> FusionSlots:
+    """Where each request's vehicles go in the fusion stack, with the warps and sparse masks they need;
+    ``speeds`` (n,) m/s become the priors' first column (on ``device``)."""
+    slots = [[(r.receiver, None)] + [(p, k) for p, k in r.partners.items() if k in ("full", "sparse")]
+             for r in requests]
+    senders = [(b, k, sender, kind) for b, s in enumerate(slots) for k, (sender, kind) in enumerate(s) if k]
+    plan = FusionSlots([r.receiver for r in requests], max(len(s) for s in slots), [b for b, _, _, _ in senders],
+                       [k for _, k, _, _ in senders], [s for _, _, s, _ in senders])
+    if senders:
+        x_min, y_min, _, x_max, y_max, _ = config.point_range
+        transforms = np.stack([relative(encoding.poses[requests[b].receiver], encoding.poses[sender])
+                               for b, _, sender, _ in senders])
+        plan.theta = bev_affine(transforms, (x_min, y_min, x_max, y_max))
+    for i, (b, _, sender, kind) in enumerate(senders):
+        if kind == "sparse":
+            if encoding.confidence is None:
+                raise ValueError("sparse requests need an encoding made with solo=True (the partners' confidence)")
+            plan.cells.append((i, sparse_mask(encoding.confidence[sender], requests[b].sparse_fraction)))
+    if speeds is not None:
+        plan.priors = torch.zeros(len(requests), plan.depth, 3, device=device)
+        for b, s in enumerate(slots):
+            plan.priors[b, :len(s), 0] = torch.as_tensor([float(speeds[v]) for v, _ in s])
+    return plan
+
+
+def fusion_stack(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stack (B, depth, C, H, W) and its mask (B, depth, H, W) from every vehicle's ``own`` map (n, C, H, W)
+    and the map a receiver gets of it, ``received``: each receiver's own map in slot 0, its partners' received
+    maps (sparse ones masked) warped into its grid; padded slots zero and False."""
+    b, (c, h, w) = len(plan.receivers), own.shape[1:]
+    stack = own.new_zeros(b, plan.depth, c, h, w)
+    mask = torch.zeros(b, plan.depth, h, w, dtype=torch.bool, device=own.device)
+    stack[:, 0] = own[torch.tensor(plan.receivers, device=own.device)]
+    mask[:, 0] = True
+    if plan.senders:
+        maps = received[torch.tensor(plan.senders, device=received.device)]
+        sent_mask = None
+        if plan.cells:
+            sent_mask = torch.ones(len(plan.senders), h, w, dtype=torch.bool, device=own.device)
+            for i, cell_mask in plan.cells:
+                sent_mask[i] = resize_mask(cell_mask, (h, w))
+            maps = maps * sent_mask[:, None].to(maps.dtype)
+        warped, valid = warp(maps, plan.theta, sent_mask)
+        rows = torch.tensor(plan.rows, device=own.device)
+        cols = torch.tensor(plan.cols, device=own.device)
+        stack[rows, cols] = warped * valid[:, None].to(warped.dtype)
+        mask[rows, cols] = valid
+    return stack, mask
+
+
+def sparse_mask(confidence: torch.Tensor, fraction: float) -> torch.Tensor:
+    """(H, W) mask of the ``fraction`` of cells where the sender's own confidence is highest."""
+    flat = confidence.flatten()
+    k = max(1, int(round(fraction * flat.numel())))
+    mask = torch.zeros_like(flat, dtype=torch.bool)
+    mask[torch.topk(flat, k).indices] = True
+    return mask.view_as(confidence)
+
+
+def resize_mask(mask: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A cell mask at another resolution: a coarser cell is sent if any of its finer cells is."""
+    if tuple(mask.shape) == tuple(size):
+        return mask
+    return F.adaptive_max_pool2d(mask[None, None].float(), size)[0, 0] > 0
