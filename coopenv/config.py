@@ -1,8 +1,9 @@
 """The environment's settings, grouped by the stage that reads them and validated here, in one place.
 
 :class:`~coopenv.coop_perception.CoopPerceptionEnv` takes them as flat keyword arguments (the PettingZoo
-convention) and builds an :class:`EnvConfig` from them: ``scene`` (where frames come from), ``agents``
-(spaces), ``channel`` (budgets and message sizes), ``scoring`` (quality) and ``reward``.
+convention) and builds an :class:`EnvConfig` from them: ``scene`` (where frames come from), ``detector``
+(which one, on which device), ``agents`` (spaces), ``channel`` (budgets and message sizes), ``scoring``
+(quality) and ``reward``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 from coopenv.comm import budget_bytes
 from coopenv.rewards import QUALITIES, Reward
 
-__all__ = ["SceneConfig", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig", "RENDER_MODES"]
+__all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig",
+           "RENDER_MODES"]
 
 RENDER_MODES = ("rgb_array", "human")
 
@@ -44,6 +46,15 @@ class SceneConfig:
         if self.episode_seeds is not None and (not isinstance(self.episode_seeds, int | np.integer)
                                                or self.episode_seeds < 1):
             raise ValueError(f"episode_seeds must be a positive integer or None, got {self.episode_seeds!r}")
+
+
+@dataclass(frozen=True)
+class DetectorChoice:
+    """``detector``: "oracle", a shipped name, a checkpoint path, a CooperativeDetector or a ready backend
+    (:func:`coopenv.backends.make_backend` resolves it), on ``device`` (None: where it is, or the CPU)."""
+
+    detector: object = "lite-sada"
+    device: str | None = None
 
 
 @dataclass(frozen=True)
@@ -104,6 +115,7 @@ class EnvConfig:
     """Every setting of one environment, by stage."""
 
     scene: SceneConfig
+    detector: DetectorChoice
     agents: AgentConfig
     channel: ChannelConfig
     scoring: ScoringConfig
@@ -117,10 +129,10 @@ class EnvConfig:
             raise ValueError(f"reward must be a coopenv.rewards.Reward, got {type(self.reward).__name__}")
 
     @classmethod
-    def from_keywords(cls, *, scenario, n_cavs, partners, budget, shared_channel, action_mode, sparse_fraction,
-                      bytes_per_value, quality, iou_threshold, score_threshold, cost_weight, drop_penalty,
-                      team_reward, reward, observation, bev_size, max_cycles, data_dir, communication_range,
-                      lidar, episode_seeds, render_mode) -> EnvConfig:
+    def from_keywords(cls, *, scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds,
+                      detector, device, partners, action_mode, observation, bev_size, budget, shared_channel,
+                      sparse_fraction, bytes_per_value, quality, iou_threshold, score_threshold, cost_weight,
+                      drop_penalty, team_reward, reward, render_mode) -> EnvConfig:
         """The groups from the environment's flat keywords (``reward`` None: the default :class:`Reward`
         from ``cost_weight``, ``drop_penalty`` and ``team_reward``)."""
         agents = AgentConfig(partners, action_mode, observation, bev_size)
@@ -129,4 +141,4 @@ class EnvConfig:
         channel = ChannelConfig(budget_bytes(budget), shared_channel, sparse_fraction, bytes_per_value)
         if reward is None:
             reward = Reward(cost_weight, drop_penalty, team_reward)
-        return cls(scene, agents, channel, scoring, reward, render_mode)
+        return cls(scene, DetectorChoice(detector, device), agents, channel, scoring, reward, render_mode)

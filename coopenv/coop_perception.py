@@ -96,17 +96,17 @@ class CoopPerceptionEnv(ParallelEnv):
                  lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
                  render_mode: str | None = None):
         self.config = config = EnvConfig.from_keywords(
-            scenario=scenario, n_cavs=n_cavs, partners=partners, budget=budget, shared_channel=shared_channel,
-            action_mode=action_mode, sparse_fraction=sparse_fraction, bytes_per_value=bytes_per_value,
-            quality=quality, iou_threshold=iou_threshold, score_threshold=score_threshold,
-            cost_weight=cost_weight, drop_penalty=drop_penalty, team_reward=team_reward, reward=reward,
-            observation=observation, bev_size=bev_size, max_cycles=max_cycles, data_dir=data_dir,
-            communication_range=communication_range, lidar=lidar, episode_seeds=episode_seeds,
-            render_mode=render_mode)
+            scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles,
+            communication_range=communication_range, episode_seeds=episode_seeds, detector=detector, device=device,
+            partners=partners, action_mode=action_mode, observation=observation, bev_size=bev_size, budget=budget,
+            shared_channel=shared_channel, sparse_fraction=sparse_fraction, bytes_per_value=bytes_per_value,
+            quality=quality, iou_threshold=iou_threshold, score_threshold=score_threshold, cost_weight=cost_weight,
+            drop_penalty=drop_penalty, team_reward=team_reward, reward=reward, render_mode=render_mode)
         self.reward = config.reward
         self.render_mode = render_mode
         self.max_cycles = config.scene.max_cycles  # PettingZoo's API test sets it
-        self.backend = make_backend(detector, device=device, bytes_per_value=config.channel.bytes_per_value,
+        self.backend = make_backend(config.detector.detector, device=config.detector.device,
+                                    bytes_per_value=config.channel.bytes_per_value,
                                     sparse_fraction=config.channel.sparse_fraction)
         scene = config.scene
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
