@@ -11,6 +11,13 @@ group (the OPV2V convention), the same for every model and every number of CAVs.
 fuses its ``k - 1`` nearest partners (all of them in a frame whose group is smaller); ``k = 1`` is the ego
 alone. Detections are cropped to the ego's range (the shipped detectors report only those already). AP ranks
 detections globally by score (VOC; ``perception.metrics``'s ``sort="global"``).
+
+Besides AP, the recall of the whole group's detections on two subsets of the ground truth (issue 12): the
+objects the ego has no LiDAR point on but some other member of the group has (``partner_only``: what only
+cooperation can find) and the objects the ego sees itself (``ego_seen``), per class, counting detections
+scored at least :data:`RECALL_MIN_SCORE` that match at BEV IoU 0.5 for vehicles and 0.1 for pedestrians
+(:data:`RECALL_IOU`; 0.5 is out of reach of a 0.6 m box on 0.8 m anchors, so pedestrians keep their AP
+threshold). The Markdown table shows the vehicles' partner-only recall.
 """
 
 from __future__ import annotations
@@ -29,22 +36,55 @@ import torch
 
 from perception.datasets.common import EpisodeSequence
 from perception.detector import CooperativeDetector
-from perception.metrics import APEvaluator
+from perception.metrics import APEvaluator, matched_ground_truth
 from perception.pretrained import pretrained_names
 from perception.resolve import resolve_detector
 from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
 from perception.structures import Request
 
-__all__ = ["IOU_THRESHOLDS", "evaluate", "load_detector", "format_table", "main"]
+__all__ = ["IOU_THRESHOLDS", "RECALL_IOU", "RECALL_MIN_SCORE", "evaluate", "partner_only_mask", "load_detector",
+           "format_table", "main"]
 
 IOU_THRESHOLDS = {0: (0.3, 0.5, 0.7), 1: (0.1,)}
 CLASS_NAMES = {0: "vehicle", 1: "pedestrian"}
+RECALL_IOU = {0: 0.5, 1: 0.1}
+RECALL_MIN_SCORE = 0.3
 
 
 def _ap_dict(result: dict[int, dict[float, float]]) -> dict[str, dict[str, float | None]]:
     """``APEvaluator.result()`` with class names and string thresholds; NaN (no ground truth) as None."""
     return {CLASS_NAMES[label]: {f"{t:g}": (None if math.isnan(ap) else ap) for t, ap in per.items()}
             for label, per in result.items()}
+
+
+def partner_only_mask(layout: SceneLayout, group: Sequence[int], config) -> np.ndarray:
+    """(K,) bool over ``crop_to_range(*group_ground_truth(layout, group, "group"), config)``, in its order: the
+    objects the ego (``group[0]``) has no LiDAR point on, so that only another member sees them."""
+    boxes, _ = group_ground_truth(layout, group, "group")
+    if not len(layout.ids):
+        return np.zeros(0, bool)
+    ego = group[0]
+    keep = (layout.num_points[:, list(group)].sum(axis=1) > 0) & (layout.ids != layout.cav_object_ids[ego])
+    return (layout.num_points[keep, ego] == 0)[config.in_range(boxes)]
+
+
+class _SubsetRecall:
+    """Objects and detected objects per class on one subset of the ground truth, over frames."""
+
+    def __init__(self):
+        self.objects = {name: 0 for name in CLASS_NAMES.values()}
+        self.found = {name: 0 for name in CLASS_NAMES.values()}
+
+    def add(self, subset: np.ndarray, matched: np.ndarray, labels: np.ndarray) -> None:
+        for label, name in CLASS_NAMES.items():
+            mine = subset & (labels == label)
+            self.objects[name] += int(mine.sum())
+            self.found[name] += int((mine & matched).sum())
+
+    def result(self) -> dict:
+        return {name: {"objects": self.objects[name], "found": self.found[name],
+                       "recall": self.found[name] / self.objects[name] if self.objects[name] else None}
+                for name in CLASS_NAMES.values()}
 
 
 def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -73,6 +113,7 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     per_k = {k: APEvaluator(IOU_THRESHOLDS) for k in range(1, max_cav + 1)} if by_cavs else {}
     group_sizes, times = [], []
     ground_truth = {name: 0 for name in CLASS_NAMES.values()}
+    partner_only, ego_seen = _SubsetRecall(), _SubsetRecall()
     detector.eval()
     for index in tqdm(indices, desc=f"evaluate {detector.fusion_name}", disable=not progress):
         frame = frames[index]
@@ -96,6 +137,10 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         group_sizes.append(len(group))
         boxes, scores, labels = _cropped(full, config)
         overall.add(boxes, scores, gt_boxes, labels, gt_labels)
+        matched = matched_ground_truth(boxes, scores, gt_boxes, labels, gt_labels, RECALL_IOU, RECALL_MIN_SCORE)
+        only_partners = partner_only_mask(layout, group, config)
+        partner_only.add(only_partners, matched, gt_labels)
+        ego_seen.add(~only_partners, matched, gt_labels)
         for k, evaluator in per_k.items():
             boxes, scores, labels = _cropped(detections[min(k, len(detections)) - 1], config)
             evaluator.add(boxes, scores, gt_boxes, labels, gt_labels)
@@ -114,6 +159,10 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         "inference_ms": 1000 * statistics.median(times) if times else None,
         "threads": torch.get_num_threads(),
         "sort": "global",
+        "partner_only": partner_only.result(),
+        "ego_seen": ego_seen.result(),
+        "recall_iou": {CLASS_NAMES[k]: v for k, v in RECALL_IOU.items()},
+        "recall_min_score": RECALL_MIN_SCORE,
     }
 
 
@@ -127,12 +176,15 @@ def _percent(value) -> str:
 
 def format_table(runs: Sequence[dict]) -> str:
     """Markdown: one row per checkpoint, per data split AP@0.5 / 0.7 (vehicles) and AP@0.1 (pedestrians),
-    then parameters and the median inference time of the first split."""
+    then parameters and the median inference time of the first split, then per split the recall on the
+    vehicles only partners see (``n/a`` for runs without them, or from before the column existed)."""
     splits = list(dict.fromkeys(run["data"] for run in runs))
     models = list(dict.fromkeys(run["checkpoint"] for run in runs))
     found = {(run["checkpoint"], run["data"]): run for run in runs}
     header = "| model | " + " | ".join(f"{Path(s).name} veh AP@0.5 | veh AP@0.7 | ped AP@0.1" for s in splits)
-    lines = [header + " | parameters | ms / frame |", "|" + " --- |" * (2 + 3 * len(splits) + 1)]
+    recall_header = " | ".join(f"{Path(s).name} partner-only veh recall" for s in splits)
+    lines = [header + " | parameters | ms / frame | " + recall_header + " |",
+             "|" + " --- |" * (2 + 3 * len(splits) + 1 + len(splits))]
     for model in models:
         cells = []
         for split in splits:
@@ -142,7 +194,14 @@ def format_table(runs: Sequence[dict]) -> str:
                       _percent(ap.get("pedestrian", {}).get("0.1"))]
         first = found.get((model, splits[0])) or next(r for r in runs if r["checkpoint"] == model)
         ms = "n/a" if first["inference_ms"] is None else f"{first['inference_ms']:.0f}"
-        lines.append(f"| {model} | " + " | ".join(cells) + f" | {first['parameters']:,} | {ms} |")
+        recalls = []
+        for split in splits:
+            run = found.get((model, split)) or {}
+            vehicles = run.get("partner_only", {}).get("vehicle", {})
+            shown = _percent(vehicles.get("recall"))
+            recalls.append(shown if shown == "n/a" else f"{shown} ({vehicles['found']}/{vehicles['objects']})")
+        lines.append(f"| {model} | " + " | ".join(cells) + f" | {first['parameters']:,} | {ms} | "
+                     + " | ".join(recalls) + " |")
     return "\n".join(lines)
 
 

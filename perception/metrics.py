@@ -20,7 +20,8 @@ import torch
 
 from perception.boxes import _bev_iou_pairs, as_box_tensor
 
-__all__ = ["APEvaluator", "FrameQuality", "frame_quality", "frame_qualities", "voc_ap", "format_ap_table"]
+__all__ = ["APEvaluator", "FrameQuality", "frame_quality", "frame_qualities", "voc_ap", "format_ap_table",
+           "matched_ground_truth"]
 
 _PADDED_ELEMENTS = 1 << 22
 
@@ -344,3 +345,36 @@ def format_ap_table(result: Mapping[int, Mapping[float, float]], class_names: Ma
             shown = "n/a (no ground truth)" if math.isnan(ap) else f"{100 * ap:.2f}"
             lines.append(f"| {names.get(label, label)} | {threshold:g} | {shown} |")
     return "\n".join(lines)
+
+
+def matched_ground_truth(pred_boxes, pred_scores, gt_boxes, pred_labels=None, gt_labels=None,
+                         iou_threshold: float | Mapping[int, float] = 0.5, min_score: float = 0.0) -> np.ndarray:
+    """(G,) bool: which ground-truth boxes of one frame a detection scored at least ``min_score`` finds, with
+    the matching rule of :class:`APEvaluator` (detections in descending score order, each taking the remaining
+    box of its class with the highest rotated BEV IoU, a hit when that IoU reaches the threshold).
+    ``iou_threshold`` is one value or ``{label: value}`` (classes left out are never matched). Recall on any
+    subset of the ground truth (objects only a partner sees, say) is the mean of this over the subset."""
+    frame = _validated_frame(pred_boxes, pred_scores, gt_boxes, pred_labels, gt_labels)
+    matched = np.zeros(len(frame.gt_labels), dtype=bool)
+    keep = frame.pred_scores >= float(min_score)
+    boxes, labels = frame.pred_boxes[keep], frame.pred_labels[keep]
+    if not len(boxes) or not len(matched):
+        return matched
+    if isinstance(iou_threshold, Mapping):
+        thresholds = {int(k): _check_threshold(v, "iou_threshold") for k, v in iou_threshold.items()}
+    else:
+        thresholds = {int(label): _check_threshold(iou_threshold, "iou_threshold")
+                      for label in np.unique(np.concatenate([labels, frame.gt_labels]))}
+    d, g = np.meshgrid(np.arange(len(boxes)), np.arange(len(matched)), indexing="ij")
+    d, g = d.reshape(-1), g.reshape(-1)
+    iou = _bev_iou_pairs(torch.from_numpy(boxes[d]), torch.from_numpy(frame.gt_boxes[g])).numpy()
+    iou = np.where(labels[d] == frame.gt_labels[g], iou, -1.0).reshape(len(boxes), len(matched))
+    for rank, label in enumerate(labels):
+        threshold = thresholds.get(int(label))
+        if threshold is None:
+            continue
+        candidate = np.where(matched, -1.0, iou[rank])
+        best = int(candidate.argmax())
+        if candidate[best] >= threshold:
+            matched[best] = True
+    return matched

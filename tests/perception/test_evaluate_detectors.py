@@ -130,3 +130,46 @@ def test_the_plot_draws_every_run_with_a_sweep(recording, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     with pytest.raises(ValueError, match="no run"):
         plot_ap_vs_cavs(runs, tmp_path / "none.png", models=["missing"])
+
+
+def test_recall_on_the_objects_only_partners_see(recording):
+    from perception.evaluate import partner_only_mask
+    from perception.samples import SceneLayout, fixed_group
+
+    frame = occluded_frame(0.0)
+    layout = SceneLayout.from_frame(frame)
+    # The ego sees vehicles 0, 1; vehicles 2, 3 and the pedestrian are seen by partners only.
+    assert partner_only_mask(layout, [0, 1, 2], TINY).tolist() == [False, False, True, True, True]
+    assert partner_only_mask(layout, [0, 2], TINY).tolist() == [False, False, True]  # 0, 1 and 3
+    assert partner_only_mask(layout, fixed_group(layout, 1, 30.0), TINY).tolist() == [False, False]
+    result = evaluate(VisibilityOracle(), open_frames(recording), progress=False)
+    assert result["partner_only"] == {"vehicle": {"objects": 6, "found": 6, "recall": 1.0},
+                                      "pedestrian": {"objects": 3, "found": 3, "recall": 1.0}}
+    assert result["ego_seen"]["vehicle"] == {"objects": 6, "found": 6, "recall": 1.0}
+    assert result["recall_iou"] == {"vehicle": 0.5, "pedestrian": 0.1} and result["recall_min_score"] == 0.3
+    alone = evaluate(VisibilityOracle(None), open_frames(recording), progress=False)
+    assert alone["partner_only"]["vehicle"] == {"objects": 6, "found": 0, "recall": 0.0}
+    assert alone["ego_seen"]["vehicle"]["recall"] == 1.0
+    runs = [{"checkpoint": "oracle", "data": "x/test", **result}, {"checkpoint": "alone", "data": "x/test", **alone}]
+    table = format_table(runs)
+    assert "test partner-only veh recall |" in table.splitlines()[0]
+    assert table.splitlines()[2].endswith("| 100.0 (6/6) |") and table.splitlines()[3].endswith("| 0.0 (0/6) |")
+    # Results written before the column existed show n/a.
+    old = {k: v for k, v in result.items() if k not in ("partner_only", "ego_seen")}
+    assert format_table([{"checkpoint": "old", "data": "x/test", **old}]).splitlines()[2].endswith("| n/a |")
+
+
+def test_matched_ground_truth_uses_the_ap_matching_rule():
+    from perception.metrics import matched_ground_truth
+
+    gt = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0], [0, 5, 0, 0.6, 0.6, 1.7, 0]])
+    labels = np.array([0, 0, 1])
+    pred = np.array([[0.2, 0, 0, 4, 2, 1.5, 0], [0.1, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0],
+                     [0.3, 5, 0, 0.6, 0.6, 1.7, 0]])
+    scores = np.array([0.9, 0.8, 0.2, 0.5])
+    # The second box near object 0 finds nothing (used up); the one on object 1 scores below 0.3.
+    found = matched_ground_truth(pred, scores, gt, np.array([0, 0, 0, 1]), labels, {0: 0.5, 1: 0.1}, 0.3)
+    assert found.tolist() == [True, False, True]
+    assert matched_ground_truth(pred, scores, gt, np.array([0, 0, 0, 1]), labels, 0.5).tolist() == [True, True, False]
+    assert matched_ground_truth(pred, scores, gt, np.array([0, 0, 0, 0]), labels, 0.5).tolist() == [True, True, False]
+    assert matched_ground_truth(np.zeros((0, 7)), np.zeros(0), gt, None, labels).tolist() == [False] * 3
