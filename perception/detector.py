@@ -249,9 +249,10 @@ class CooperativeDetector(nn.Module):
                                               for p, k in request.partners.items() if k == "boxes"])
 
     # ------------------------------------------------------------------ training
-    def loss(self, samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
+    def loss(self, samples: Sequence[Sample], reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """Training loss of a batch: each sample's ego fused with all its partners' full maps (intermediate),
-        its merged cloud (early) or its own cloud alone (none, late)."""
+        its merged cloud (early) or its own cloud alone (none, late); ``reconstruction_weight`` as in
+        :meth:`loss_from_encoding`."""
         if not samples:
             raise ValueError("loss needs at least one sample")
         clouds: list[torch.Tensor] = []
@@ -272,12 +273,18 @@ class CooperativeDetector(nn.Module):
             requests.append(Request(base, {base + k: "full" for k in range(1, len(sample_clouds))}))
             clouds += sample_clouds
             poses.append(sample_poses)
-        return self.loss_from_encoding(self.encode(clouds, np.concatenate(poses), solo=False), requests, samples)
+        return self.loss_from_encoding(self.encode(clouds, np.concatenate(poses), solo=False), requests, samples,
+                                       reconstruction_weight)
 
-    def loss_from_encoding(self, encoding: Encoding, requests: Sequence[Request],
-                           samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
+    def loss_from_encoding(self, encoding: Encoding, requests: Sequence[Request], samples: Sequence[Sample],
+                           reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
         """Training loss of ``encoding``'s receivers, one per request and sample, against each sample's ground
-        truth: the receiver's map fused with its partners' full maps (intermediate) or its own map alone."""
+        truth: the receiver's map fused with its partners' full maps (intermediate) or its own map alone.
+        Returns {"loss", "cls", "reg"}; with ``reconstruction_weight`` W > 0 also "reconstruction"
+        (:meth:`reconstruction_loss` over every vehicle's map of the encoding, receivers included), and "loss"
+        gains W times it. W = 0 computes nothing more: the loss is exactly the detection loss."""
+        if reconstruction_weight < 0:
+            raise ValueError(f"reconstruction_weight must be >= 0, got {reconstruction_weight}")
         if self.intermediate:
             maps = self.fuse(encoding, requests)
         else:
@@ -288,7 +295,26 @@ class CooperativeDetector(nn.Module):
                                               torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
                                                               device=self.device).reshape(-1))
                                for s in samples), strict=True)
-        return detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas))
+        losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas))
+        if reconstruction_weight > 0:
+            losses["reconstruction"] = self.reconstruction_loss(encoding.local)
+            losses["loss"] = losses["loss"] + reconstruction_weight * losses["reconstruction"]
+        return losses
+
+    def reconstruction_loss(self, local: torch.Tensor) -> torch.Tensor:
+        """Mean squared error between ``compressor.decoder(compressor.encoder(x))`` and ``x`` over maps ``local``
+        (n, C, H, W), every element weighted alike (issue 12: the compressor was never asked to reconstruct).
+
+        ``x`` is detached, as input and as target, so the term trains the compressor alone: with gradient
+        into ``x``, the cheapest way to lower it is to make the maps themselves smaller or simpler (the MSE
+        scales with them), trading detection features for compressibility; the detection loss alone shapes
+        the maps, and the compressor learns to reproduce them. (In training mode this second pass moves the
+        compressor's batch-norm statistics once more per step, on the same maps.)"""
+        if self.compressor is None:
+            raise ValueError(f"a {self.fusion_name!r} detector of preset {self.config.name!r} has no channel "
+                             "compressor to reconstruct with")
+        target = local.detach()
+        return torch.nn.functional.mse_loss(self.compressor(target), target)
 
     @torch.no_grad()
     def calibrate_batchnorm(self, batches: Sequence[Sequence[Sample]]) -> None:

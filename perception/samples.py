@@ -6,7 +6,9 @@ chosen follows the AdaFusion paper: in training a random ego and a random subset
 communication range, at most ``max_cav`` in all; at validation and test the first CAV is the ego and the
 nearest CAVs in range join it, so every model sees the same groups. Ground truth is every object inside the
 ego's range with a LiDAR point from some member of the group (``visibility="group"``), or from the ego
-itself (``"ego"``, for single-vehicle training).
+itself (``"ego"``, for single-vehicle training). Training groups can be held to at least ``min_cav`` CAVs
+where the frame has them, and the partners' poses perturbed by a localisation error (``pose_noise``), which
+moves only what the fusion warps with, never the ground truth (:func:`perturb_poses`).
 
 Augmentation (rotation about z, the mirror y -> -y, a uniform scale) acts on every member's cloud in its
 own frame and conjugates the relative poses, so the group's views stay consistent with each other; see
@@ -39,8 +41,8 @@ from perception.scene import Frame
 from perception.structures import Sample
 
 __all__ = ["open_frames", "FrameSubset", "SceneLayout", "fixed_group", "random_group", "group_ground_truth",
-           "crop_to_range", "Augmentation", "build_sample", "CooperativeDataset", "CachedSample", "StageCache",
-           "CachedStageDataset", "VISIBILITY"]
+           "crop_to_range", "perturb_poses", "Augmentation", "build_sample", "CooperativeDataset", "CachedSample",
+           "StageCache", "CachedStageDataset", "VISIBILITY"]
 
 VISIBILITY = ("group", "ego")
 _MANIFEST = "manifest.json"
@@ -170,14 +172,24 @@ def fixed_group(layout: SceneLayout, max_cav: int, communication_range: float, e
 
 
 def random_group(layout: SceneLayout, max_cav: int, communication_range: float,
-                 rng: np.random.Generator) -> list[int]:
-    """A training group: a random ego, then a random number (1 to ``max_cav`` in all) of random CAVs in
-    its range."""
+                 rng: np.random.Generator, min_cav: int = 1) -> list[int]:
+    """A training group: a random ego, then a random number (``min_cav`` to ``max_cav`` in all, sizes uniform)
+    of random CAVs in its range. With ``min_cav`` > 1 the ego is drawn among the CAVs that have at least
+    ``min_cav - 1`` others in range (among those with the most, if none has) and the group is as large as
+    its range allows when that is less than ``min_cav``. ``min_cav = 1`` draws exactly what it always drew."""
     if len(layout) == 0:
         raise ValueError("a frame without CAVs has no group")
-    ego = int(rng.integers(len(layout)))
+    if min_cav > 1:
+        counts = np.array([len(_in_range(layout, k, communication_range)) for k in range(len(layout))])
+        eligible = np.flatnonzero(counts >= min(min_cav, max_cav) - 1)
+        if not len(eligible):
+            eligible = np.flatnonzero(counts == counts.max())
+        ego = int(eligible[rng.integers(len(eligible))])
+    else:
+        ego = int(rng.integers(len(layout)))
     candidates = _in_range(layout, ego, communication_range)
-    size = int(rng.integers(1, min(max_cav, 1 + len(candidates)) + 1))
+    largest = min(max_cav, 1 + len(candidates))
+    size = int(rng.integers(min(min_cav, largest), largest + 1))
     partners = rng.choice(candidates, size=size - 1, replace=False) if size > 1 else []
     return [ego, *(int(p) for p in partners)]
 
@@ -200,6 +212,24 @@ def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig)
     """The boxes whose centre lies inside the preset's x, y range."""
     keep = config.in_range(boxes)
     return boxes[keep], labels[keep]
+
+
+def perturb_poses(poses: np.ndarray, metres: float, degrees: float, rng: np.random.Generator) -> np.ndarray:
+    """Poses (n, 4, 4) relative to the ego (``poses[0]``, left as it is) with a localisation error on every
+    other member: its position moved by Gaussian errors of std ``metres`` along the ego's x and y axes, and
+    its yaw turned about its own origin by one of std ``degrees``. Draws 2 (n - 1) then n - 1 normals."""
+    out = np.array(poses, dtype=np.float64, copy=True).reshape(-1, 4, 4)
+    n = len(out) - 1
+    if n <= 0:
+        return out
+    shift = rng.normal(0.0, float(metres), size=(n, 2))
+    yaw = np.radians(rng.normal(0.0, float(degrees), size=n))
+    c, s = np.cos(yaw), np.sin(yaw)
+    turn = np.zeros((n, 3, 3))
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = c, -s, s, c, 1.0
+    out[1:, :3, :3] = turn @ out[1:, :3, :3]
+    out[1:, :2, 3] += shift
+    return out
 
 
 # ----------------------------------------------------------------------------------------- augmentation
@@ -293,21 +323,29 @@ def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, vis
 
 
 class _GroupSampler:
-    """What both datasets share: the group settings, checked once, and the group of a sample (random when
-    ``train``, else the fixed evaluation group), with per-sample randomness from (seed, epoch, index): a
-    sample is the same whatever order or process draws it, so a resumed run sees exactly the samples an
-    uninterrupted one would."""
+    """What both datasets share: the group settings, checked once, the group of a sample (random when
+    ``train``, at least ``min_cav`` CAVs where the frame allows; else the fixed evaluation group) and the
+    pose noise of its partners (``pose_noise`` = (metres, degrees), :func:`perturb_poses`; (0, 0): none), with
+    per-sample randomness from (seed, epoch, index): a sample is the same whatever order or process draws it,
+    so a resumed run sees exactly the samples an uninterrupted one would. The noise has its own stream,
+    (seed, epoch, index, 1), so turning it on changes neither the groups nor the augmentation drawn."""
 
     epoch: int = 0
 
     def _set_group_options(self, config: DetectorConfig, train: bool, visibility: str, max_cav: int | None,
-                           seed: int) -> None:
+                           seed: int, min_cav: int = 1, pose_noise: Sequence[float] = (0.0, 0.0)) -> None:
         if visibility not in VISIBILITY:
             raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
         self.config, self.train, self.visibility = config, train, visibility
         self.max_cav = config.max_cav if max_cav is None else int(max_cav)
         if not 1 <= self.max_cav <= config.max_cav:
             raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
+        self.min_cav = int(min_cav)
+        if not 1 <= self.min_cav <= self.max_cav:
+            raise ValueError(f"min_cav must be in [1, max_cav = {self.max_cav}], got {min_cav}")
+        self.pose_noise = tuple(float(v) for v in pose_noise)
+        if len(self.pose_noise) != 2 or not all(np.isfinite(v) and v >= 0 for v in self.pose_noise):
+            raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {pose_noise}")
         self.seed = int(seed)
 
     def set_epoch(self, epoch: int) -> None:
@@ -318,18 +356,27 @@ class _GroupSampler:
 
     def _group(self, layout: SceneLayout, rng: np.random.Generator) -> list[int]:
         if self.train:
-            return random_group(layout, self.max_cav, self.config.communication_range, rng)
+            return random_group(layout, self.max_cav, self.config.communication_range, rng, self.min_cav)
         return fixed_group(layout, self.max_cav, self.config.communication_range)
+
+    def _noisy(self, poses: np.ndarray, index: int) -> np.ndarray:
+        """``poses`` with the partners' localisation error of sample ``index`` (``poses`` itself without noise)."""
+        if not any(self.pose_noise):
+            return poses
+        rng = np.random.default_rng((self.seed, self.epoch, int(index), 1))
+        return perturb_poses(poses, *self.pose_noise, rng)
 
 
 class CooperativeDataset(_GroupSampler, Dataset):
-    """Samples of recorded frames, one per frame: random groups (and augmentation, if given) when
-    ``train``, else the fixed evaluation group. ``max_cav`` defaults to the preset's (1: the ego alone)."""
+    """Samples of recorded frames, one per frame: random groups of ``min_cav`` to ``max_cav`` CAVs (and
+    augmentation, if given) when ``train``, else the fixed evaluation group. ``max_cav`` defaults to the
+    preset's (1: the ego alone). ``pose_noise`` (metres, degrees) perturbs the partners' relative poses after
+    augmentation (the clouds and the ground truth stay exact)."""
 
     def __init__(self, frames: EpisodeSequence, config: DetectorConfig, train: bool = True,
                  visibility: str = "group", augmentation: Augmentation | None = None, max_cav: int | None = None,
-                 seed: int = 0):
-        self._set_group_options(config, train, visibility, max_cav, seed)
+                 seed: int = 0, min_cav: int = 1, pose_noise: Sequence[float] = (0.0, 0.0)):
+        self._set_group_options(config, train, visibility, max_cav, seed, min_cav, pose_noise)
         self.frames = frames
         self.augmentation = augmentation if train else None
 
@@ -341,7 +388,10 @@ class CooperativeDataset(_GroupSampler, Dataset):
         rng = self._rng(index)
         layout = SceneLayout.from_frame(frame)
         group = self._group(layout, rng)
-        return build_sample(frame, group, self.config, self.visibility, self.augmentation, rng)
+        sample = build_sample(frame, group, self.config, self.visibility, self.augmentation, rng)
+        if any(self.pose_noise):
+            sample = Sample(sample.clouds, self._noisy(sample.poses, index), sample.gt_boxes, sample.gt_labels)
+        return sample
 
 
 # ------------------------------------------------------------------------------------------ stage cache
@@ -461,11 +511,14 @@ def _save_layouts(path: Path, layouts: Sequence[SceneLayout]) -> None:
 
 class CachedStageDataset(_GroupSampler, Dataset):
     """:class:`CooperativeDataset`'s groups drawn from a :class:`StageCache` (no augmentation: the maps are
-    fixed). ``train``: random groups; else the fixed evaluation group."""
+    fixed). ``train``: random groups; else the fixed evaluation group. ``min_cav`` and ``pose_noise`` as in
+    :class:`CooperativeDataset` (the same groups and the same pose errors for the same seed, epoch and index;
+    cheap here, since poses enter only at the warp)."""
 
     def __init__(self, cache: StageCache, config: DetectorConfig, train: bool = True, visibility: str = "group",
-                 max_cav: int | None = None, seed: int = 0):
-        self._set_group_options(config, train, visibility, max_cav, seed)
+                 max_cav: int | None = None, seed: int = 0, min_cav: int = 1,
+                 pose_noise: Sequence[float] = (0.0, 0.0)):
+        self._set_group_options(config, train, visibility, max_cav, seed, min_cav, pose_noise)
         self.cache = cache
 
     def __len__(self) -> int:
@@ -476,5 +529,5 @@ class CachedStageDataset(_GroupSampler, Dataset):
         rng = self._rng(index)
         group = self._group(layout, rng)
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
-        poses = np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group])
+        poses = self._noisy(np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group]), index)
         return CachedSample(self.cache.maps(int(index), group), poses, boxes, labels)

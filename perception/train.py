@@ -20,7 +20,16 @@ from (seed, epoch, index), so a resumed run continues exactly as an uninterrupte
 ``--freeze-backbone`` keeps the pillar encoder and the backbone stages of ``--init`` fixed (eval mode, no
 gradients) and trains the rest; with ``--cache`` their outputs are computed once for every CAV of every
 training frame (:class:`perception.samples.StageCache`) and training runs on the cached maps (no augmentation
-then, since the maps are fixed).
+then, since the maps are fixed). ``--train-only`` narrows what trains to some parts of the detector
+(:data:`PARTS`), freezing the rest the same way.
+
+Issue 12's additions, each off by default (the defaults compute exactly what they computed before):
+``--reconstruction-weight W`` adds W times the channel compressor's reconstruction error on every vehicle's
+map, the ego's included (:meth:`CooperativeDetector.reconstruction_loss`), so the compressor trains even
+with ``--max-cav 1``; ``--min-cav K`` draws training groups of at least K CAVs where the frame has them;
+``--pose-noise METRES DEGREES`` perturbs the partners' relative poses, which only the warp (and early
+fusion's merge) sees, the ground truth staying exact. Validation also logs the recall on the objects only
+partners see (``partner_only``, :func:`perception.evaluate.evaluate`), outside the early-stopping score.
 """
 
 from __future__ import annotations
@@ -53,12 +62,15 @@ from perception.samples import (
 )
 from perception.structures import SINGLE_VEHICLE_MODES, Request
 
-__all__ = ["TrainSettings", "Trainer", "loss_from_stages", "load_matching_weights", "backbone_fingerprint",
-           "validation_score", "main"]
+__all__ = ["TrainSettings", "Trainer", "PARTS", "model_parts", "loss_from_stages", "load_matching_weights",
+           "backbone_fingerprint", "validation_score", "main"]
 
 STATE_FORMAT = "coopenv-train-state/1"
 # Settings a resumed run may change: they do not alter what is computed.
 _RESUMABLE_CHANGES = ("device", "threads", "checkpoint_every", "epochs", "patience", "workers", "progress")
+# The detector's parts, in the order data passes through them (``--train-only`` names some of them).
+PARTS = ("encoder", "backbone", "deblocks", "shrink", "compressor", "fusion", "head")
+_BACKBONE_PARTS = ("encoder", "backbone")
 
 
 @dataclass
@@ -91,6 +103,10 @@ class TrainSettings:
     val_stride: int = 1
     bn_momentum: float = 0.1
     seed: int = 0
+    reconstruction_weight: float = 0.0
+    train_only: list[str] | None = None
+    min_cav: int = 1
+    pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
     checkpoint_every: int = 200
     workers: int = 0
     device: str = "cpu"
@@ -109,6 +125,22 @@ class TrainSettings:
             raise ValueError("a stage cache needs freeze_backbone (cached maps come from a fixed backbone)")
         if self.cache is not None and self.fusion == "early":
             raise ValueError("early fusion merges clouds before the backbone, so it cannot train on cached maps")
+        if not self.reconstruction_weight >= 0:
+            raise ValueError(f"reconstruction_weight must be >= 0, got {self.reconstruction_weight}")
+        if self.train_only is not None:
+            self.train_only = list(self.train_only)
+            unknown = [p for p in self.train_only if p not in PARTS]
+            if unknown or not self.train_only or len(set(self.train_only)) != len(self.train_only):
+                raise ValueError(f"train_only must list distinct parts of {PARTS}, got {self.train_only}")
+            if self.freeze_backbone and set(self.train_only) & set(_BACKBONE_PARTS):
+                raise ValueError("train_only cannot train the encoder or backbone stages that freeze_backbone keeps")
+        self.pose_noise = [float(v) for v in self.pose_noise]
+        if len(self.pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in self.pose_noise):
+            raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {self.pose_noise}")
+        if self.min_cav < 1 or (self.max_cav is not None and self.min_cav > self.max_cav):
+            raise ValueError(f"min_cav must be in [1, max_cav], got {self.min_cav} (max_cav {self.max_cav})")
+        if self.min_cav > 1 and self.fusion in ("none", "late"):
+            raise ValueError(f"{self.fusion!r} trains on the ego alone, so min_cav must be 1")
 
     @property
     def fusion_options(self) -> dict:
@@ -169,10 +201,22 @@ def frozen_modules(detector: CooperativeDetector) -> list[nn.Module]:
     return [detector.encoder, detector.backbone.blocks]
 
 
-def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample]) -> dict[str, torch.Tensor]:
+def model_parts(detector: CooperativeDetector) -> dict[str, nn.Module | None]:
+    """The detector's parts by :data:`PARTS` name (None where its architecture has none): the pillar encoder,
+    the backbone's strided stages, its upsampling (``deblocks``), the shrink header, the channel compressor,
+    the fusion (one model, or one per stage for stage-fusing models) and the head. Together they hold every
+    parameter."""
+    fusion = detector.fusion if detector.fusion is not None else detector.stage_fusions
+    return {"encoder": detector.encoder, "backbone": detector.backbone.blocks, "deblocks": detector.backbone.deblocks,
+            "shrink": detector.shrink, "compressor": detector.compressor, "fusion": fusion, "head": detector.head}
+
+
+def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample],
+                     reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """:meth:`CooperativeDetector.loss` for samples whose backbone stage maps are cached: the same decoding,
     shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps
-    (:meth:`CooperativeDetector.encode_stages`, then :meth:`CooperativeDetector.loss_from_encoding`)."""
+    (:meth:`CooperativeDetector.encode_stages`, then :meth:`CooperativeDetector.loss_from_encoding`, with
+    ``reconstruction_weight``)."""
     if not samples:
         raise ValueError("loss_from_stages needs at least one sample")
     device = detector.device
@@ -182,11 +226,20 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
     poses = np.concatenate([s.poses[:m] for s, m in zip(samples, members, strict=True)])
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
-    return detector.loss_from_encoding(detector.encode_stages(stages, poses), requests, samples)
+    return detector.loss_from_encoding(detector.encode_stages(stages, poses), requests, samples,
+                                       reconstruction_weight)
 
 
 def _atomic_torch_save(payload: dict, path: Path) -> None:
     atomic_write(path, lambda handle: torch.save(payload, handle))
+
+
+def _parts(text: str) -> list[str]:
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown or not parts:
+        raise argparse.ArgumentTypeError(f"unknown parts {unknown or text!r}; choose from {','.join(PARTS)}")
+    return parts
 
 
 def _window(text: str | None) -> tuple[int | None, int | None] | None:
@@ -215,13 +268,26 @@ class Trainer:
         if s.init is not None:
             loaded, kept = load_matching_weights(self.detector, s.init)
             self.init_report = {"loaded": len(loaded), "new": kept}
+        if s.reconstruction_weight > 0 and self.detector.compressor is None:
+            raise ValueError(f"reconstruction_weight needs a channel compressor, which a {s.fusion!r} detector of "
+                             f"preset {self.config.name!r} lacks")
         self.frozen = frozen_modules(self.detector) if s.freeze_backbone else []
-        if self.frozen:
+        if s.freeze_backbone:
             missing = [k for k in self.init_report["new"] if k.startswith(("encoder.", "backbone.blocks."))]
             if missing:
                 raise ValueError(f"{s.init} does not hold the backbone to freeze (missing {missing[:3]} ...)")
-            for module in self.frozen:
-                module.requires_grad_(False)
+        if s.train_only is not None:
+            parts = model_parts(self.detector)
+            absent = [name for name in s.train_only if parts[name] is None]
+            if absent:
+                raise ValueError(f"a {s.fusion!r} detector of preset {self.config.name!r} has no {', '.join(absent)}"
+                                 " to train")
+            self.frozen += [m for name, m in parts.items()
+                            if name not in s.train_only and m is not None and all(m is not f for f in self.frozen)]
+            if s.reconstruction_weight > 0 and "compressor" not in s.train_only:
+                raise ValueError("reconstruction_weight trains the compressor, which train_only leaves frozen")
+        for module in self.frozen:
+            module.requires_grad_(False)
         self.parameters = [p for p in self.detector.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(self.parameters, lr=s.lr, weight_decay=s.weight_decay)
         self.dataset = self._training_set()
@@ -237,15 +303,17 @@ class Trainer:
                    "frames": s.frames, "preset": self.config.to_dict()}
             cache = StageCache.build(s.cache, frames, self.detector, tag, progress=s.progress)
             return CachedStageDataset(cache, self.config, train=True, visibility=s.sample_visibility,
-                                      max_cav=max_cav, seed=s.seed)
+                                      max_cav=max_cav, seed=s.seed, min_cav=s.min_cav, pose_noise=s.pose_noise)
         augmentation = Augmentation() if s.augment else None
         return CooperativeDataset(frames, self.config, train=True, visibility=s.sample_visibility,
-                                  augmentation=augmentation, max_cav=max_cav, seed=s.seed)
+                                  augmentation=augmentation, max_cav=max_cav, seed=s.seed, min_cav=s.min_cav,
+                                  pose_noise=s.pose_noise)
 
     def _loss(self, batch) -> dict[str, torch.Tensor]:
+        weight = self.settings.reconstruction_weight
         if isinstance(self.dataset, CachedStageDataset):
-            return loss_from_stages(self.detector, batch)
-        return self.detector.loss(batch)
+            return loss_from_stages(self.detector, batch, weight)
+        return self.detector.loss(batch, weight)
 
     def _train_mode(self) -> None:
         self.detector.train()
@@ -270,7 +338,8 @@ class Trainer:
         settings_path = self.out / "settings.json"
         current = dataclasses.asdict(self.settings)
         if settings_path.is_file():
-            saved = json.loads(settings_path.read_text())
+            # a setting added since the folder was written reads as its default (which computes what runs did then)
+            saved = {**dataclasses.asdict(TrainSettings(data="", out="")), **json.loads(settings_path.read_text())}
             differing = sorted(k for k in set(saved) | set(current)
                                if k not in _RESUMABLE_CHANGES and saved.get(k) != current.get(k))
             if differing:
@@ -343,6 +412,9 @@ class Trainer:
             for batch in loader:
                 self._train_mode()
                 losses = self._loss(batch)
+                if not losses["loss"].requires_grad:
+                    raise ValueError("nothing in this run's loss trains: the trainable parts (--train-only) get no "
+                                     "gradient (a compressor alone with --max-cav 1 needs --reconstruction-weight)")
                 if not torch.isfinite(losses["loss"]):
                     raise FloatingPointError(f"non-finite loss at epoch {epoch}, step {state['step']}: "
                                              f"{ {k: float(v) for k, v in losses.items()} }")
@@ -373,6 +445,12 @@ class Trainer:
                 for threshold, ap in per.items():
                     if ap is not None:
                         writer.add_scalar(f"val/{name}_AP@{threshold}", ap, state["step"])
+            for subset in ("partner_only", "ego_seen"):  # recall on what only partners see (issue 12), not scored
+                if subset in result:
+                    record[subset] = result[subset]
+                    for name, per in result[subset].items():
+                        if per["recall"] is not None:
+                            writer.add_scalar(f"val/{name}_{subset}_recall", per["recall"], state["step"])
         else:
             score = -record["loss"]  # no validation: keep the last epoch
         improved = score > state["best"] or self.val_frames is None
@@ -387,7 +465,17 @@ class Trainer:
         self._save_state(state)
         shown = "n/a" if self.val_frames is None else f"{score:.4f}"
         print(f"{s.fusion} epoch {epoch + 1}: lr {lr:.2e}, validation score {shown}"
-              f"{' (best)' if improved else ''}{', early stop' if state['finished'] else ''}", file=sys.stderr)
+              f"{' (best)' if improved else ''}{_partner_only_text(record)}"
+              f"{', early stop' if state['finished'] else ''}", file=sys.stderr)
+
+
+def _partner_only_text(record: dict) -> str:
+    """", partner-only vehicle recall 0.50 (5/10)" from a validation record (empty without one)."""
+    vehicles = record.get("partner_only", {}).get("vehicle")
+    if not vehicles:
+        return ""
+    recall = "n/a" if vehicles["recall"] is None else f"{vehicles['recall']:.2f}"
+    return f", partner-only vehicle recall {recall} ({vehicles['found']}/{vehicles['objects']})"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -421,6 +509,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--val-stride", type=int, default=defaults.val_stride, help="validate on every k-th frame")
     p.add_argument("--bn-momentum", type=float, default=defaults.bn_momentum)
     p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--reconstruction-weight", type=float, default=defaults.reconstruction_weight, metavar="W",
+                   help="add W x the channel compressor's reconstruction MSE on every vehicle's map, the ego's "
+                   "included (default 0: none)")
+    p.add_argument("--train-only", type=_parts, metavar="PARTS",
+                   help=f"comma-separated parts to train, the rest frozen ({','.join(PARTS)}; default: all but "
+                   "what --freeze-backbone keeps)")
+    p.add_argument("--min-cav", type=int, default=defaults.min_cav, metavar="K",
+                   help="training groups of at least K CAVs where the frame has them (default 1)")
+    p.add_argument("--pose-noise", type=float, nargs=2, default=defaults.pose_noise, metavar=("METRES", "DEGREES"),
+                   help="std of the partners' Gaussian localisation error in x, y and yaw (default 0 0: none)")
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every,
                    help="steps between mid-epoch checkpoints (0: only at epoch ends)")
     p.add_argument("--workers", type=int, default=defaults.workers, help="data-loading processes")
@@ -439,8 +537,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         epochs=args.epochs, epoch_size=args.epoch_size, batch_size=args.batch_size, lr=args.lr,
         weight_decay=args.weight_decay, milestones=list(args.milestones), gamma=args.gamma, clip_grad=args.clip_grad,
         patience=args.patience, val_frames=args.val_frames, val_stride=args.val_stride,
-        bn_momentum=args.bn_momentum, seed=args.seed, checkpoint_every=args.checkpoint_every, workers=args.workers,
-        device=args.device, threads=args.threads, progress=not args.quiet)
+        bn_momentum=args.bn_momentum, seed=args.seed, reconstruction_weight=args.reconstruction_weight,
+        train_only=args.train_only, min_cav=args.min_cav, pose_noise=list(args.pose_noise),
+        checkpoint_every=args.checkpoint_every, workers=args.workers, device=args.device, threads=args.threads,
+        progress=not args.quiet)
     summary = Trainer(settings).fit()
     print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
     return 0

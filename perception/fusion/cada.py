@@ -17,7 +17,14 @@ __all__ = ["ChannelAdaFusion"]
 @register("cada")
 class ChannelAdaFusion(FusionModel):
     """Linear(2M -> M) -> Sigmoid -> Linear(M -> M) -> ReLU on [avg, max] (the order of the public code; the
-    paper's text has ReLU before Sigmoid), then Conv3d(M -> 1, kernel 1) + ReLU; M = max_cav."""
+    paper's text has ReLU before Sigmoid), then Conv3d(M -> 1, kernel 1) + ReLU; M = max_cav.
+
+    Initialised at the identity for the receiver (issue 12): the first linear layer 0 (the sigmoid gives 0.5),
+    the second 2 I, so every slot's excitation weight starts at 1, and the Conv3d weight 1 on slot 0, 0 on the
+    others, bias 0. A fresh model returns the receiver's map (ReLU'd: the maps it fuses are non-negative)
+    instead of PyTorch's random init, whose ReLU'd excitation zeroed it; the partners' weights grow from 0.
+    The random init is still drawn first, so the torch RNG stream (and every layer built after this one) is
+    unchanged; loaded weights replace all of it."""
 
     def __init__(self, channels: int, max_cav: int):
         super().__init__()
@@ -25,6 +32,16 @@ class ChannelAdaFusion(FusionModel):
         self.excite = nn.Sequential(nn.Linear(2 * max_cav, max_cav, bias=False), nn.Sigmoid(),
                                     nn.Linear(max_cav, max_cav, bias=False), nn.ReLU())
         self.conv = SingleOutputConv3d(max_cav, 1)
+        self.reset_to_identity()
+
+    @torch.no_grad()
+    def reset_to_identity(self) -> None:
+        """The identity initialisation described in the class docstring."""
+        self.excite[0].weight.zero_()
+        self.excite[2].weight.copy_(2.0 * torch.eye(self.max_cav))
+        self.conv.weight.zero_()
+        self.conv.weight[0, 0] = 1.0
+        self.conv.bias.zero_()
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         x = pad_slots(features, mask, self.max_cav)  # (B, M, C, H, W)

@@ -158,3 +158,29 @@ def test_depth_tap_conv3d_equals_conv3d(in_channels, kernel_size):
     torch.testing.assert_close(conv(x), expected, atol=1e-5, rtol=1e-5)
     conv(x).sum().backward()
     assert conv.weight.grad.abs().sum() > 0 and x.grad.abs().sum() > 0
+
+
+def test_untrained_cada_starts_at_the_identity_for_the_receiver():
+    """Issue 12: a fresh C-AdaFusion returns the receiver's (non-negative) map, alone, with padded slots and
+    with partners, whose weights start at 0 but get gradients."""
+    features, mask = inputs(n=3)
+    fusion = model("cada")
+    ego = features[:, 0]
+    torch.testing.assert_close(fusion(features[:, :1], mask[:, :1]), ego)
+    padded = torch.cat([features[:, :1], torch.zeros(2, 3, C, 5, 6)], dim=1)
+    padded_mask = torch.cat([mask[:, :1], torch.zeros(2, 3, 5, 6, dtype=torch.bool)], dim=1)
+    torch.testing.assert_close(fusion(padded, padded_mask), ego)
+    torch.testing.assert_close(fusion(features, mask), ego)
+    fusion.train()
+    (fusion(features, mask) * torch.rand(2, C, 5, 6)).sum().backward()
+    assert fusion.conv.weight.grad[0, 1:].abs().sum() > 0 and fusion.excite[0].weight.grad.abs().sum() > 0
+
+
+def test_cada_identity_init_draws_the_same_random_numbers():
+    """The random init is drawn, then replaced: whatever is built after a C-AdaFusion is unchanged."""
+    torch.manual_seed(0)
+    build_fusion("cada", C, 5)
+    after = torch.rand(3)
+    torch.manual_seed(0)
+    nn.Linear(10, 5, bias=False), nn.Linear(5, 5, bias=False), nn.Conv3d(5, 1, 1)
+    torch.testing.assert_close(after, torch.rand(3), rtol=0, atol=0)
