@@ -23,10 +23,24 @@ from perception.resolve import resolve_detector
 from perception.scene import Frame
 from perception.structures import Encoding, Request
 
-__all__ = ["Backend", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
+__all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
 
 # The environment's default detector: the shipped lite S-AdaFusion (perception/weights/).
 DEFAULT_DETECTOR = "lite-sada"
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """A partner's message as a receiver gets it under channel conditions: its ``kind`` ("boxes", "sparse",
+    "full"), the per-frame ``state`` of the frame it was captured in (older than the receiver's under latency),
+    the sender's index in that frame, the pose it reported with it (with its localisation error), and for a
+    sparse map the fraction of the cells it carries."""
+
+    kind: str
+    state: object
+    sender: int
+    pose: np.ndarray
+    fraction: float | None = None
 
 
 class Backend:
@@ -44,6 +58,12 @@ class Backend:
         """Detections of each request, in its receiver's frame."""
         raise NotImplementedError
 
+    def detect_delivered(self, state: object, receivers: Sequence[int], deliveries: Sequence[Sequence[Delivery]]
+                         ) -> list[Detections]:
+        """Detections of each receiver of ``state``'s frame (exact own pose and data) fused with what was
+        delivered to it, each delivery from its own frame and at its reported pose."""
+        raise NotImplementedError
+
 
 def _extent(config: DetectorConfig) -> tuple[float, float, float, float]:
     x0, y0, _, x1, y1, _ = config.point_range
@@ -55,16 +75,14 @@ class OracleBackend(Backend):
 
     name = "oracle"
 
-    def __init__(self, preset: str = "lite", bytes_per_value: int = 2, sparse_fraction: float = 0.1, seed: int = 0,
-                 **oracle_options):
+    def __init__(self, preset: str = "lite", bytes_per_value: int = 2, seed: int = 0, **oracle_options):
         config = load_preset(preset)
         rows, cols = config.feature_size
         channels = config.shrink_channels // max(config.compression_ratio, 1)
-        self.payload = PayloadSizes(rows * cols, channels, bytes_per_value, sparse_fraction)
+        self.payload = PayloadSizes(rows * cols, channels, bytes_per_value)
         self.extent = _extent(config)
         x0, y0, x1, y1 = self.extent
-        self.oracle = OracleDetector(self.extent, (x1 - x0) * (y1 - y0) / (rows * cols), self.payload.sparse_cells,
-                                     seed=seed, **oracle_options)
+        self.oracle = OracleDetector(self.extent, (x1 - x0) * (y1 - y0) / (rows * cols), seed=seed, **oracle_options)
 
     def prepare(self, frame: Frame, key: int):
         state = self.oracle.prepare(frame, key)
@@ -73,17 +91,19 @@ class OracleBackend(Backend):
     def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
         return self.oracle.detect(state, requests)
 
+    def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
+        return self.oracle.detect_delivered(state, receivers, deliveries)
+
 
 class LearnedBackend(Backend):
     """A learned cooperative detector; messages are its transmitted maps (after the channel compressor)."""
 
-    def __init__(self, detector: CooperativeDetector, bytes_per_value: int = 2, sparse_fraction: float = 0.1):
+    def __init__(self, detector: CooperativeDetector, bytes_per_value: int = 2):
         self.detector = detector.eval()
         self.name = f"{detector.config.name}-{detector.fusion_name}"
         rows, cols = detector.feature_size
-        self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value, sparse_fraction)
+        self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value)
         self.extent = _extent(detector.config)
-        self.sparse_fraction = sparse_fraction
 
     @torch.no_grad()
     def prepare(self, frame: Frame, key: int):
@@ -103,6 +123,24 @@ class LearnedBackend(Backend):
     def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
         return self.detector.detect_batch(self._encoding(state, requests), requests,
                                           speeds=state.speeds if self.detector.intermediate else None)
+
+    @torch.no_grad()
+    def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
+        """Each delivery becomes one more vehicle of the frame (its data from the frame it was captured in, at
+        its reported pose), which its receiver asks for."""
+        n = len(state.poses)
+        parts = [(state, list(range(n)), state.poses)]
+        requests = []
+        for receiver, got in zip(receivers, deliveries, strict=True):
+            partners, fractions = {}, {}
+            for d in got:
+                partners[n] = d.kind
+                if d.fraction is not None:
+                    fractions[n] = d.fraction
+                parts.append((d.state, [d.sender], d.pose[None]))
+                n += 1
+            requests.append(Request(receiver, partners, fractions=fractions))
+        return self.detect(_Stored.combine(parts), requests)
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state; the transmitted and received maps (the channel
@@ -128,6 +166,22 @@ class _Stored:
     speeds: np.ndarray
     solo: list[Detections] = field(default_factory=list)
 
+    @staticmethod
+    def combine(parts: Sequence[tuple[_Stored, list[int], np.ndarray]]) -> _Stored:
+        """One state of the vehicles ``indices`` of each part's state, at the given poses, in order."""
+        first = parts[0][0]
+        stages = None if first.stages is None else [
+            torch.cat([state.stages[level][indices] for state, indices, _ in parts])
+            for level in range(len(first.stages))]
+        return _Stored(
+            clouds=[state.clouds[k] for state, indices, _ in parts for k in indices] if first.clouds else [],
+            poses=np.concatenate([poses for _, _, poses in parts]),
+            local=None if first.local is None else torch.cat([state.local[indices] for state, indices, _ in parts]),
+            stages=stages,
+            confidence=torch.cat([state.confidence[indices] for state, indices, _ in parts]),
+            speeds=np.concatenate([state.speeds[indices] for state, indices, _ in parts]),
+            solo=[state.solo[k] for state, indices, _ in parts for k in indices])
+
 
 def _values_per_cell(detector: CooperativeDetector) -> float:
     """Values a full message carries per cell of the output map (all stage maps, for stage-fusing models)."""
@@ -146,16 +200,16 @@ def _values_per_cell(detector: CooperativeDetector) -> float:
 
 
 def make_backend(detector: str | CooperativeDetector | Backend, device: str | None = None, bytes_per_value: int = 2,
-                 sparse_fraction: float = 0.1, seed: int = 0) -> Backend:
+                 seed: int = 0) -> Backend:
     """``"oracle"``, a shipped detector name (``perception.pretrained_names()``), a checkpoint path, a
     :class:`CooperativeDetector` or a ready :class:`Backend`."""
     if isinstance(detector, Backend):
         return detector
     if isinstance(detector, CooperativeDetector):
-        return LearnedBackend(detector.to(device) if device else detector, bytes_per_value, sparse_fraction)
+        return LearnedBackend(detector.to(device) if device else detector, bytes_per_value)
     if detector == "oracle":
-        return OracleBackend(bytes_per_value=bytes_per_value, sparse_fraction=sparse_fraction, seed=seed)
+        return OracleBackend(bytes_per_value=bytes_per_value, seed=seed)
     if not isinstance(detector, str):
         raise ValueError(f"detector must be 'oracle', a shipped name, a checkpoint path or a CooperativeDetector, "
                          f"got {type(detector).__name__}")
-    return LearnedBackend(resolve_detector(detector, device=device), bytes_per_value, sparse_fraction)
+    return LearnedBackend(resolve_detector(detector, device=device), bytes_per_value)

@@ -1,29 +1,38 @@
 """Baseline request policies. Each reads one agent's observation (flat, or a Dict's ``vector``) and returns
-its action: a request level per partner slot (0 nothing, 1 boxes, 2 sparse map, 3 full map), or, with
-``action_mode="whom"``, 1 for the partners to ask for their full map.
+its action: a request level per partner slot (0 nothing, 1 boxes, then the sparse sizes ascending, last the
+full map; see :class:`coopenv.comm.MessageLevels`), or, with ``action_mode="whom"``, 1 for the partners to
+ask for their full map. Which levels exist, and what each costs, the policies read from the observation
+(each level's cost over the budget left after the handshakes; -1 where a level does not exist).
 
     policy = make_policy("knapsack")
     action = policy.act(observation)           # also: policy(observation, action_space)
 
-The budget-aware ones (``where2comm``, ``when2com``, ``knapsack``) read each level's cost, given in the
-observation as a fraction of the budget left after the handshakes, and never ask for more than fits.
+The budget-aware ones (``where2comm``, ``when2com``, ``knapsack``) never ask for more than fits.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from coopenv.comm import BOXES, FULL, NOTHING, SPARSE
-from coopenv.observation import SLOT, slot_features
+from coopenv.comm import BOXES, NOTHING
+from coopenv.observation import COSTS, SLOT, slot_features
 
 __all__ = ["Policy", "POLICIES", "make_policy", "policy_names"]
 
 _VALID, _NOVELTY, _MEAN_SCORE = SLOT.index("valid"), SLOT.index("novelty"), SLOT.index("mean_score")
-_COST = {BOXES: SLOT.index("cost_boxes"), SPARSE: SLOT.index("cost_sparse"), FULL: SLOT.index("cost_full")}
+
+
+def _costs(slots: np.ndarray) -> np.ndarray:
+    """(K, L) cost of every level (nothing first, at 0) of each slot, the levels the environment has."""
+    costs = slots[:, COSTS]
+    valid = slots[:, _VALID] > 0
+    count = 1 + int((costs[valid][0] >= 0).sum()) if valid.any() else 1 + int((costs[0] >= 0).sum())
+    return np.concatenate([np.zeros((len(slots), 1)), costs[:, :count - 1]], axis=1)
 
 
 class Policy:
-    """A request policy: :meth:`levels` maps the slots' features to levels; :meth:`act` formats them."""
+    """A request policy: :meth:`levels` maps the slots' features (and each level's cost) to levels; :meth:`act`
+    formats them."""
 
     name = "policy"
 
@@ -33,13 +42,16 @@ class Policy:
         self.action_mode = action_mode
         self.rng = np.random.default_rng(seed)
 
-    def levels(self, slots: np.ndarray) -> np.ndarray:
+    def levels(self, slots: np.ndarray, costs: np.ndarray) -> np.ndarray:
+        """(K,) levels from the (K, len(SLOT)) slot features and the (K, L) cost of each level."""
         raise NotImplementedError
 
     def act(self, observation) -> np.ndarray:
         slots = slot_features(observation)
-        levels = np.where(slots[:, _VALID] > 0, self.levels(slots), NOTHING).astype(np.int64)
-        return (levels == FULL).astype(np.int8) if self.action_mode == "whom" else levels
+        costs = _costs(slots)
+        full = costs.shape[1] - 1
+        levels = np.where(slots[:, _VALID] > 0, self.levels(slots, costs), NOTHING).astype(np.int64)
+        return (levels == full).astype(np.int8) if self.action_mode == "whom" else levels
 
     def __call__(self, observation, action_space=None) -> np.ndarray:
         return self.act(observation)
@@ -49,57 +61,63 @@ class Policy:
 
 
 class Constant(Policy):
-    """The same level from every partner: ``none``, ``boxes`` (late fusion from all), ``all-full``."""
+    """The same request from every partner: ``none``, ``boxes`` (late fusion from all), ``all-full``."""
 
-    def __init__(self, level: int, **kwargs):
+    def __init__(self, kind: str, **kwargs):
         super().__init__(**kwargs)
-        self.level = level
-        self.name = {NOTHING: "none", BOXES: "boxes", SPARSE: "all-sparse", FULL: "all-full"}[level]
+        self.kind = kind
+        self.name = {"nothing": "none", "boxes": "boxes", "full": "all-full"}[kind]
 
-    def levels(self, slots):
-        return np.full(len(slots), self.level)
+    def levels(self, slots, costs):
+        level = {"nothing": NOTHING, "boxes": BOXES, "full": costs.shape[1] - 1}[self.kind]
+        return np.full(len(slots), level)
 
 
 class RandomLevels(Policy):
-    """A uniformly random level per slot (seeded)."""
+    """A uniformly random level per slot (seeded); in "whom" mode, full map or nothing."""
 
     name = "random"
 
-    def levels(self, slots):
-        high = 2 if self.action_mode == "whom" else 4
-        picks = self.rng.integers(0, high, len(slots))
-        return np.where(picks > 0, FULL, NOTHING) if self.action_mode == "whom" else picks
+    def levels(self, slots, costs):
+        full = costs.shape[1] - 1
+        if self.action_mode == "whom":
+            return np.where(self.rng.integers(0, 2, len(slots)) > 0, full, NOTHING)
+        return self.rng.integers(0, full + 1, len(slots))
 
 
 class NearestK(Policy):
     """The full map of the ``k`` nearest partners (slots are ordered nearest first)."""
 
-    def __init__(self, k: int = 1, level: int = FULL, **kwargs):
+    def __init__(self, k: int = 1, **kwargs):
         super().__init__(**kwargs)
-        self.k, self.level = k, level
+        self.k = k
         self.name = f"nearest-{k}"
 
-    def levels(self, slots):
+    def levels(self, slots, costs):
         valid = np.flatnonzero(slots[:, _VALID] > 0)[: self.k]
         out = np.zeros(len(slots), dtype=np.int64)
-        out[valid] = self.level
+        out[valid] = costs.shape[1] - 1
         return out
 
 
 class Where2comm(Policy):
-    """Where2comm-style: a sparse map (the partner's most confident cells) from every partner, nearest
-    first, as many as the budget holds."""
+    """Where2comm-style: a sparse map (the cells the receiver's request map and the partner's confidence pick)
+    from every partner, the largest size that fits them all within the budget (in "whom" mode, full maps from
+    as many partners as fit, nearest first)."""
 
     name = "where2comm"
 
-    def levels(self, slots):
+    def levels(self, slots, costs):
         out = np.zeros(len(slots), dtype=np.int64)
-        spent = 0.0
-        for s in np.flatnonzero(slots[:, _VALID] > 0):
-            cost = slots[s, _COST[SPARSE]]
-            if spent + cost <= 1.0:
-                out[s], spent = SPARSE, spent + cost
-        return out
+        valid = np.flatnonzero(slots[:, _VALID] > 0)
+        full = costs.shape[1] - 1
+        if self.action_mode == "whom":
+            return _greedy(out, valid, costs, (full,))
+        for level in range(full - 1, BOXES, -1):  # the sparse sizes, largest first
+            if costs[valid, level].sum() <= 1.0:
+                out[valid] = level
+                return out
+        return _greedy(out, valid, costs, (2,) if full > 2 else ())
 
 
 class When2com(Policy):
@@ -112,49 +130,58 @@ class When2com(Policy):
         super().__init__(**kwargs)
         self.threshold = threshold
 
-    def levels(self, slots):
+    def levels(self, slots, costs):
         out = np.zeros(len(slots), dtype=np.int64)
-        spent = 0.0
         score = slots[:, _NOVELTY]
-        for s in np.argsort(-score, kind="stable"):
-            if slots[s, _VALID] <= 0 or score[s] <= self.threshold:
-                continue
-            for level in ((FULL,) if self.action_mode == "whom" else (FULL, SPARSE, BOXES)):
-                cost = slots[s, _COST[level]]
-                if spent + cost <= 1.0:
-                    out[s], spent = level, spent + cost
-                    break
-        return out
+        chosen = [s for s in np.argsort(-score, kind="stable") if slots[s, _VALID] > 0 and score[s] > self.threshold]
+        full = costs.shape[1] - 1
+        return _greedy(out, chosen, costs, (full,) if self.action_mode == "whom" else range(full, NOTHING, -1))
 
 
 class Knapsack(Policy):
     """A greedy knapsack on estimated value per byte: value = the partner's novelty (plus a little of its
     confidence, so that a partner with no new boxes is still worth its boxes) times how much of it a level
-    carries (boxes 0.6, sparse 0.85, full 1); one level per partner, within the budget."""
+    carries (boxes 0.6, a map 0.6 + 0.4 x (its bytes / the full map's) ** 0.25: the full map 1); one level
+    per partner, within the budget."""
 
     name = "knapsack"
-    SHARE = {BOXES: 0.6, SPARSE: 0.85, FULL: 1.0}
 
-    def levels(self, slots):
+    def levels(self, slots, costs):
         out = np.zeros(len(slots), dtype=np.int64)
         worth = slots[:, _NOVELTY] + 0.05 * slots[:, _MEAN_SCORE]
-        levels = (FULL,) if self.action_mode == "whom" else (BOXES, SPARSE, FULL)
-        items = [(worth[s] * self.SHARE[level] / max(slots[s, _COST[level]], 1e-9), s, level)
-                 for s in np.flatnonzero(slots[:, _VALID] > 0) for level in levels if worth[s] > 0]
+        full = costs.shape[1] - 1
+        levels = (full,) if self.action_mode == "whom" else range(BOXES, full + 1)
+        items = []
+        for s in np.flatnonzero((slots[:, _VALID] > 0) & (worth > 0)):
+            for level in levels:
+                share = 0.6 if level == BOXES else \
+                    0.6 + 0.4 * (costs[s, level] / max(costs[s, full], 1e-9)) ** 0.25
+                items.append((worth[s] * share / max(costs[s, level], 1e-9), s, level))
         spent = 0.0
         for _, s, level in sorted(items, key=lambda item: -item[0]):
             if out[s] != NOTHING:
                 continue
-            cost = slots[s, _COST[level]]
-            if spent + cost <= 1.0:
-                out[s], spent = level, spent + cost
+            if spent + costs[s, level] <= 1.0:
+                out[s], spent = level, spent + costs[s, level]
         return out
 
 
+def _greedy(out: np.ndarray, slots, costs: np.ndarray, levels) -> np.ndarray:
+    """For each slot in order, the first of ``levels`` that still fits the budget (costs are its shares)."""
+    spent = 0.0
+    levels = tuple(levels)
+    for s in slots:
+        for level in levels:
+            if spent + costs[s, level] <= 1.0:
+                out[s], spent = level, spent + costs[s, level]
+                break
+    return out
+
+
 POLICIES = {
-    "none": lambda **kw: Constant(NOTHING, **kw),
-    "all-full": lambda **kw: Constant(FULL, **kw),
-    "boxes": lambda **kw: Constant(BOXES, **kw),
+    "none": lambda **kw: Constant("nothing", **kw),
+    "all-full": lambda **kw: Constant("full", **kw),
+    "boxes": lambda **kw: Constant("boxes", **kw),
     "random": RandomLevels,
     "nearest-1": lambda **kw: NearestK(1, **kw),
     "nearest-2": lambda **kw: NearestK(2, **kw),

@@ -1,13 +1,16 @@
 """What crosses the V2X link: request levels, the bytes of each payload, per-frame budgets from real link
 rates, and which requests a budget serves.
 
-Levels: 0 nothing, 1 the partner's boxes (late fusion), 2 a sparse part of its feature map (the cells where
-its own confidence is highest, Where2comm-style), 3 its whole map (after the channel compressor). Bytes
-are counted from what is actually sent: a header per message, then boxes (7 float32 values, a float32
-score and a uint8 class each), or feature cells x channels x bytes per value plus, for a sparse map, the
-cell indices (a list of uint32 or a bitmap of the grid, whichever is smaller). Every partner in range also
-sends a small handshake (pose, point count, box count, confidence summary and its box centres as float16),
-which feeds the receiver's observation and counts against its budget.
+Levels (:class:`MessageLevels`): 0 nothing, 1 the partner's boxes (late fusion), then sparse parts of its
+feature map in ascending size, and last its whole map (after the channel compressor). A sparse message
+carries the cells picked Where2comm-style: the receiver's request map (where its own confidence is low,
+sent to the sender as a bitmap of 4 x 4-cell blocks) times the sender's confidence, the best ``fraction`` of
+the cells. Bytes are counted from what is actually sent: a header per message, then boxes (7 float32 values,
+a float32 score and a uint8 class each), or feature cells x channels x bytes per value plus, for a sparse
+map, the cell indices (a list of uint32 or a bitmap of the grid, whichever is smaller) and the receiver's
+request map. Every partner in range also sends a small handshake (pose, point count, box count, confidence
+summary and its box centres as float16), which feeds the receiver's observation and counts against its
+budget.
 """
 
 from __future__ import annotations
@@ -17,13 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "NOTHING", "BOXES", "SPARSE", "FULL", "LEVELS", "LEVEL_NAMES", "LINK_PRESETS", "FRAME_RATE",
+    "NOTHING", "BOXES", "MAX_LEVELS", "DEFAULT_SPARSE", "MessageLevels", "LINK_PRESETS", "FRAME_RATE",
     "budget_bytes", "PayloadSizes", "Allocation", "allocate",
 ]
 
-NOTHING, BOXES, SPARSE, FULL = 0, 1, 2, 3
-LEVELS = (NOTHING, BOXES, SPARSE, FULL)
-LEVEL_NAMES = {NOTHING: "nothing", BOXES: "boxes", SPARSE: "sparse", FULL: "full"}
+NOTHING, BOXES = 0, 1
+MAX_LEVELS = 8  # nothing, boxes, at most five sparse sizes, full
+# Sparse sizes (fractions of the map's cells): the smallest about as many bytes as a partner's boxes.
+DEFAULT_SPARSE = (0.005, 0.02, 0.1)
 FRAME_RATE = 10  # Hz: a link's budget per frame is its rate / 10
 
 # Effective V2X link rates (bits/s): DSRC 802.11p at 27 Mbit/s (V2X-ViT's assumption), LTE-V2X / C-V2X
@@ -34,6 +38,7 @@ HEADER_BYTES = 32  # sender id, timestamp, pose (6 x float32), payload kind and 
 BOX_BYTES = 7 * 4 + 4 + 1  # box, score, class
 HANDSHAKE_BYTES = 48  # header + point count, box count, mean and max score
 CENTRE_BYTES = 4  # a box centre as two float16
+REQUEST_BLOCK = 4  # a request map bit covers 4 x 4 cells of the feature map
 
 
 def budget_bytes(budget: str | int | float) -> int:
@@ -44,47 +49,96 @@ def budget_bytes(budget: str | int | float) -> int:
             raise ValueError(f"budget must be a byte count or one of {sorted(LINK_PRESETS)}, got {budget!r}")
         return LINK_PRESETS[budget] // 8 // FRAME_RATE
     if isinstance(budget, bool) or not isinstance(budget, int | float | np.integer | np.floating) \
-            or not np.isfinite(budget) or budget <= 0:
-        raise ValueError(f"budget must be a positive byte count or a link preset name, got {budget!r}")
+            or not np.isfinite(budget) or budget < 1:
+        raise ValueError(f"budget must be a byte count >= 1 or a link preset name, got {budget!r}")
     return int(budget)
+
+
+@dataclass(frozen=True)
+class MessageLevels:
+    """The request levels: 0 nothing, 1 boxes, then a sparse map of each ``sparse`` fraction of the cells
+    (ascending, each in (0, 1)), then the full map."""
+
+    sparse: tuple[float, ...] = DEFAULT_SPARSE
+
+    def __post_init__(self):
+        try:
+            sparse = tuple(float(f) for f in self.sparse)
+        except (TypeError, ValueError):
+            raise ValueError(f"levels must be a sequence of sparse cell fractions, got {self.sparse!r}") from None
+        if not all(0 < f < 1 for f in sparse) or list(sparse) != sorted(set(sparse)):
+            raise ValueError(f"levels must be distinct ascending fractions in (0, 1), got {self.sparse!r}")
+        if len(sparse) > MAX_LEVELS - 3:
+            raise ValueError(f"levels may hold at most {MAX_LEVELS - 3} sparse sizes, got {len(sparse)}")
+        object.__setattr__(self, "sparse", sparse)
+
+    @property
+    def count(self) -> int:
+        """Number of levels, nothing and full included."""
+        return len(self.sparse) + 3
+
+    @property
+    def full(self) -> int:
+        return len(self.sparse) + 2
+
+    def kind(self, level: int) -> str:
+        """The request kind of a level: "nothing", "boxes", "sparse" or "full"."""
+        return "nothing" if level == NOTHING else "boxes" if level == BOXES else \
+            "full" if level == self.full else "sparse"
+
+    def fraction(self, level: int) -> float:
+        """The cell fraction of a sparse level."""
+        return self.sparse[level - 2]
+
+    def name(self, level: int) -> str:
+        """"nothing", "boxes", "sparse-0.5%", ..., "full"."""
+        kind = self.kind(level)
+        return f"sparse-{100 * self.fraction(level):g}%" if kind == "sparse" else kind
+
+    @property
+    def names(self) -> list[str]:
+        return [self.name(level) for level in range(self.count)]
+
+    def cost(self, payload: PayloadSizes, n_boxes) -> np.ndarray:
+        """(..., count) bytes of each level for senders with ``n_boxes`` boxes."""
+        n_boxes = np.asarray(n_boxes, dtype=np.int64)
+        out = np.zeros(n_boxes.shape + (self.count,), dtype=np.int64)
+        out[..., BOXES] = HEADER_BYTES + BOX_BYTES * n_boxes
+        for level, fraction in enumerate(self.sparse, start=2):
+            out[..., level] = payload.sparse_bytes(fraction)
+        out[..., self.full] = HEADER_BYTES + round(payload.cells * payload.values_per_cell) * payload.bytes_per_value
+        return out
 
 
 @dataclass(frozen=True)
 class PayloadSizes:
     """Sizes of a detector's feature messages: the cells of its map, the values a full message carries per
     cell (its transmitted channels; for models that send every backbone stage, their total over the cells of
-    the output map), the bytes per value (2: float16), and the fraction of cells a sparse message carries."""
+    the output map) and the bytes per value (2: float16)."""
 
     cells: int
     values_per_cell: float
     bytes_per_value: int = 2
-    sparse_fraction: float = 0.1
 
     def __post_init__(self):
         if self.cells < 1 or self.values_per_cell <= 0 or self.bytes_per_value < 1:
             raise ValueError(f"cells, values_per_cell and bytes_per_value must be positive, got {self}")
-        if not 0 < self.sparse_fraction <= 1:
-            raise ValueError(f"sparse_fraction must be in (0, 1], got {self.sparse_fraction}")
 
-    @property
-    def sparse_cells(self) -> int:
-        return max(1, int(round(self.sparse_fraction * self.cells)))
+    def sparse_cells(self, fraction: float) -> int:
+        """Cells a sparse message of ``fraction`` carries."""
+        return max(1, int(round(fraction * self.cells)))
+
+    def sparse_bytes(self, fraction: float) -> int:
+        """A sparse message: header, its cells' values, their indices (uint32 list or grid bitmap, the
+        smaller) and the receiver's request map (one bit per block of cells, with its own header)."""
+        cells = self.sparse_cells(fraction)
+        index_bytes = min(4 * cells, (self.cells + 7) // 8)
+        request_map = HEADER_BYTES + (-(-self.cells // REQUEST_BLOCK ** 2) + 7) // 8
+        return HEADER_BYTES + round(cells * self.values_per_cell) * self.bytes_per_value + index_bytes + request_map
 
     def handshake(self, n_boxes) -> np.ndarray:
         """Bytes of the handshakes of senders with ``n_boxes`` boxes each."""
         return HANDSHAKE_BYTES + CENTRE_BYTES * np.asarray(n_boxes, dtype=np.int64)
-
-    def cost(self, n_boxes) -> np.ndarray:
-        """(..., 4) bytes of each level for senders with ``n_boxes`` boxes: nothing, boxes, sparse, full."""
-        n_boxes = np.asarray(n_boxes, dtype=np.int64)
-        index_bytes = min(4 * self.sparse_cells, (self.cells + 7) // 8)
-        sparse = HEADER_BYTES + round(self.sparse_cells * self.values_per_cell) * self.bytes_per_value + index_bytes
-        full = HEADER_BYTES + round(self.cells * self.values_per_cell) * self.bytes_per_value
-        out = np.zeros(n_boxes.shape + (4,), dtype=np.int64)
-        out[..., BOXES] = HEADER_BYTES + BOX_BYTES * n_boxes
-        out[..., SPARSE] = sparse
-        out[..., FULL] = full
-        return out
 
 
 @dataclass

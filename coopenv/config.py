@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coopenv.comm import budget_bytes
+from coopenv.comm import FRAME_RATE, MessageLevels, budget_bytes
+from coopenv.conditions import Conditions, make_conditions
 from coopenv.rewards import QUALITIES, Reward
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig",
@@ -79,17 +80,25 @@ class AgentConfig:
 @dataclass(frozen=True)
 class ChannelConfig:
     """The links: ``budget`` in bytes per frame (from a link preset or a number), per receiver or for all
-    at once (``shared_channel``); sparse maps carry ``sparse_fraction`` of the cells, ``bytes_per_value``
-    each."""
+    at once (``shared_channel``); the request ``levels`` (:class:`~coopenv.comm.MessageLevels`: the sparse
+    sizes between boxes and the full map), ``bytes_per_value`` each; ``conditions``
+    (:mod:`coopenv.conditions`): localisation noise, latency and loss."""
 
     budget: int
     shared_channel: bool = False
-    sparse_fraction: float = 0.1
+    levels: MessageLevels = MessageLevels()
     bytes_per_value: int = 2
+    conditions: Conditions = Conditions("ideal")
 
     def __post_init__(self):
         object.__setattr__(self, "shared_channel", bool(self.shared_channel))
-        object.__setattr__(self, "sparse_fraction", float(self.sparse_fraction))
+        if not isinstance(self.levels, MessageLevels):
+            object.__setattr__(self, "levels", MessageLevels(self.levels))
+
+    @property
+    def link_rate(self) -> float:
+        """Bits per second the budget stands for (its bytes per frame at the frame rate)."""
+        return self.budget * 8.0 * FRAME_RATE
 
 
 @dataclass(frozen=True)
@@ -131,14 +140,16 @@ class EnvConfig:
     @classmethod
     def from_keywords(cls, *, scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds,
                       detector, device, partners, action_mode, observation, bev_size, budget, shared_channel,
-                      sparse_fraction, bytes_per_value, quality, iou_threshold, score_threshold, cost_weight,
-                      drop_penalty, team_reward, reward, render_mode) -> EnvConfig:
+                      levels, bytes_per_value, conditions, pose_noise, latency, loss, quality,
+                      iou_threshold, score_threshold, cost_weight, drop_penalty, team_reward, reward,
+                      render_mode) -> EnvConfig:
         """The groups from the environment's flat keywords (``reward`` None: the default :class:`Reward`
         from ``cost_weight``, ``drop_penalty`` and ``team_reward``)."""
         agents = AgentConfig(partners, action_mode, observation, bev_size)
         scoring = ScoringConfig(quality, iou_threshold, score_threshold)
         scene = SceneConfig(scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds)
-        channel = ChannelConfig(budget_bytes(budget), shared_channel, sparse_fraction, bytes_per_value)
+        channel = ChannelConfig(budget_bytes(budget), shared_channel, levels, bytes_per_value,
+                                make_conditions(conditions, pose_noise, latency, loss))
         if reward is None:
             reward = Reward(cost_weight, drop_penalty, team_reward)
         return cls(scene, DetectorChoice(detector, device), agents, channel, scoring, reward, render_mode)

@@ -7,7 +7,9 @@ budget, the receiver fuses what it got, and is rewarded for the detection qualit
 bytes (:mod:`coopenv.rewards`). A CAV that leaves a replayed scene terminates; every agent is truncated
 after ``max_cycles`` frames or at the end of a recording.
 
-    action_space(agent)       MultiDiscrete([4] * partners): 0 nothing, 1 boxes, 2 sparse map, 3 full map
+    action_space(agent)       MultiDiscrete([L] * partners): 0 nothing, 1 boxes, then the sparse sizes of
+                              ``levels`` ascending (default 0.5 %, 2 %, 10 % of the cells), last the full
+                              map (L = 6 by default)
                               (MultiBinary(partners) with action_mode="whom": 1 = full map)
     observation_space(agent)  Box(len(OWN) + partners * len(SLOT)) (see coopenv.observation), or
                               Dict(vector=Box, bev=Box(0, 1, (3, S, S))) with observation="dict"
@@ -20,7 +22,8 @@ Configuration is by keyword (see :class:`CoopPerceptionEnv`; grouped and checked
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +31,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec
 
-from coopenv import comm
-from coopenv.backends import DEFAULT_DETECTOR, make_backend
-from coopenv.comm import LEVEL_NAMES, NOTHING, Allocation, allocate
+from coopenv.backends import DEFAULT_DETECTOR, Delivery, make_backend
+from coopenv.comm import DEFAULT_SPARSE, NOTHING, Allocation, allocate
+from coopenv.conditions import Conditions, FrameDraws, Latency, Loss
 from coopenv.config import RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
@@ -40,8 +43,6 @@ from perception.head import Detections
 from perception.structures import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
-
-_KINDS = {comm.BOXES: "boxes", comm.SPARSE: "sparse", comm.FULL: "full"}
 
 
 @dataclass
@@ -58,10 +59,21 @@ class Requests:
 
 @dataclass
 class Served:
-    """Stage 2's output: the channel's allocation and, per receiver index, ``{sender index: level}`` served."""
+    """Stage 2's output: the channel's allocation, per receiver index ``{sender index: level}`` transmitted
+    within the budget, and under non-ideal conditions what arrived (``deliveries``, None when the channel is
+    ideal and every transmitted message arrives as the partner's current data), each link's latency and the
+    lost messages."""
 
     allocation: Allocation
     levels: dict[int, dict[int, int]]
+    deliveries: dict[int, dict[int, Delivery]] | None
+    latency_ms: dict[int, dict[int, float]]
+    lost: dict[int, list[int]]
+    draws: FrameDraws
+
+    def arrived(self, receiver: int) -> Iterable[int]:
+        """The senders whose message reached ``receiver``."""
+        return self.levels[receiver] if self.deliveries is None else self.deliveries[receiver]
 
 
 class CoopPerceptionEnv(ParallelEnv):
@@ -74,8 +86,12 @@ class CoopPerceptionEnv(ParallelEnv):
     link preset ("dsrc-27", "cv2x-7.2", "dsrc-3.6"), per receiver, or for all links at once with
     ``shared_channel``. ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``, the first three
     counting the detections scored at least ``score_threshold`` (what a vehicle acts on; AP ranks them all);
-    ``cost_weight`` (lambda) and ``drop_penalty`` shape the default reward; ``team_reward`` gives every agent the
-    mean; ``reward``: a :class:`~coopenv.rewards.Reward` instance instead (then those three are unused).
+    ``cost_weight`` (lambda, a price per budget's worth of bytes; default 0, the budget being the constraint) and
+    ``drop_penalty`` shape the default reward; ``team_reward`` gives every agent the mean; ``reward``: a
+    :class:`~coopenv.rewards.Reward` instance instead (then those three are unused). ``levels``: the sparse sizes
+    (cell fractions) between boxes and the full map; ``conditions`` ("ideal", "v2x-vit", "harsh" or a
+    :class:`~coopenv.conditions.Conditions`) with ``pose_noise=(metres, degrees)``, ``latency=`` and ``loss=``
+    overriding its knobs (:mod:`coopenv.conditions`).
     ``cache`` keeps that many pre-rolled episodes (traffic, LiDAR, per-frame detector work) by seed,
     so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
     :class:`~coopenv.episode_cache.EpisodeCache` may be shared by environments with the same detector.
@@ -88,9 +104,11 @@ class CoopPerceptionEnv(ParallelEnv):
 
     def __init__(self, scenario: str = "intersection", n_cavs: int = 4, partners: int | None = None,
                  detector=DEFAULT_DETECTOR, budget: str | int = "cv2x-7.2", shared_channel: bool = False,
-                 action_mode: str = "levels", sparse_fraction: float = 0.1, bytes_per_value: int = 2,
+                 action_mode: str = "levels", levels: tuple[float, ...] = DEFAULT_SPARSE, bytes_per_value: int = 2,
                  quality: str = "f1", iou_threshold: float = 0.5, score_threshold: float = 0.5,
-                 cost_weight: float = 1.0, drop_penalty: float = 0.1, team_reward: bool = False,
+                 conditions: str | Conditions = "v2x-vit", pose_noise: tuple[float, float] | None = None,
+                 latency: bool | Latency | None = None, loss: bool | Loss | None = None,
+                 cost_weight: float = 0.0, drop_penalty: float = 0.1, team_reward: bool = False,
                  reward: Reward | None = None, observation: str = "flat", bev_size: int = 32,
                  max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
                  lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
@@ -99,15 +117,15 @@ class CoopPerceptionEnv(ParallelEnv):
             scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles,
             communication_range=communication_range, episode_seeds=episode_seeds, detector=detector, device=device,
             partners=partners, action_mode=action_mode, observation=observation, bev_size=bev_size, budget=budget,
-            shared_channel=shared_channel, sparse_fraction=sparse_fraction, bytes_per_value=bytes_per_value,
-            quality=quality, iou_threshold=iou_threshold, score_threshold=score_threshold, cost_weight=cost_weight,
+            shared_channel=shared_channel, levels=levels, bytes_per_value=bytes_per_value,
+            conditions=conditions, pose_noise=pose_noise, latency=latency, loss=loss, quality=quality,
+            iou_threshold=iou_threshold, score_threshold=score_threshold, cost_weight=cost_weight,
             drop_penalty=drop_penalty, team_reward=team_reward, reward=reward, render_mode=render_mode)
         self.reward = config.reward
         self.render_mode = render_mode
         self.max_cycles = config.scene.max_cycles  # PettingZoo's API test sets it
         self.backend = make_backend(config.detector.detector, device=config.detector.device,
-                                    bytes_per_value=config.channel.bytes_per_value,
-                                    sparse_fraction=config.channel.sparse_fraction)
+                                    bytes_per_value=config.channel.bytes_per_value)
         scene = config.scene
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
@@ -119,7 +137,7 @@ class CoopPerceptionEnv(ParallelEnv):
         self._observation_space = spaces.Dict({"vector": vector, "bev": bev_space(self.bev_size)}) \
             if observation == "dict" else vector
         self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
-            spaces.MultiDiscrete([4] * self.partners)
+            spaces.MultiDiscrete([self.levels.count] * self.partners)
         self._cache = _episode_cache(cache)
         if self._cache is not None:
             s = config.scoring
@@ -129,6 +147,7 @@ class CoopPerceptionEnv(ParallelEnv):
         self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
+        self._history: deque[tuple[int, FrameView]] = deque()  # recent live frames, for late deliveries
         self._rng: np.random.Generator | None = None
         self._seed: int | None = None
         self._t = 0
@@ -138,6 +157,7 @@ class CoopPerceptionEnv(ParallelEnv):
 
     # The settings other code reads, by their keyword names.
     budget = property(lambda self: self.config.channel.budget, doc="Bytes per frame (per receiver, or shared).")
+    levels = property(lambda self: self.config.channel.levels, doc="The request levels (MessageLevels).")
     action_mode = property(lambda self: self.config.agents.action_mode)
     observation_mode = property(lambda self: self.config.agents.observation)
     bev_size = property(lambda self: self.config.agents.bev_size)
@@ -175,6 +195,7 @@ class CoopPerceptionEnv(ParallelEnv):
         else:
             self._episode = None
             self._current = self._view(self._prepare(self._first_frame(episode), 0))
+            self._history = deque([(0, self._current)], maxlen=self.config.channel.conditions.history + 1)
         view = self._now()
         self.agents = list(view.ids)
         self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
@@ -217,7 +238,8 @@ class CoopPerceptionEnv(ParallelEnv):
                         np.array(asked, dtype=np.int64), np.array(costs, dtype=np.int64))
 
     def _channel(self, view: FrameView, requests: Requests) -> Served:
-        """Channel: serve requests cheapest first within the budget (handshakes first)."""
+        """Channel: serve requests cheapest first within the budget (handshakes first); then, under the
+        conditions, lose some messages and deliver the others late, at the poses their senders reported."""
         channel = self.config.channel
         allocation = allocate(requests.receivers, requests.costs, view.handshake_in, channel.budget,
                               channel.shared_channel)
@@ -226,16 +248,40 @@ class CoopPerceptionEnv(ParallelEnv):
                                        strict=True):
             if served:
                 levels[int(r)][int(k)] = int(level)
-        return Served(allocation, levels)
+        conditions = channel.conditions
+        latency = {r: dict.fromkeys(got, 0.0) for r, got in levels.items()}
+        lost: dict[int, list[int]] = {r: [] for r in levels}
+        draws = self._draws(view, self._t)
+        if conditions.ideal:
+            return Served(allocation, levels, None, latency, lost, draws)
+        deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in levels}
+        for r, got in levels.items():
+            for k, level in got.items():
+                if conditions.lost(draws.luck[r, k], np.linalg.norm(view.relative[r, k, :2, 3])):
+                    lost[r].append(k)
+                    continue
+                latency[r][k] = float(conditions.latency_ms(draws.jitter[r, k], view.costs[k, level],
+                                                            channel.link_rate))
+                deliveries[r][k] = self._delivery(view, k, level, latency[r][k])
+        return Served(allocation, levels, deliveries, latency, lost, draws)
 
     def _fuse(self, view: FrameView, served: Served) -> list[Detections]:
-        """Fusion: each live receiver's detections with what it was served (its own where it got nothing);
-        the receivers that got something are fused in one batch."""
+        """Fusion: each live receiver's detections with what reached it (its own where nothing did); the
+        receivers that got something are fused in one batch."""
         live = [view.index[a] for a in self.agents]
-        fraction = self.config.channel.sparse_fraction
-        to_fuse = [Request(i, {k: _KINDS[level] for k, level in served.levels[i].items()}, fraction)
-                   for i in live if served.levels[i]]
-        fused = dict(zip([r.receiver for r in to_fuse], self.backend.detect(view.state, to_fuse), strict=True))
+        levels = self.levels
+        if served.deliveries is None:
+            to_fuse = [Request(i, {k: levels.kind(level) for k, level in served.levels[i].items()},
+                               fractions={k: levels.fraction(level) for k, level in served.levels[i].items()
+                                          if levels.kind(level) == "sparse"})
+                       for i in live if served.levels[i]]
+            detected = self.backend.detect(view.state, to_fuse)
+            fused = dict(zip([r.receiver for r in to_fuse], detected, strict=True))
+        else:
+            receivers = [i for i in live if served.deliveries[i]]
+            detected = self.backend.detect_delivered(view.state, receivers,
+                                                     [list(served.deliveries[i].values()) for i in receivers])
+            fused = dict(zip(receivers, detected, strict=True))
         return [fused.get(i, view.solo[i]) for i in live]
 
     def _quality(self, view: FrameView, detections: list[Detections]) -> np.ndarray:
@@ -255,14 +301,15 @@ class CoopPerceptionEnv(ParallelEnv):
         """Infos: per live agent what it asked, was served and paid, its detections, ground truth, quality and
         reward terms."""
         allocation = served.allocation
+        errors = served.draws.pose_errors
         infos = {}
         for j, agent in enumerate(self.agents):
             i = view.index[agent]
             got = served.levels[i]
             slots = view.slots[i]
-            requested = {view.ids[slots[s]]: LEVEL_NAMES[int(level)]
+            requested = {view.ids[slots[s]]: self.levels.name(int(level))
                          for s, level in enumerate(requests.levels[agent]) if level != NOTHING and slots[s] >= 0}
-            served_names = {view.ids[k]: LEVEL_NAMES[level] for k, level in got.items()}
+            served_names = {view.ids[k]: self.levels.name(level) for k, level in got.items()}
             gt_boxes, gt_labels = view.ground_truth[i]
             infos[agent] = {
                 "frame": self._t, "quality": float(quality[j]), "quality_alone": float(view.alone[i]),
@@ -270,6 +317,9 @@ class CoopPerceptionEnv(ParallelEnv):
                 "served": served_names,
                 "link_bytes": {view.ids[k]: int(view.costs[k, level]) for k, level in got.items()},
                 "handshake_bytes": int(view.handshake_in[i]), "dropped": sorted(set(requested) - set(served_names)),
+                "lost": sorted(view.ids[k] for k in served.lost[i]),
+                "latency_ms": {view.ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in served.lost[i]},
+                "pose_errors": {view.ids[k]: tuple(float(e) for e in errors[k]) for k in slots if k >= 0},
                 "detections": {"boxes": detections[j].boxes, "scores": detections[j].scores,
                                "labels": detections[j].labels},
                 "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
@@ -284,10 +334,11 @@ class CoopPerceptionEnv(ParallelEnv):
             ages = self._ages[agent]
             ages += 1
             for slot, k in enumerate(view.slots[i]):
-                if k >= 0 and int(k) in served.levels[i]:
+                if k >= 0 and int(k) in served.arrived(i):
                     ages[slot] = 0
         live = [view.index[a] for a in self.agents]
-        self._last = {"levels": served.levels, "detections": dict(zip(live, detections, strict=True)),
+        kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.levels.items()}
+        self._last = {"kinds": kinds, "detections": dict(zip(live, detections, strict=True)),
                       "bytes": served.allocation.bytes}
 
     def _advance(self, view: FrameView, rewards: np.ndarray, infos: dict):
@@ -299,6 +350,7 @@ class CoopPerceptionEnv(ParallelEnv):
             self._t += 1
             if self._episode is None:
                 self._current = self._view(self._prepare(self._source.step(), self._t))
+                self._history.append((self._t, self._current))
             next_view = self._now()
         terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
         truncations = {a: truncated for a in before}
@@ -335,6 +387,40 @@ class CoopPerceptionEnv(ParallelEnv):
             close(self._renderer)
             self._renderer = None
 
+    # ------------------------------------------------------------------------------------ conditions
+    def _draws(self, view: FrameView, t: int) -> FrameDraws:
+        """The conditions' draws of frame ``t`` of this episode (a pure function of the seed and ``t``)."""
+        return self.config.channel.conditions.draw(self._seed, t, len(view.ids))
+
+    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
+        """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at
+        least that long before this one (within the history kept), at the pose it reported then."""
+        cav_id = view.ids[sender]
+        deadline = view.frame.timestamp - latency_ms / 1000.0 + 1e-9
+        chosen = (self._t, view)
+        for t in range(self._t, max(self._t - self.config.channel.conditions.history, 0) - 1, -1):
+            past = self._past(t)
+            if past is None:
+                break
+            if cav_id in past.index:
+                chosen = (t, past)
+                if past.frame.timestamp <= deadline:
+                    break
+        t, past = chosen
+        index = past.index[cav_id]
+        pose = self._draws(past, t).reported_pose(past.frame.cavs[cav_id].pose, index)
+        kind = self.levels.kind(level)
+        return Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
+
+    def _past(self, t: int) -> FrameView | None:
+        """Frame ``t`` of this episode, if still held (all of a cached episode; the recent ones live)."""
+        if self._episode is not None:
+            return self._episode[t]
+        for held_t, held in self._history:
+            if held_t == t:
+                return held
+        return None
+
     # ------------------------------------------------------------------------------------ internals
     def _levels(self, agent: str, actions: dict) -> np.ndarray:
         """The agent's action as request levels per slot, checked against its action space."""
@@ -345,11 +431,11 @@ class CoopPerceptionEnv(ParallelEnv):
             raise ValueError(f"action of {agent!r} must have shape ({self.partners},), got {action.shape}")
         if action.dtype.kind not in "biu" and not (action.dtype.kind == "f" and np.all(action == np.round(action))):
             raise ValueError(f"action of {agent!r} must hold integers, got dtype {action.dtype}")
-        high = 1 if self.action_mode == "whom" else 3
+        high = 1 if self.action_mode == "whom" else self.levels.full
         if np.any(action < 0) or np.any(action > high):
             raise ValueError(f"action of {agent!r} must be in [0, {high}] per slot, got {action.tolist()}")
         action = action.astype(np.int64)
-        return np.where(action > 0, comm.FULL, NOTHING) if self.action_mode == "whom" else action
+        return np.where(action > 0, self.levels.full, NOTHING) if self.action_mode == "whom" else action
 
     def _observe(self, view: FrameView, agent: str):
         i = view.index[agent]
@@ -371,7 +457,8 @@ class CoopPerceptionEnv(ParallelEnv):
     def _view(self, prep: FramePrep) -> FrameView:
         """A prepared frame as this environment sees it (costs against its budget, its slots)."""
         return build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
-                          self.budget, self.partners, self.config.scene.communication_range, self.backend.extent)
+                          self.levels, self.budget, self.partners, self.config.scene.communication_range,
+                          self.backend.extent)
 
     def _now(self) -> FrameView:
         return self._episode[self._t] if self._episode is not None else self._current

@@ -7,9 +7,11 @@ Flat observation (``OWN`` then ``SLOT`` x K, float32):
           handshake bytes / budget
     slot: valid, dx / R, dy / R, cos dyaw, sin dyaw, distance / R (R: communication range),
           log(1 + partner points) / log(1 + 1e5), partner boxes / 50, partner mean score, novelty (its boxes in
-          the receiver's range that the receiver has not detected, / 10), cost of boxes / sparse / full over the
-          budget left after the handshakes (clipped at 10), age of the last data received (frames / 10, 1 if
-          never or 10 frames ago or more)
+          the receiver's range that the receiver has not detected, / 10), age of the last data received
+          (frames / 10, 1 if never or 10 frames ago or more), then the cost of each request level 1 ..
+          ``MAX_LEVELS - 1`` (boxes, the sparse sizes, full) over the budget left after the handshakes
+          (clipped at 10), -1 for the levels this environment does not have (so every configuration of
+          ``levels=`` has the same layout, and a policy reads which levels exist from the observation)
 
 A ``Dict`` observation adds ``bev``: a (3, S, S) raster of the receiver's range with its own detections
 (scores), its partners' handshake box centres, and the partners' positions.
@@ -22,17 +24,18 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from coopenv.comm import BOXES, FULL, SPARSE, PayloadSizes
+from coopenv.comm import MAX_LEVELS, MessageLevels, PayloadSizes
 from perception.geometry import invert_pose
 from perception.head import Detections
 from perception.scene import Frame
 
-__all__ = ["OWN", "SLOT", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space", "bev_space",
-           "slot_features"]
+__all__ = ["OWN", "SLOT", "COSTS", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space",
+           "bev_space", "slot_features"]
 
 OWN = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
 SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
-        "cost_boxes", "cost_sparse", "cost_full", "age")
+        "age", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
+COSTS = slice(SLOT.index("cost_1"), len(SLOT))  # the per-level costs of a slot, level 1 first
 AGE_CAP = 10
 _POINTS_SCALE = np.log1p(1e5)
 _COST_CAP = 10.0
@@ -42,8 +45,8 @@ _NEW_BOX_RADIUS = 2.0
 def flat_space(partners: int) -> spaces.Box:
     """The flat observation space for ``partners`` slots, with each feature's bounds."""
     own_low, own_high = [0, 0, 0, 0, 0, 0], [2, 1, 1, 1, 1, _COST_CAP]
-    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0]
-    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, _COST_CAP, _COST_CAP, _COST_CAP, 1]
+    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0] + [-1] * (MAX_LEVELS - 1)
+    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1] + [_COST_CAP] * (MAX_LEVELS - 1)
     low = np.array(own_low + slot_low * partners, dtype=np.float32)
     high = np.array(own_high + slot_high * partners, dtype=np.float32)
     return spaces.Box(low, high, dtype=np.float32)
@@ -65,7 +68,7 @@ class FrameView:
     solo: list[Detections]
     ground_truth: list[tuple[np.ndarray, np.ndarray]]
     alone: np.ndarray  # (n,) ego-only quality
-    costs: np.ndarray  # (n, 4) bytes per level of each vehicle as a sender
+    costs: np.ndarray  # (n, levels) bytes per level of each vehicle as a sender
     handshake_in: np.ndarray  # (n,) handshake bytes each takes in from its partners in range
     slots: np.ndarray  # (n, K) partner index per slot, -1 where empty
     static: np.ndarray  # (n, len(OWN) + K len(SLOT)) observation without the ages
@@ -77,7 +80,7 @@ class FrameView:
 
 
 def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth: list, alone: np.ndarray,
-               payload: PayloadSizes, budget: int, partners: int, communication_range: float,
+               payload: PayloadSizes, levels: MessageLevels, budget: int, partners: int, communication_range: float,
                extent: tuple[float, float, float, float]) -> FrameView:
     """Everything about a frame that does not depend on the agents' actions."""
     ids = list(frame.cavs)
@@ -87,7 +90,7 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
     offset = relative[:, :, :2, 3]  # (n, n, 2) sender position in the receiver's frame
     distance = np.linalg.norm(offset, axis=-1)
     n_boxes = np.array([len(d) for d in solo])
-    costs = payload.cost(n_boxes)
+    costs = levels.cost(payload, n_boxes)
     in_range = (distance <= communication_range) & ~np.eye(n, dtype=bool)
     handshake_in = (in_range * payload.handshake(n_boxes)[None, :]).sum(axis=1)
 
@@ -112,10 +115,12 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
             if k < 0:
                 continue
             yaw = np.arctan2(relative[i, k, 1, 0], relative[i, k, 0, 0])
+            level_costs = np.full(MAX_LEVELS - 1, -1.0)
+            level_costs[:levels.count - 1] = np.clip(costs[k, 1:] / room[i], 0, _COST_CAP)
             row = [1.0, *np.clip(offset[i, k] / communication_range, -1, 1), np.cos(yaw), np.sin(yaw),
                    min(distance[i, k] / communication_range, 1.0), np.log1p(points[k]) / _POINTS_SCALE,
                    min(n_boxes[k] / 50.0, 1.0), mean_score[k], _novelty(solo[i], solo[k], relative[i, k], extent),
-                   *np.clip(costs[k, [BOXES, SPARSE, FULL]] / room[i], 0, _COST_CAP), 1.0]
+                   1.0, *level_costs]
             start = len(OWN) + s * len(SLOT)
             static[i, start:start + len(SLOT)] = row
     return FrameView(frame, ids, state, solo, ground_truth, alone, costs, handshake_in, slots, static, relative)

@@ -2,11 +2,15 @@
 
 It finds an object when the LiDAR points a receiver holds on it reach a per-class threshold: its own,
 plus those of every partner that sent its full map, plus those of partners that sent sparse maps whose
-selected cells cover the object (a partner's sparse message carries the cells of its own most confident
-detections). Boxes are the true boxes with seeded noise that shrinks with the points behind them; a
-partner's boxes (late fusion) are merged by object, keeping the most confident detection. Each vehicle
-also raises a few seeded false alarms of low score, which reach a receiver that asks for its boxes.
-Everything is a pure function of the frame, the requests and a frame key, so cached and live runs agree.
+selected cells cover the object (a partner's sparse message carries, Where2comm-style, the objects that score
+best on its own confidence times the receiver's request, 1 - the receiver's confidence, until their cells
+fill the message; a vehicle's confidence on an object is 1 - exp(-points / 10)). Boxes are the true boxes
+with seeded noise that shrinks with the points behind them; a partner's boxes (late fusion) are merged by
+object, keeping the most confident detection. Each vehicle also raises a few seeded false alarms of low
+score, which reach a receiver that asks for its boxes. Under channel conditions
+(:meth:`OracleDetector.detect_delivered`) a partner's evidence is that of the frame its data was captured in,
+placed with the pose it reported. Everything is a pure function of the frame, the requests and a frame key, so
+cached and live runs agree.
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ class OracleFrame:
     solo_found: np.ndarray  # (n, M) bool
     false_alarms: list[Detections]
     relative: np.ndarray
+    poses: np.ndarray
+    ids: np.ndarray
 
 
 class OracleDetector:
@@ -46,15 +52,15 @@ class OracleDetector:
     ``position_noise / sqrt(points)`` metres (the defaults leave a vehicle seen by 15 points often below IoU
     0.7 and one seen by 60 mostly above, so that partners' points help both finding and placing);
     ``false_alarms`` per vehicle and frame on average. ``extent``
-    (x_min, y_min, x_max, y_max) is each vehicle's detection range; ``cell_area`` and ``sparse_cells``
-    size a sparse message as the learned detector's feature map would."""
+    (x_min, y_min, x_max, y_max) is each vehicle's detection range; ``cell_area`` sizes a sparse message's
+    cells as the learned detector's feature map would."""
 
-    def __init__(self, extent: tuple[float, float, float, float], cell_area: float, sparse_cells: int,
+    def __init__(self, extent: tuple[float, float, float, float], cell_area: float,
                  min_points: tuple[int, int] = (15, 8), position_noise: float = 1.5, yaw_noise: float = 0.15,
                  size_noise: float = 0.1, false_alarms: float = 0.3, seed: int = 0):
         self.extent = tuple(float(v) for v in extent)
         self.cell_area = float(cell_area)
-        self.sparse_cells = int(sparse_cells)
+        self.cells = (self.extent[2] - self.extent[0]) * (self.extent[3] - self.extent[1]) / self.cell_area
         self.min_points = np.asarray(min_points, dtype=np.int64)
         self.position_noise, self.yaw_noise, self.size_noise = position_noise, yaw_noise, size_noise
         self.false_alarm_rate = false_alarms
@@ -77,7 +83,8 @@ class OracleDetector:
         found = reportable & (points >= self.min_points[objects.classes][None, :])
         alarms = [self._false_alarms(rng) for _ in cavs]
         relative = invert_pose(poses)[:, None] @ poses[None, :]
-        return OracleFrame(boxes, reportable, points, objects.classes, noise, found, alarms, relative)
+        return OracleFrame(boxes, reportable, points, objects.classes, noise, found, alarms, relative, poses,
+                           np.asarray(objects.ids))
 
     def _false_alarms(self, rng: np.random.Generator) -> Detections:
         x0, y0, x1, y1 = self.extent
@@ -116,14 +123,19 @@ class OracleDetector:
         """Each vehicle's own detections, in its own frame."""
         return [self._solo(evidence, k)[0] for k in range(len(evidence.boxes))]
 
-    def _sparse_cover(self, evidence: OracleFrame, sender: int) -> np.ndarray:
-        """(M,) objects a sender's sparse message covers: its own detections, most confident first, until
-        their cells fill the message."""
-        found = np.flatnonzero(evidence.solo_found[sender])
-        order = found[np.argsort(-evidence.points[sender, found], kind="stable")]
+    def _request(self, evidence: OracleFrame, receiver: int) -> np.ndarray:
+        """(M,) the receiver's request on each object: 1 - its confidence, 0 outside its range."""
+        return evidence.reportable[receiver] * np.exp(-evidence.points[receiver] / 10.0)
+
+    def _sparse_cover(self, evidence: OracleFrame, sender: int, fraction: float, request: np.ndarray) -> np.ndarray:
+        """(M,) objects a sender's sparse message of ``fraction`` of the cells covers: best first on its
+        confidence times the receiver's ``request``, until their cells fill the message."""
+        score = (1.0 - np.exp(-evidence.points[sender] / 10.0)) * request
+        candidates = np.flatnonzero(score > 0)
+        order = candidates[np.argsort(-score[candidates], kind="stable")]
         footprint = np.ceil(evidence.boxes[sender, order, 3] * evidence.boxes[sender, order, 4] / self.cell_area)
         covered = np.zeros(evidence.points.shape[1], dtype=bool)
-        covered[order[np.cumsum(footprint) <= self.sparse_cells]] = True
+        covered[order[np.cumsum(footprint) <= max(1, round(fraction * self.cells))]] = True
         return covered
 
     def detect(self, evidence: OracleFrame, requests: Sequence[Request]) -> list[Detections]:
@@ -137,7 +149,8 @@ class OracleDetector:
                 if kind == "full":
                     points += evidence.points[partner]
                 elif kind == "sparse":
-                    points += evidence.points[partner] * self._sparse_cover(evidence, partner)
+                    cover = self._sparse_cover(evidence, partner, request.fraction(partner), self._request(evidence, i))
+                    points += evidence.points[partner] * cover
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
             fused, index = self._found(evidence, i, points, found)
             alarm = evidence.false_alarms[i]
@@ -154,6 +167,78 @@ class OracleDetector:
                                   objects[inside]))
             out.append(_merge_by_object(parts))
         return out
+
+
+    def detect_delivered(self, evidence: OracleFrame, receivers: Sequence[int], deliveries: Sequence[Sequence]
+                         ) -> list[Detections]:
+        """Each receiver's detections from its own evidence and what was delivered to it (each a
+        :class:`coopenv.backends.Delivery`: kind, the captured frame's evidence, the sender's index there, its
+        reported pose, the fraction of a sparse map). A partner's points count on the objects (by id)
+        it saw when its data was captured, and pull the fused box towards where its message places them (its
+        reported pose, its stale view): a box's centre and yaw move by the weighted mean of the offsets of
+        every piece of evidence, the receiver's own (no offset) weighted by its points, a partner's by its
+        points times the receiver's need there (1 - its own confidence), as an attentive fusion model trusts
+        itself where it sees well. A partner's boxes are its stale detections moved with its reported pose, merged
+        by object as in :meth:`detect` (the most confident wins)."""
+        x0, y0, x1, y1 = self.extent
+        out = []
+        for i, got in zip(receivers, deliveries, strict=True):
+            points = evidence.points[i].astype(float)
+            pull = np.zeros((len(evidence.ids), 3))
+            weight = points.copy()
+            late = []
+            request_now = self._request(evidence, i)
+            for d in got:
+                kind, then, k = d.kind, d.state, d.sender
+                receiver_from_sender = invert_pose(evidence.poses[i]) @ d.pose
+                now = _index_now(evidence.ids, then.ids)
+                seen = now >= 0
+                if kind in ("full", "sparse"):
+                    theirs = then.points[k]
+                    if kind == "sparse":
+                        request = np.where(seen, request_now[np.maximum(now, 0)], 0.0)
+                        theirs = theirs * self._sparse_cover(then, k, d.fraction, request)
+                    placed = transform_boxes(then.boxes[k, seen], receiver_from_sender)
+                    truth = evidence.boxes[i, now[seen]]
+                    offset = np.stack([placed[:, 0] - truth[:, 0], placed[:, 1] - truth[:, 1],
+                                       wrap_angle(placed[:, 6] - truth[:, 6])], axis=1)
+                    trust = theirs[seen] * request_now[now[seen]]
+                    np.add.at(points, now[seen], theirs[seen])
+                    np.add.at(weight, now[seen], trust)
+                    np.add.at(pull, now[seen], trust[:, None] * offset)
+                elif kind == "boxes":
+                    detections, objects = self._solo(then, k)
+                    moved = transform_boxes(detections.boxes, receiver_from_sender)
+                    inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
+                    current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
+                    # Not the receiver's own vehicle; an object gone since the capture keeps its own id.
+                    inside &= np.where(current >= 0, evidence.reportable[i, np.maximum(current, 0)], True)
+                    # Stale detections that match no current object get ids of their own, apart from every other
+                    # part's (objects of the capture odd, its false alarms even).
+                    stale = np.where(objects >= 0, 2 * objects + 1, -2 * objects)
+                    objects = np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)
+                    late.append((Detections(moved[inside], detections.scores[inside], detections.labels[inside]),
+                                 objects[inside]))
+            found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
+            fused, index = self._found(evidence, i, points.astype(np.int64), found)
+            shift = pull[index] / np.maximum(weight[index], 1e-9)[:, None]
+            boxes = fused.boxes.copy()
+            boxes[:, :2] += shift[:, :2]
+            boxes[:, 6] = wrap_angle(boxes[:, 6] + shift[:, 2])
+            alarm = evidence.false_alarms[i]
+            parts = [(Detections(boxes, fused.scores, fused.labels), index),
+                     (alarm, np.full(len(alarm), -1 - 1000 * (i + 1)) - np.arange(len(alarm))), *late]
+            out.append(_merge_by_object(parts))
+        return out
+
+
+def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
+    """(M_then,) index of each object of an earlier frame in the current one, -1 if it is gone."""
+    if len(ids_now) == 0:
+        return np.full(len(ids_then), -1, dtype=np.int64)
+    order = np.argsort(ids_now, kind="stable")
+    position = np.minimum(np.searchsorted(ids_now[order], ids_then), len(ids_now) - 1)
+    return np.where(ids_now[order][position] == ids_then, order[position], -1)
 
 
 def _merge_by_object(parts: list[tuple[Detections, np.ndarray]]) -> Detections:

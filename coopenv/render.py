@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from coopenv.comm import BOXES, FULL, SPARSE
 from coopenv.observation import FrameView
 from perception.boxes import bev_corners
 
 __all__ = ["render_view", "show", "close"]
 
-LINK_COLOURS = {BOXES: "#1f77b4", SPARSE: "#ff7f0e", FULL: "#d62728"}
+LINK_COLOURS = {"boxes": "#1f77b4", "sparse": "#ff7f0e", "full": "#d62728"}
 _VEHICLE_COLOURS = ["#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#1f77b4"]
 _POINTS_SHOWN = 4000
 
@@ -50,11 +49,11 @@ def render_view(view: FrameView, last: dict, budget: int, extent: tuple[float, f
             corners = bev_corners(boxes) @ pose[:2, :2].T + pose[:2, 3]
             for c in corners:
                 axes.fill(c[:, 0], c[:, 1], fill=False, edgecolor=colour, linewidth=1.0, linestyle="--")
-    for i, served in last.get("levels", {}).items():
-        for k, level in served.items():
+    for i, served in last.get("kinds", {}).items():
+        for k, kind in served.items():
             (x0, y0), (x1, y1) = positions[k], positions[i]
             axes.annotate("", xy=(x1, y1), xytext=(x0, y0),
-                          arrowprops={"arrowstyle": "->", "color": LINK_COLOURS[level], "linewidth": 1.5})
+                          arrowprops={"arrowstyle": "->", "color": LINK_COLOURS[kind], "linewidth": 1.5})
     taken = last.get("bytes")
     for k, cav in enumerate(cavs):
         x, y = positions[k]

@@ -4,7 +4,7 @@ A reward is a sum of named terms (highway-env's ``_rewards()`` convention: each 
 config key of the same role), computed from a step's :class:`Outcome`:
 
     gain     quality(fused) - quality(ego only)
-    bytes    - cost_weight * bytes / budget
+    bytes    - cost_weight * bytes / budget       (default cost_weight 0: the budget is the constraint)
     dropped  - drop_penalty * dropped requests
 
 Quality is measured on the ground truth in the receiver's range that some vehicle has a LiDAR point on
@@ -70,12 +70,17 @@ class Outcome:
 
 
 class Reward:
-    """The default reward: the quality gain, a price on bytes (``cost_weight``, lambda, per budget spent) and a
-    penalty per dropped request; ``team`` gives every agent the mean. Subclass and extend :meth:`terms` to add
-    a term; the environment takes an instance as ``reward=``."""
+    """The default reward: the quality gain within the hard budget, an optional price on bytes
+    (``cost_weight``, lambda, per budget spent; 0 by default, see docs/environment.md for the measurements
+    behind it) and a penalty per dropped request; ``team`` gives every agent the mean. Subclass and extend
+    :meth:`terms` to add a term; the environment takes an instance as ``reward=``."""
 
-    def __init__(self, cost_weight: float = 1.0, drop_penalty: float = 0.1, team: bool = False):
-        self.cost_weight, self.drop_penalty, self.team = float(cost_weight), float(drop_penalty), bool(team)
+    def __init__(self, cost_weight: float = 0.0, drop_penalty: float = 0.1, team: bool = False):
+        self.cost_weight = _weight("cost_weight", cost_weight)
+        self.drop_penalty = _weight("drop_penalty", drop_penalty)
+        if not isinstance(team, bool | np.bool_):
+            raise ValueError(f"team_reward must be True or False, got {team!r}")
+        self.team = bool(team)
 
     def terms(self, outcome: Outcome) -> dict[str, np.ndarray]:
         """Each named term, (A,) per receiver, already weighted; the reward is their sum."""
@@ -98,8 +103,16 @@ class Reward:
                 f"team={self.team})")
 
 
+def _weight(name: str, value) -> float:
+    """A reward weight: a finite number >= 0 (a negative price would pay for bytes)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not np.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 def rewards(fused: np.ndarray, alone: np.ndarray, taken_bytes: np.ndarray, budget: int, dropped: np.ndarray,
-            cost_weight: float = 1.0, drop_penalty: float = 0.1, team: bool = False) -> np.ndarray:
+            cost_weight: float = 0.0, drop_penalty: float = 0.1, team: bool = False) -> np.ndarray:
     """(A,) default rewards from each receiver's fused and ego-only quality, the bytes it took in and its
     dropped requests (:class:`Reward` without the terms)."""
     return Reward(cost_weight, drop_penalty, team)(Outcome(fused, alone, taken_bytes, budget, dropped))[0]

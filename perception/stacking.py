@@ -1,8 +1,8 @@
-"""The fusion stack of a batch of requests: each receiver's own map in slot 0, the maps of the partners it asked
-for (``"full"``, or ``"sparse"``: only the cells where the partner's own confidence is highest) warped into its
-grid in the next slots, padded slots zero with an all-False mask. :func:`plan_slots` lays the batch out once
-(warps, sparse cell masks, priors); :func:`fusion_stack` fills the stack for one map resolution (once per
-backbone stage for stage-fusing models)."""
+"""The fusion stack of a batch of requests: each receiver's own map in slot 0, the maps of the partners it
+asked for (``"full"``, or ``"sparse"``: only the cells picked Where2comm-style, the partner's own confidence
+times the receiver's request map) warped into its grid in the next slots, padded slots zero with an all-False
+mask. :func:`plan_slots` lays the batch out once (warps, sparse cell masks, priors); :func:`fusion_stack`
+fills the stack for one map resolution (once per backbone stage for stage-fusing models)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from perception.geometry import relative
 from perception.structures import Encoding, Request
 from perception.warp import bev_affine, warp
 
-__all__ = ["FusionSlots", "plan_slots", "fusion_stack", "sparse_mask", "resize_mask"]
+__all__ = ["FusionSlots", "plan_slots", "fusion_stack", "request_maps", "sparse_mask", "resize_mask"]
 
 
 @dataclass
@@ -52,11 +52,16 @@ def plan_slots(config: DetectorConfig, encoding: Encoding, requests: Sequence[Re
         transforms = np.stack([relative(encoding.poses[requests[b].receiver], encoding.poses[sender])
                                for b, _, sender, _ in senders])
         plan.theta = bev_affine(transforms, (x_min, y_min, x_max, y_max))
-    for i, (b, _, sender, kind) in enumerate(senders):
-        if kind == "sparse":
-            if encoding.confidence is None:
-                raise ValueError("sparse requests need an encoding made with solo=True (the partners' confidence)")
-            plan.cells.append((i, sparse_mask(encoding.confidence[sender], requests[b].sparse_fraction)))
+    sparse = [(i, requests[b].receiver, sender, requests[b].fraction(sender))
+              for i, (b, _, sender, kind) in enumerate(senders) if kind == "sparse"]
+    if sparse:
+        if encoding.confidence is None:
+            raise ValueError("sparse requests need an encoding made with solo=True (the partners' confidence)")
+        requested = request_maps(encoding.confidence[[r for _, r, _, _ in sparse]],
+                                 np.stack([relative(encoding.poses[k], encoding.poses[r]) for _, r, k, _ in sparse]),
+                                 config)
+        plan.cells = [(i, sparse_mask(encoding.confidence[k], fraction, request))
+                      for (i, _, k, fraction), request in zip(sparse, requested, strict=True)]
     if speeds is not None:
         plan.priors = torch.zeros(len(requests), plan.depth, 3, device=device)
         for b, s in enumerate(slots):
@@ -89,9 +94,21 @@ def fusion_stack(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -
     return stack, mask
 
 
-def sparse_mask(confidence: torch.Tensor, fraction: float) -> torch.Tensor:
-    """(H, W) mask of the ``fraction`` of cells where the sender's own confidence is highest."""
-    flat = confidence.flatten()
+def request_maps(receiver_confidence: torch.Tensor, sender_from_receiver: np.ndarray,
+                 config: DetectorConfig) -> torch.Tensor:
+    """(N, H, W) receivers' request maps, each in its sender's grid: 1 - the receiver's own confidence
+    ``(N, H, W)`` where its grid covers the sender's cell, 0 elsewhere (Where2comm's request: what the receiver
+    does not see well), for ``(N, 4, 4)`` ``sender_from_receiver`` transforms; one warp for all."""
+    x_min, y_min, _, x_max, y_max, _ = config.point_range
+    theta = bev_affine(sender_from_receiver, (x_min, y_min, x_max, y_max))
+    moved, valid = warp((1.0 - receiver_confidence.float())[:, None], theta)
+    return moved[:, 0] * valid.to(moved.dtype)
+
+
+def sparse_mask(confidence: torch.Tensor, fraction: float, request: torch.Tensor | None = None) -> torch.Tensor:
+    """(H, W) mask of the ``fraction`` of cells that score highest on the sender's own confidence (times the
+    receiver's ``request`` map, when given)."""
+    flat = confidence.float().flatten() if request is None else (confidence.float() * request).flatten()
     k = max(1, int(round(fraction * flat.numel())))
     mask = torch.zeros_like(flat, dtype=torch.bool)
     mask[torch.topk(flat, k).indices] = True

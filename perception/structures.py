@@ -19,11 +19,19 @@ REQUEST_KINDS = ("boxes", "sparse", "full", "points")
 
 @dataclass
 class Request:
-    """One receiver's detection job: its index in the frame and, per partner index, what it asks for."""
+    """One receiver's detection job: its index in the frame and, per partner index, what it asks for. A
+    ``"sparse"`` partner sends the ``sparse_fraction`` of its cells (or its own entry of ``fractions``) that
+    score best on its confidence times the receiver's request map (Where2comm: 1 - the receiver's own
+    confidence, moved into the sender's grid)."""
 
     receiver: int
     partners: Mapping[int, str] = field(default_factory=dict)
     sparse_fraction: float = 0.1
+    fractions: Mapping[int, float] = field(default_factory=dict)
+
+    def fraction(self, partner: int) -> float:
+        """The cell fraction ``partner``'s sparse message carries."""
+        return self.fractions.get(partner, self.sparse_fraction)
 
 
 def check_request(request: Request, n: int, fusion: str, max_cav: int) -> None:
@@ -43,8 +51,9 @@ def check_request(request: Request, n: int, fusion: str, max_cav: int) -> None:
                              f"'boxes'{' or points' if fusion == 'early' else ''}")
         if kind == "points" and fusion != "early":
             raise ValueError(f"only an 'early' detector takes 'points', this one is {fusion!r}")
-    if not 0 < request.sparse_fraction <= 1:
-        raise ValueError(f"sparse_fraction must be in (0, 1], got {request.sparse_fraction}")
+    for fraction in (request.sparse_fraction, *request.fractions.values()):
+        if not 0 < fraction <= 1:
+            raise ValueError(f"sparse fractions must be in (0, 1], got {fraction}")
     slots = 1 + sum(kind in ("full", "sparse") for kind in request.partners.values())
     if slots > max_cav:
         raise ValueError(f"{slots} vehicles exceed max_cav = {max_cav}")

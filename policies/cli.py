@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 from coopenv import cli as scene_commands
 from coopenv.backends import DEFAULT_DETECTOR
+from coopenv.conditions import PRESETS
 
 __all__ = ["main"]
 
@@ -39,6 +40,8 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--detector", default=DEFAULT_DETECTOR)
     evaluate.add_argument("--scenario", default="intersection")
     evaluate.add_argument("--data-dir", default=None, help="a recording to replay instead of live traffic")
+    evaluate.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS),
+                          help="channel conditions (default v2x-vit: localisation noise and latency)")
     evaluate.add_argument("--episodes", type=int, default=3)
     evaluate.add_argument("--frames", type=int, default=60)
     evaluate.add_argument("--seed", type=int, default=1000)
@@ -52,6 +55,7 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--budget", nargs="+", default=["cv2x-7.2"],
                        help="link presets or byte counts; with several, the environment copies cycle through them")
     train.add_argument("--scenario", default="intersection")
+    train.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
     train.add_argument("--frames", type=int, default=60, help="frames per training episode")
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
     train.add_argument("--envs", type=int, default=None, help="environment copies (default: one per budget, >= 2)")
@@ -97,7 +101,7 @@ def _run_evaluate(args) -> int:
     policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
     results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
-                    max_cycles=args.frames, **scene)
+                    max_cycles=args.frames, conditions=args.conditions, **scene)
     print(markdown_table(results))
     if args.csv:
         write_csv(results, args.csv)
@@ -113,7 +117,7 @@ def _run_train(args) -> int:
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     config = {"detector": args.detector, "scenario": args.scenario, "max_cycles": args.frames, "cache": args.scenes,
-              "episode_seeds": args.scenes}
+              "episode_seeds": args.scenes, "conditions": args.conditions}
     model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs or max(len(budgets), 2),
                   env_configs=[{"budget": b} for b in budgets], seed=args.seed, log_dir=args.out,
                   checkpoint_every=max(args.timesteps // 10, 1000),

@@ -34,6 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from supersuit.vector import ConcatVecEnv
 
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
+from coopenv.comm import DEFAULT_SPARSE, MessageLevels
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
 from perception.io import atomic_write
@@ -226,7 +227,7 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     return model
 
 
-POLICY_FORMAT = "coopenv-policy/1"
+POLICY_FORMAT = "coopenv-policy/2"  # /1: four request levels and the observation layout before channel conditions
 
 
 def _spaces(meta: Mapping) -> tuple[spaces.Space, spaces.Space]:
@@ -237,7 +238,7 @@ def _spaces(meta: Mapping) -> tuple[spaces.Space, spaces.Space]:
     observation = spaces.Dict({"vector": vector, "bev": bev_space(meta["bev_size"])}) \
         if meta["observation"] == "dict" else vector
     action = spaces.MultiBinary(meta["partners"]) if meta["action_mode"] == "whom" else \
-        spaces.MultiDiscrete([4] * meta["partners"])
+        spaces.MultiDiscrete([MessageLevels(tuple(meta["levels"])).count] * meta["partners"])
     return observation, action
 
 
@@ -248,11 +249,14 @@ def save_policy(model, path: str | os.PathLike, env: CoopPerceptionEnv | Mapping
     import torch
 
     config = env if isinstance(env, Mapping) else {"partners": env.partners, "action_mode": env.action_mode,
-                                                    "observation": env.observation_mode, "bev_size": env.bev_size}
+                                                    "observation": env.observation_mode, "bev_size": env.bev_size,
+                                                    "levels": env.levels.sparse}
     partners = config.get("partners")
     if partners is None:
         partners = CoopPerceptionEnv(**config).partners
-    meta = {"format": POLICY_FORMAT, "partners": int(partners), "action_mode": config.get("action_mode", "levels"),
+    levels = [float(f) for f in MessageLevels(config.get("levels", DEFAULT_SPARSE)).sparse]
+    meta = {"format": POLICY_FORMAT, "partners": int(partners), "levels": levels,
+            "action_mode": config.get("action_mode", "levels"),
             "observation": config.get("observation", "flat"), "bev_size": int(config.get("bev_size", 32)),
             "net_arch": _net_arch(model.policy), "extra": extra}
     path = Path(path)
@@ -275,6 +279,9 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
         raise
     except Exception as error:
         raise ValueError(f"{path}: not a readable policy file ({error})") from error
+    if isinstance(saved, dict) and saved.get("format") == "coopenv-policy/1":
+        raise ValueError(f"{path}: a policy for the environment's earlier observation layout and four request levels "
+                         "(coopenv-policy/1); retrain it with `coopenv train-policy`")
     if not isinstance(saved, dict) or saved.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path}: not a coopenv policy (format {POLICY_FORMAT!r} expected)")
     observation, action = _spaces(saved)

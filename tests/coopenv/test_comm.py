@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from coopenv.comm import BOXES, FULL, SPARSE, PayloadSizes, allocate, budget_bytes
+from coopenv.comm import BOXES, MessageLevels, PayloadSizes, allocate, budget_bytes
 
 
 def test_link_presets_are_rate_over_ten_frames():
@@ -9,21 +9,34 @@ def test_link_presets_are_rate_over_ten_frames():
     assert budget_bytes("cv2x-7.2") == 90_000
     assert budget_bytes("dsrc-3.6") == 45_000
     assert budget_bytes(12345) == 12345
-    for bad in ("5g", 0, -3, float("nan"), True):
+    for bad in ("5g", 0, 0.5, -3, float("nan"), True):
         with pytest.raises(ValueError, match="budget"):
             budget_bytes(bad)
 
 
 def test_payload_bytes_by_hand():
-    sizes = PayloadSizes(cells=6400, values_per_cell=16, bytes_per_value=2, sparse_fraction=0.1)
-    cost = sizes.cost([0, 10])
-    assert cost[:, 0].tolist() == [0, 0]
+    sizes = PayloadSizes(cells=6400, values_per_cell=16, bytes_per_value=2)
+    levels = MessageLevels((0.01, 0.1))
+    cost = levels.cost(sizes, [0, 10])
+    assert cost.shape == (2, 5) and cost[:, 0].tolist() == [0, 0]
+    request_map = 32 + 400 // 8  # one bit per 4 x 4 cells, with a header
     assert cost[1, BOXES] == 32 + 10 * 33
-    assert cost[1, SPARSE] == 32 + 640 * 16 * 2 + 800  # 640 uint32 indices (2,560 B) > a 800-byte bitmap
-    assert cost[1, FULL] == 32 + 6400 * 16 * 2
+    assert cost[1, 2] == 32 + 64 * 16 * 2 + 64 * 4 + request_map  # a short index list beats the bitmap
+    assert cost[1, 3] == 32 + 640 * 16 * 2 + 800 + request_map  # 640 uint32 indices (2,560 B) > an 800-byte bitmap
+    assert cost[1, levels.full] == 32 + 6400 * 16 * 2
     assert sizes.handshake(10) == 48 + 40
-    tiny = PayloadSizes(cells=6400, values_per_cell=16, sparse_fraction=0.01)
-    assert tiny.cost(0)[SPARSE] == 32 + 64 * 16 * 2 + 64 * 4  # a short index list beats the bitmap
+
+
+def test_the_default_levels_reach_down_to_boxes_size():
+    levels = MessageLevels()
+    assert levels.count == 6 and levels.full == 5
+    assert levels.names == ["nothing", "boxes", "sparse-0.5%", "sparse-2%", "sparse-10%", "full"]
+    assert [levels.kind(k) for k in range(6)] == ["nothing", "boxes", "sparse", "sparse", "sparse", "full"]
+    cost = levels.cost(PayloadSizes(cells=6400, values_per_cell=16), 20)
+    assert cost[2] <= 5_000 and list(cost[1:]) == sorted(cost[1:])
+    for bad in ((0.2, 0.1), (0.0,), (1.5,), "many", (0.1, 0.1), (0.01, 0.02, 0.03, 0.04, 0.05, 0.06)):
+        with pytest.raises(ValueError, match="levels"):
+            MessageLevels(bad)
 
 
 def test_allocation_per_receiver_serves_cheapest_first():

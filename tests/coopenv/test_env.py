@@ -68,7 +68,8 @@ def test_metadata_and_spaces():
     env = coopenv.parallel_env(**FAST)
     assert env.metadata["name"] == "coop_perception_v0"
     assert env.observation_space("cav0") is env.observation_space("cav0")
-    assert env.action_space("cav1").nvec.tolist() == [4, 4, 4]
+    assert env.action_space("cav1").nvec.tolist() == [6, 6, 6]  # nothing, boxes, three sparse sizes, full
+    assert coopenv.parallel_env(levels=(0.1,), **FAST).action_space("cav1").nvec.tolist() == [4, 4, 4]
     whom = coopenv.parallel_env(action_mode="whom", **FAST)
     assert whom.action_space("cav0").n == 3
 
@@ -135,9 +136,9 @@ def test_cached_runs_equal_live_runs():
 
 
 def test_budget_serves_cheapest_first_and_penalises_drops():
-    env = coopenv.parallel_env(budget=30_000, **FAST)  # room for one sparse map, never a full one
+    env = coopenv.parallel_env(budget=30_000, cost_weight=1.0, **FAST)  # room for one 10 % sparse map, never a full one
     env.reset(seed=1)
-    actions = {a: np.array([3, 2, 2]) for a in env.agents}
+    actions = {a: np.array([5, 4, 4]) for a in env.agents}
     _, rewards, _, _, infos = env.step(actions)
     for agent, info in infos.items():
         assert info["bytes"] <= 30_000
@@ -150,7 +151,7 @@ def test_budget_serves_cheapest_first_and_penalises_drops():
 def test_shared_channel_caps_the_total():
     env = coopenv.parallel_env(budget=50_000, shared_channel=True, **FAST)
     env.reset(seed=1)
-    _, _, _, _, infos = env.step({a: np.array([2, 2, 2]) for a in env.agents})
+    _, _, _, _, infos = env.step({a: np.array([4, 4, 4]) for a in env.agents})
     assert sum(i["bytes"] for i in infos.values()) <= 50_000
     served = sum(len(i["served"]) for i in infos.values())
     assert 0 < served < 12
@@ -158,9 +159,9 @@ def test_shared_channel_caps_the_total():
 
 def test_more_data_finds_more():
     env = coopenv.parallel_env(detector="oracle", budget="dsrc-27", cost_weight=0.0, drop_penalty=0.0,
-                               quality="recall", cache=1, max_cycles=12)  # the full 32-channel LiDAR
+                               quality="recall", cache=1, max_cycles=12, conditions="ideal")  # 32-channel LiDAR
     totals = {}
-    for level in (0, 1, 2, 3):
+    for level in (0, 1, 2, 3, 4, 5):
         env.reset(seed=4)
         recall = []
         for _ in range(10):
@@ -168,7 +169,7 @@ def test_more_data_finds_more():
             recall += [i["quality"] - i["quality_alone"] for i in infos.values()]
         totals[level] = np.mean(recall)
     assert totals[0] == 0.0
-    assert totals[3] >= totals[2] >= 0.0 and totals[3] > 0.0
+    assert totals[5] >= totals[4] >= totals[3] >= totals[2] >= 0.0 and totals[5] > 0.0
 
 
 def test_infos_carry_detections_and_ground_truth():
@@ -194,7 +195,7 @@ def test_bad_actions_and_stepping_after_the_end():
     env.reset(seed=0)
     good = {a: np.zeros(3, dtype=np.int64) for a in env.agents}
     for bad, message in (({**good, "cav0": np.zeros(2)}, "shape"),
-                         ({**good, "cav0": np.array([0, 4, 0])}, r"\[0, 3\]"),
+                         ({**good, "cav0": np.array([0, 6, 0])}, r"\[0, 5\]"),
                          ({**good, "cav0": np.array([0.5, 0, 0])}, "integers"),
                          ({k: v for k, v in good.items() if k != "cav1"}, "no action for live agent 'cav1'")):
         with pytest.raises(ValueError, match=message):
@@ -267,9 +268,9 @@ def test_learned_backend_from_an_instance_and_a_checkpoint(tmp_path):
     detector.save(path)
     env = coopenv.parallel_env(detector=str(path), **short)
     env.reset(seed=3)
-    _, _, _, _, infos = env.step({a: np.array([3, 2, 1]) for a in env.agents})
+    _, _, _, _, infos = env.step({a: np.array([5, 4, 1]) for a in env.agents})
     assert env.backend.name == "lite-sada" and infos["cav0"]["budget"] == 90_000
-    full = env.backend.payload.cost(0)[3]
+    full = env.levels.cost(env.backend.payload, 0)[env.levels.full]
     assert full == 32 + 64 * 64 * 4 * 2  # a 64 x 64 map of 16 / 4 channels in float16
     with pytest.raises(FileNotFoundError):
         coopenv.parallel_env(detector=str(tmp_path / "missing.pt"), **SCENE)
@@ -299,13 +300,13 @@ def test_infos_carry_the_reward_terms_and_a_custom_reward_replaces_the_default()
 
     env = coopenv.parallel_env(**FAST)
     env.reset(seed=3)
-    _, rewards, _, _, infos = env.step({a: np.full(env.partners, 3) for a in env.agents})
+    _, rewards, _, _, infos = env.step({a: np.full(env.partners, 5) for a in env.agents})
     for agent, info in infos.items():
         assert set(info["reward_terms"]) == {"gain", "bytes", "dropped"}
         assert sum(info["reward_terms"].values()) == pytest.approx(rewards[agent])
     custom = coopenv.parallel_env(**FAST, reward=Flat())
     custom.reset(seed=3)
-    _, rewards, _, _, infos = custom.step({a: np.full(custom.partners, 3) for a in custom.agents})
+    _, rewards, _, _, infos = custom.step({a: np.full(custom.partners, 5) for a in custom.agents})
     assert set(rewards.values()) == {1.0} and all(i["reward_terms"] == {"flat": 1.0} for i in infos.values())
     with pytest.raises(ValueError, match="reward"):
         coopenv.parallel_env(**FAST, reward=lambda outcome: 0)

@@ -18,7 +18,7 @@ def frame():
 
 def oracle(**kw):
     kw = {"min_points": (5, 3), "position_noise": 0.5, **kw}
-    return OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=0.0, **kw)
+    return OracleDetector((-32, -32, 32, 32), cell_area=0.64, false_alarms=0.0, **kw)
 
 
 def test_alone_each_finds_what_it_sees():
@@ -29,14 +29,17 @@ def test_alone_each_finds_what_it_sees():
     assert solo[0].labels.tolist() == [0, 0]
 
 
-def test_full_maps_pool_points_sparse_maps_only_confident_cells():
+def test_full_maps_pool_points_sparse_maps_only_the_requested_cells():
     detector = oracle()
     evidence = detector.prepare(frame(), key=0)
-    full, sparse, boxes, nothing = detector.detect(evidence, [Request(0, {1: "full"}), Request(0, {1: "sparse"}),
-                                                              Request(0, {1: "boxes"}), Request(0, {})])
+    full, sparse, small, boxes, nothing = detector.detect(evidence, [
+        Request(0, {1: "full"}), Request(0, {1: "sparse"}), Request(0, {1: "sparse"}, fractions={1: 13 / 6400}),
+        Request(0, {1: "boxes"}), Request(0, {})])
     assert len(nothing) == 2
     assert len(full) == 4  # + b's private car + the pedestrian (2 + 2 points reach 3)
-    assert len(sparse) == 3  # + b's private car; b alone does not detect the pedestrian, so does not send it
+    assert len(sparse) == 4  # 10 % of the cells hold both objects the receiver asks for
+    # 13 cells hold one car: b's private one, which b is sure of and a has no point on, before the pedestrian.
+    assert len(small) == 3 and 1 not in small.labels
     assert len(boxes) == 3
     # Late boxes land where the object is in the receiver's frame, within the noise.
     car = boxes.boxes[np.argmin(np.abs(boxes.boxes[:, 1] - (-5)))]
@@ -58,7 +61,7 @@ def test_noise_shrinks_with_points_and_is_seeded():
 
 
 def test_false_alarms_reach_receivers_that_ask_for_boxes():
-    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, sparse_cells=640, false_alarms=5.0, min_points=(5, 3))
+    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, false_alarms=5.0, min_points=(5, 3))
     evidence = detector.prepare(frame(), key=1)
     alone, boxes = detector.detect(evidence, [Request(0, {}), Request(0, {1: "boxes"})])
     assert len(boxes) > len(alone)

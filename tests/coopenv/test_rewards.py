@@ -33,10 +33,13 @@ def test_a_score_threshold_keeps_low_score_boxes_out_of_f1_but_not_out_of_ap():
 
 
 def test_reward_formula_and_team_mean():
-    out = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]))
+    out = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]),
+                  cost_weight=1.0)
     np.testing.assert_allclose(out, [0.8 - 0.5 - 0.5 - 0.1, 0.0])
+    default = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]))
+    np.testing.assert_allclose(default, [0.8 - 0.5 - 0.1, 0.0])  # the budget is the constraint, bytes are free
     team = rewards(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]),
-                   team=True)
+                   cost_weight=1.0, team=True)
     np.testing.assert_allclose(team, [out.mean()] * 2)
 
 
@@ -61,3 +64,13 @@ def test_a_subclass_adds_a_term():
     outcome = Outcome(np.array([0.5]), np.array([0.5]), np.array([0]), 1000, np.array([0]))
     total, terms = WithBonus()(outcome)
     assert terms["bonus"][0] == 0.25 and total[0] == 0.25
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"cost_weight": float("nan")}, "cost_weight"), ({"cost_weight": -0.1}, "cost_weight"),
+    ({"drop_penalty": float("inf")}, "drop_penalty"), ({"drop_penalty": "0.1"}, "drop_penalty"),
+    ({"team": "False"}, "team_reward"),
+])
+def test_bad_reward_settings_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Reward(**kwargs)

@@ -1,0 +1,183 @@
+"""Channel conditions, as the field evaluates robustness (V2X-ViT): localisation noise, latency and loss.
+
+- **Localisation noise.** Each sender's reported pose carries an error of ``pose_noise = (metres, degrees)``
+  standard deviation per axis (x, y) and of yaw, drawn per sender and frame, independently across senders
+  (OpenCOOD reseeds its generator on every call, which gives every partner the same offset; not so here).
+  The error belongs to what the sender reports, so every receiver of one sender in one frame sees the same
+  one, and the receiver fuses with the reported pose.
+- **Latency** (V2X-ViT's "real" mode): a uniform jitter of ``jitter_ms``, plus the payload's bits over the
+  link rate, plus ``compute_ms`` of processing. The receiver is served the partner's data of the latest frame
+  captured at least that long ago (so a moving world goes stale), with the pose reported for that frame.
+  A partner's data can be at most ``history`` frames old (older frames are not kept).
+- **Loss**: each message is lost with a probability that grows with the link's distance, a logistic packet
+  reception curve ``1 / (1 + exp((d - d50) / width))`` (the shape of measured DSRC / C-V2X reception-versus-
+  distance curves; the parameters of ``harsh`` are ours, a dense urban setting, not a fit to measurements).
+  A lost message still took its airtime: its bytes count against the budget.
+
+Presets: ``"ideal"`` (exact poses, no latency, no loss), ``"v2x-vit"`` (0.2 m / 0.2 deg, latency, no loss;
+the default), ``"harsh"`` (0.5 m / 0.5 deg, latency, loss). Every draw is a pure function of the episode seed,
+the frame index and the vehicles' positions in the frame, so cached and live runs, and replays, agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from perception.geometry import pose_matrix
+
+__all__ = ["Latency", "Loss", "Conditions", "PRESETS", "make_conditions", "FrameDraws"]
+
+_SEED = 0x5EED_C0DE  # keeps the conditions' draws apart from the detector's and the traffic's
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return a, b
+
+
+def _non_negative(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Latency:
+    """Uniform jitter in ``jitter_ms`` (low, high), plus bits over the link rate, plus ``compute_ms``."""
+
+    jitter_ms: tuple[float, float] = (0.0, 100.0)
+    compute_ms: float = 10.0
+
+    def __post_init__(self):
+        low, high = _pair("latency jitter_ms", self.jitter_ms)
+        if not 0 <= low <= high:
+            raise ValueError(f"latency jitter_ms must satisfy 0 <= low <= high, got {self.jitter_ms!r}")
+        object.__setattr__(self, "jitter_ms", (low, high))
+        object.__setattr__(self, "compute_ms", _non_negative("latency compute_ms", self.compute_ms))
+
+
+@dataclass(frozen=True)
+class Loss:
+    """Message loss ``1 - 1 / (1 + exp((distance - d50) / width))``: half the messages are lost at ``d50`` m."""
+
+    d50: float = 60.0
+    width: float = 10.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "d50", _non_negative("loss d50", self.d50))
+        width = _non_negative("loss width", self.width)
+        if width == 0:
+            raise ValueError("loss width must be positive, got 0")
+        object.__setattr__(self, "width", width)
+
+    def probability(self, distance: np.ndarray) -> np.ndarray:
+        return 1.0 - 1.0 / (1.0 + np.exp((np.asarray(distance, float) - self.d50) / self.width))
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """Localisation noise (std metres per axis, std degrees of yaw), latency (None: none) and loss (None)."""
+
+    name: str = "custom"
+    pose_noise: tuple[float, float] = (0.0, 0.0)
+    latency: Latency | None = None
+    loss: Loss | None = None
+    history: int = 20
+
+    def __post_init__(self):
+        metres, degrees = _pair("pose_noise", self.pose_noise)
+        if metres < 0 or degrees < 0:
+            raise ValueError(f"pose_noise must be (metres, degrees) >= 0, got {self.pose_noise!r}")
+        object.__setattr__(self, "pose_noise", (metres, degrees))
+        for name, value, kind in (("latency", self.latency, Latency), ("loss", self.loss, Loss)):
+            if value is not None and not isinstance(value, kind):
+                raise ValueError(f"{name} must be a coopenv.conditions.{kind.__name__} or None, got {value!r}")
+        if isinstance(self.history, bool) or not isinstance(self.history, int | np.integer) or self.history < 1:
+            raise ValueError(f"history must be a positive number of frames, got {self.history!r}")
+
+    @property
+    def ideal(self) -> bool:
+        """Exact poses, no latency, no loss: what a receiver is served is the partner's current frame."""
+        return self.pose_noise == (0.0, 0.0) and self.latency is None and self.loss is None
+
+    def draw(self, episode_seed: int, frame_index: int, n: int) -> FrameDraws:
+        """The frame's draws for its ``n`` vehicles (each as a sender, and each link receiver x sender)."""
+        rng = np.random.default_rng([_SEED, int(episode_seed) % 2 ** 63, int(frame_index)])
+        metres, degrees = self.pose_noise
+        errors = rng.standard_normal((n, 3)) * np.array([metres, metres, degrees]) + 0.0  # no -0.0
+        jitter = rng.uniform(*self.latency.jitter_ms, (n, n)) if self.latency is not None else np.zeros((n, n))
+        luck = rng.uniform(size=(n, n))
+        return FrameDraws(errors, jitter, luck)
+
+    def latency_ms(self, jitter: np.ndarray, payload_bytes: np.ndarray, link_rate: float) -> np.ndarray:
+        """Latency of messages of ``payload_bytes`` with their ``jitter`` draws, at ``link_rate`` bits/s."""
+        if self.latency is None:
+            return np.zeros(np.shape(payload_bytes))
+        return jitter + np.asarray(payload_bytes, float) * 8.0 / link_rate * 1000.0 + self.latency.compute_ms
+
+    def lost(self, luck: np.ndarray, distance: np.ndarray) -> np.ndarray:
+        """Which messages are lost, from their ``luck`` draws and link distances."""
+        if self.loss is None:
+            return np.zeros(np.shape(distance), dtype=bool)
+        return luck < self.loss.probability(distance)
+
+
+@dataclass(frozen=True)
+class FrameDraws:
+    """One frame's draws: ``pose_errors`` (n, 3) of each sender's report (dx m, dy m, dyaw deg), and per link
+    (receiver, sender) the latency ``jitter`` (ms) and the ``luck`` (uniform) that decides a loss."""
+
+    pose_errors: np.ndarray
+    jitter: np.ndarray
+    luck: np.ndarray
+
+    def reported_pose(self, pose: np.ndarray, sender: int) -> np.ndarray:
+        """The pose ``sender`` reports: its true pose with its error, in its own frame (x, y forward / left)."""
+        dx, dy, dyaw = self.pose_errors[sender]
+        return pose @ pose_matrix(dx, dy, 0.0, 0.0, 0.0, math.radians(dyaw))
+
+
+PRESETS = {
+    "ideal": Conditions("ideal"),
+    "v2x-vit": Conditions("v2x-vit", (0.2, 0.2), Latency()),
+    "harsh": Conditions("harsh", (0.5, 0.5), Latency(), Loss()),
+}
+
+def make_conditions(conditions: str | Conditions = "v2x-vit", pose_noise=None, latency=None,
+                    loss=None) -> Conditions:
+    """A preset by name (or a :class:`Conditions`), with any knob overridden (None keeps the preset's):
+    ``pose_noise=(metres, degrees)``, ``latency=`` a :class:`Latency`, True (the default model) or False
+    (none), ``loss=`` a :class:`Loss`, True or False."""
+    if isinstance(conditions, str):
+        if conditions not in PRESETS:
+            raise ValueError(f"conditions must be one of {sorted(PRESETS)} or a Conditions, got {conditions!r}")
+        conditions = PRESETS[conditions]
+    elif not isinstance(conditions, Conditions):
+        raise ValueError(f"conditions must be one of {sorted(PRESETS)} or a Conditions, got {conditions!r}")
+    changes = {}
+    if pose_noise is not None:
+        changes["pose_noise"] = pose_noise
+    if latency is not None:
+        changes["latency"] = _model("latency", latency, Latency)
+    if loss is not None:
+        changes["loss"] = _model("loss", loss, Loss)
+    return replace(conditions, name="custom", **changes) if changes else conditions
+
+
+def _model(name: str, value, kind: type):
+    if value is False:
+        return None
+    if value is True:
+        return kind()
+    if isinstance(value, kind):
+        return value
+    raise ValueError(f"{name} must be a coopenv.conditions.{kind.__name__}, True or False, got {value!r}")

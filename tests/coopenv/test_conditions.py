@@ -1,0 +1,200 @@
+import numpy as np
+import pytest
+
+import coopenv
+from coopenv.backends import Delivery, OracleBackend
+from coopenv.conditions import PRESETS, Conditions, Latency, Loss, make_conditions
+from coopenv.lidar import LidarSimulator
+from coopenv.oracle import OracleDetector
+from perception.geometry import pose_matrix
+from perception.scene import CAV, Frame, Objects
+from perception.structures import Request
+
+FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 6}
+
+
+def test_pose_noise_statistics_per_sender_and_frame():
+    conditions = PRESETS["v2x-vit"]
+    errors = np.stack([conditions.draw(episode_seed=5, frame_index=t, n=4).pose_errors for t in range(4000)])
+    flat = errors.reshape(-1, 3)
+    np.testing.assert_allclose(flat.std(axis=0), [0.2, 0.2, 0.2], rtol=0.03)
+    np.testing.assert_allclose(flat.mean(axis=0), 0.0, atol=0.005)
+    # Independent across the senders of one frame (OpenCOOD's reseeding would make them equal).
+    correlation = np.corrcoef(errors[:, 0, 0], errors[:, 1, 0])[0, 1]
+    assert abs(correlation) < 0.05
+    assert not np.allclose(errors[0, 0], errors[0, 1])
+    # Deterministic for a seed, different across frames and episodes.
+    np.testing.assert_array_equal(conditions.draw(5, 3, 4).pose_errors, errors[3])
+    assert not np.allclose(errors[3], errors[4])
+    assert not np.allclose(conditions.draw(6, 3, 4).pose_errors, errors[3])
+
+
+def test_latency_is_jitter_plus_airtime_plus_compute_and_loss_grows_with_distance():
+    conditions = make_conditions("harsh")
+    latency = conditions.latency_ms(np.array([0.0, 50.0]), np.array([90_000, 0]), link_rate=7_200_000)
+    np.testing.assert_allclose(latency, [100.0 + 10.0, 50.0 + 10.0])
+    p = conditions.loss.probability(np.array([0.0, 60.0, 120.0]))
+    assert p[0] < 0.01 and p[1] == pytest.approx(0.5) and p[2] > 0.99
+    lost = conditions.lost(np.full(3, 0.3), np.array([10.0, 60.0, 100.0]))
+    assert lost.tolist() == [False, True, True]
+
+
+def test_presets_and_overrides():
+    assert make_conditions("ideal").ideal and not make_conditions().ideal
+    assert make_conditions().name == "v2x-vit" and make_conditions().loss is None
+    custom = make_conditions("v2x-vit", pose_noise=(0.0, 0.0), latency=False)
+    assert custom.ideal
+    assert make_conditions("ideal", loss=True).loss == Loss()
+    assert make_conditions("ideal", latency=Latency((0, 10), 1)).latency.jitter_ms == (0.0, 10.0)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"conditions": "noisy"}, "conditions"), ({"pose_noise": (-1, 0)}, "pose_noise"),
+    ({"pose_noise": "big"}, "pose_noise"), ({"pose_noise": (float("nan"), 0)}, "pose_noise"),
+    ({"latency": 30}, "latency"), ({"loss": "often"}, "loss"),
+])
+def test_bad_conditions_raise_a_named_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        coopenv.parallel_env(**FAST, **kwargs)
+    with pytest.raises(ValueError, match="jitter_ms"):
+        Latency((10, 5))
+    with pytest.raises(ValueError, match="width"):
+        Loss(60, 0)
+    with pytest.raises(ValueError, match="history"):
+        Conditions(history=0)
+
+
+def rollout(env, seed, steps=5):
+    env.reset(seed=seed)
+    out = []
+    for _ in range(steps):
+        actions = {a: np.array([1, 3, 5]) for a in env.agents}
+        _, rewards, _, _, infos = env.step(actions)
+        out.append((rewards, {a: (i["latency_ms"], i["pose_errors"], i["lost"], i["detections"]["boxes"])
+                              for a, i in infos.items()}))
+    return out
+
+
+def same(a, b):
+    for (ra, ia), (rb, ib) in zip(a, b, strict=True):
+        assert ra == rb
+        for agent in ia:
+            assert ia[agent][:3] == ib[agent][:3]
+            np.testing.assert_array_equal(ia[agent][3], ib[agent][3])
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_cached_and_live_runs_agree_under_every_preset(preset):
+    live = rollout(coopenv.parallel_env(**FAST, conditions=preset, budget="dsrc-27"), seed=11)
+    cached = coopenv.parallel_env(**FAST, conditions=preset, budget="dsrc-27", cache=2)
+    same(live, rollout(cached, seed=11))
+    same(live, rollout(cached, seed=11))  # from the cache
+
+
+def test_ideal_infos_are_exact_and_the_default_carries_noise_and_latency():
+    env = coopenv.parallel_env(**FAST, conditions="ideal", budget="dsrc-27")
+    env.reset(seed=2)
+    _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    for info in infos.values():
+        assert set(info["latency_ms"].values()) <= {0.0} and info["lost"] == []
+        assert all(e == (0.0, 0.0, 0.0) for e in info["pose_errors"].values())
+    env = coopenv.parallel_env(**FAST, budget="dsrc-27")
+    env.reset(seed=2)
+    _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    info = infos["cav0"]
+    assert info["latency_ms"] and all(10.0 <= ms <= 110.0 + 200_000 * 8 / 27e6 * 1e3
+                                      for ms in info["latency_ms"].values())
+    assert all(any(v != 0 for v in e) for e in info["pose_errors"].values())
+    # One sender's error is the same for every receiver in the frame.
+    senders = {k: e for i in infos.values() for k, e in i["pose_errors"].items()}
+    assert all(i["pose_errors"][k] == senders[k] for i in infos.values() for k in i["pose_errors"])
+
+
+def test_exact_current_deliveries_give_the_ideal_result():
+    backend = OracleBackend()
+    env = coopenv.parallel_env(**{**FAST, "detector": backend}, conditions="ideal", budget="dsrc-27")
+    env.reset(seed=4)
+    view = env._now()
+    requests = [Request(0, {1: "full", 2: "boxes"}), Request(1, {0: "sparse"})]
+    direct = backend.detect(view.state, requests)
+    delivered = backend.detect_delivered(
+        view.state, [0, 1], [[Delivery("full", view.state, 1, view.frame.cavs[view.ids[1]].pose),
+                              Delivery("boxes", view.state, 2, view.frame.cavs[view.ids[2]].pose)],
+                             [Delivery("sparse", view.state, 0, view.frame.cavs[view.ids[0]].pose, 0.1)]])
+    for a, b in zip(direct, delivered, strict=True):
+        np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-9)
+        np.testing.assert_array_equal(a.scores, b.scores)
+
+
+def moving_frames(speed=10.0, dt=0.1, steps=4):
+    """A receiver that sees nothing, a partner 20 m ahead that sees a car driving past at ``speed``."""
+    frames = []
+    for t in range(steps):
+        cavs = {"a": CAV("a", pose_matrix(0, 0, 1.8), np.zeros((0, 4), np.float32), object_id=0),
+                "b": CAV("b", pose_matrix(20, 0, 1.8), np.zeros((0, 4), np.float32), object_id=1)}
+        boxes = np.array([[0, 0, 0.8, 4, 2, 1.5, 0], [20, 0, 0.8, 4, 2, 1.5, 0],
+                          [10 + speed * dt * t, 8, 0.8, 4, 2, 1.5, 0]])
+        frames.append(Frame(t * dt, cavs, Objects(boxes, [0, 0, 0], [0, 1, 2], np.array([[0, 30], [30, 0], [0, 60]]))))
+    return frames
+
+
+def test_a_moving_objects_served_box_lags_by_the_latency():
+    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, false_alarms=0.0,
+                              min_points=(5, 3), position_noise=0.0, yaw_noise=0.0, size_noise=0.0)
+    evidence = [detector.prepare(f, key=t) for t, f in enumerate(moving_frames())]
+    now, three_frames_ago = evidence[3], evidence[0]
+    pose_b = three_frames_ago.poses[1]
+    for kind in ("boxes", "full"):
+        current, = detector.detect_delivered(now, [0], [[Delivery(kind, now, 1, now.poses[1])]])
+        stale, = detector.detect_delivered(now, [0], [[Delivery(kind, three_frames_ago, 1, pose_b)]])
+        car = lambda d: d.boxes[np.argmin(np.abs(d.boxes[:, 1] - 8))]  # noqa: E731
+        np.testing.assert_allclose(car(current)[:2], [13, 8], atol=1e-9)
+        np.testing.assert_allclose(car(stale)[:2], [10, 8], atol=1e-9)  # 0.3 s old at 10 m/s
+
+
+def test_a_reported_pose_error_moves_what_the_partner_sends():
+    detector = OracleDetector((-32, -32, 32, 32), cell_area=0.64, false_alarms=0.0,
+                              min_points=(5, 3), position_noise=0.0, yaw_noise=0.0, size_noise=0.0)
+    evidence = detector.prepare(moving_frames()[0], key=0)
+    off = evidence.poses[1] @ pose_matrix(0.5, 0.0)
+    late, = detector.detect_delivered(evidence, [0], [[Delivery("boxes", evidence, 1, off)]])
+    full, = detector.detect_delivered(evidence, [0], [[Delivery("full", evidence, 1, off)]])
+    car = lambda d: d.boxes[np.argmin(np.abs(d.boxes[:, 1] - 8))]  # noqa: E731
+    np.testing.assert_allclose(car(late)[:2], [10.5, 8], atol=1e-9)
+    np.testing.assert_allclose(car(full)[:2], [10.5, 8], atol=1e-9)  # only the partner's points on it
+
+
+def test_the_learned_backend_fuses_deliveries_as_the_frame_would():
+    from coopenv.backends import make_backend
+
+    backend = make_backend("lite-sada")
+    env = coopenv.parallel_env(detector=backend, max_cycles=3, conditions="ideal", budget="dsrc-27")
+    env.reset(seed=4)
+    view = env._now()
+    pose = lambda k: view.frame.cavs[view.ids[k]].pose  # noqa: E731
+    direct = backend.detect(view.state, [Request(0, {1: "full", 2: "boxes", 3: "sparse"})])
+    delivered = backend.detect_delivered(view.state, [0], [[Delivery("full", view.state, 1, pose(1)),
+                                                            Delivery("boxes", view.state, 2, pose(2)),
+                                                            Delivery("sparse", view.state, 3, pose(3), 0.1)]])
+    assert len(direct[0]) >= 2
+    np.testing.assert_allclose(direct[0].boxes, delivered[0].boxes, atol=1e-4)
+    np.testing.assert_allclose(direct[0].scores, delivered[0].scores, atol=1e-5)
+    noisy = coopenv.parallel_env(detector=backend, max_cycles=3, budget="dsrc-27")
+    noisy.reset(seed=4)
+    _, rewards, _, _, _ = noisy.step({a: np.array([5, 4, 1]) for a in noisy.agents})
+    assert all(np.isfinite(list(rewards.values())))
+
+
+def test_every_constructor_takes_conditions_and_levels():
+    import gymnasium
+
+    single = gymnasium.make("coopenv/CoopPerception-v0", conditions="harsh", levels=(0.01,), **FAST)
+    single.reset(seed=1)
+    _, _, _, _, info = single.step(np.array([2, 3, 1]))
+    assert single.action_space.nvec.tolist() == [4, 4, 4] and "lost" in info
+    aec = coopenv.env(conditions="ideal", **FAST)
+    aec.reset(seed=1)
+    assert aec.unwrapped.config.channel.conditions.ideal
+    for bad in ((1.0,), (0.1, 0.01), "small"):
+        with pytest.raises(ValueError, match="levels"):
+            coopenv.parallel_env(levels=bad, **FAST)
