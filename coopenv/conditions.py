@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from perception._validate import non_negative_number
 from perception.geometry import pose_matrix
 
 __all__ = ["Latency", "Loss", "Conditions", "PRESETS", "make_conditions", "FrameDraws"]
@@ -43,13 +44,6 @@ def _pair(name: str, value) -> tuple[float, float]:
     return a, b
 
 
-def _non_negative(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
-            or not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    return float(value)
-
-
 @dataclass(frozen=True)
 class Latency:
     """Uniform jitter in ``jitter_ms`` (low, high), plus bits over the link rate, plus ``compute_ms``."""
@@ -62,7 +56,7 @@ class Latency:
         if not 0 <= low <= high:
             raise ValueError(f"latency jitter_ms must satisfy 0 <= low <= high, got {self.jitter_ms!r}")
         object.__setattr__(self, "jitter_ms", (low, high))
-        object.__setattr__(self, "compute_ms", _non_negative("latency compute_ms", self.compute_ms))
+        object.__setattr__(self, "compute_ms", non_negative_number(self.compute_ms, "latency compute_ms"))
 
 
 @dataclass(frozen=True)
@@ -73,8 +67,8 @@ class Loss:
     width: float = 10.0
 
     def __post_init__(self):
-        object.__setattr__(self, "d50", _non_negative("loss d50", self.d50))
-        width = _non_negative("loss width", self.width)
+        object.__setattr__(self, "d50", non_negative_number(self.d50, "loss d50"))
+        width = non_negative_number(self.width, "loss width")
         if width == 0:
             raise ValueError("loss width must be positive, got 0")
         object.__setattr__(self, "width", width)

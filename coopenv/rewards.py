@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception._validate import non_negative_number
 from perception.head import Detections
 from perception.metrics import APEvaluator, frame_qualities
 
@@ -76,8 +77,8 @@ class Reward:
     :meth:`terms` to add a term; the environment takes an instance as ``reward=``."""
 
     def __init__(self, cost_weight: float = 0.0, drop_penalty: float = 0.1, team: bool = False):
-        self.cost_weight = _weight("cost_weight", cost_weight)
-        self.drop_penalty = _weight("drop_penalty", drop_penalty)
+        self.cost_weight = non_negative_number(cost_weight, "cost_weight")  # a negative price would pay for bytes
+        self.drop_penalty = non_negative_number(drop_penalty, "drop_penalty")
         if not isinstance(team, bool | np.bool_):
             raise ValueError(f"team_reward must be True or False, got {team!r}")
         self.team = bool(team)
@@ -101,14 +102,6 @@ class Reward:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(cost_weight={self.cost_weight}, drop_penalty={self.drop_penalty}, "
                 f"team={self.team})")
-
-
-def _weight(name: str, value) -> float:
-    """A reward weight: a finite number >= 0 (a negative price would pay for bytes)."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
-            or not np.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    return float(value)
 
 
 def rewards(fused: np.ndarray, alone: np.ndarray, taken_bytes: np.ndarray, budget: int, dropped: np.ndarray,

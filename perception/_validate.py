@@ -39,3 +39,11 @@ def check_finite_tensor(tensor: torch.Tensor, name: str) -> None:
     """Raise ``ValueError`` if ``tensor`` holds NaN or infinite values."""
     if tensor.numel() and not bool(torch.isfinite(tensor).all()):
         raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def non_negative_number(value, name: str) -> float:
+    """``value`` as a float, after checking that it is a finite real number >= 0 (not a bool, not a string)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
+            or not np.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
