@@ -15,11 +15,18 @@ import numpy as np
 from coopenv.comm import FRAME_RATE, MessageLevels, budget_bytes
 from coopenv.conditions import Conditions, make_conditions
 from coopenv.rewards import QUALITIES, Reward
+from perception._validate import non_negative_number
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig",
            "RENDER_MODES"]
 
 RENDER_MODES = ("rgb_array", "human")
+
+
+def _flag(name: str, value) -> None:
+    """A yes / no setting must be a bool: ``"False"`` is a string that Python would read as true."""
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
 
 
 def _positive_int(name: str, value) -> int:
@@ -43,6 +50,8 @@ class SceneConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "max_cycles", _positive_int("max_cycles", self.max_cycles))
+        if non_negative_number(self.communication_range, "communication_range") == 0:
+            raise ValueError("communication_range must be positive, got 0")
         object.__setattr__(self, "communication_range", float(self.communication_range))
         if self.episode_seeds is not None and (not isinstance(self.episode_seeds, int | np.integer)
                                                or self.episode_seeds < 1):
@@ -91,6 +100,7 @@ class ChannelConfig:
     conditions: Conditions = Conditions("ideal")
 
     def __post_init__(self):
+        _flag("shared_channel", self.shared_channel)
         object.__setattr__(self, "shared_channel", bool(self.shared_channel))
         if not isinstance(self.levels, MessageLevels):
             object.__setattr__(self, "levels", MessageLevels(self.levels))

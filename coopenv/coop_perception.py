@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
-from pettingzoo.utils import parallel_to_aec
+from pettingzoo.utils import BaseWrapper, parallel_to_aec
 
 from coopenv.backends import DEFAULT_DETECTOR, Delivery, make_backend
 from coopenv.comm import DEFAULT_SPARSE, NOTHING, Allocation, allocate
@@ -130,7 +130,12 @@ class CoopPerceptionEnv(ParallelEnv):
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
                                                               max_cycles=scene.max_cycles)
-        self.partners = len(self.possible_agents) - 1 if partners is None else int(partners)
+        others = len(self.possible_agents) - 1
+        if partners is not None and (isinstance(partners, bool) or not isinstance(partners, int | np.integer)
+                                     or not 1 <= partners <= others):
+            raise ValueError(f"partners must be an integer from 1 to {others} (the scene has "
+                             f"{len(self.possible_agents)} CAVs), got {partners!r}")
+        self.partners = others if partners is None else int(partners)
         if self.partners < 1:
             raise ValueError(f"partners must be >= 1 (the scene has {len(self.possible_agents)} CAVs)")
         vector = flat_space(self.partners)
@@ -174,6 +179,8 @@ class CoopPerceptionEnv(ParallelEnv):
         """Start an episode. ``seed`` picks the traffic (or the recorded episode) and seeds the draws of
         later unseeded resets; None continues them (or draws from the OS at first). With a recording,
         ``options={"episode": name}`` replays that episode."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
+            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
         if seed is not None:
             self._rng = np.random.default_rng(int(seed))
         elif self._rng is None:
@@ -503,6 +510,23 @@ def parallel_env(**config) -> CoopPerceptionEnv:
     return CoopPerceptionEnv(**config)
 
 
+class _ActionsCheckedAtOnce(BaseWrapper):
+    """AEC: each agent's action is checked when that agent steps (``parallel_to_aec`` would only raise when
+    the last agent of the cycle steps, naming nobody)."""
+
+    def __init__(self, aec, parallel: CoopPerceptionEnv):
+        super().__init__(aec)
+        self._parallel = parallel
+
+    def step(self, action) -> None:
+        agent = self.env.agent_selection
+        if action is not None and agent in self._parallel.agents:
+            self._parallel._levels(agent, {agent: action})
+        self.env.step(action)
+
+
 def env(**config):
-    """The AEC environment: :func:`parallel_env` through PettingZoo's ``parallel_to_aec`` (order-enforcing)."""
-    return parallel_to_aec(parallel_env(**config))
+    """The AEC environment: :func:`parallel_env` through PettingZoo's ``parallel_to_aec`` (order-enforcing),
+    each action checked as its agent steps."""
+    parallel = parallel_env(**config)
+    return _ActionsCheckedAtOnce(parallel_to_aec(parallel), parallel)

@@ -23,13 +23,16 @@ class CoopPerceptionGym(gym.Env):
     """One ego of :class:`~coopenv.coop_perception.CoopPerceptionEnv`. ``ego``: its CAV id (default the first
     agent of each episode). ``others``: the other agents' policy, a baseline of :mod:`coopenv.baselines` by name
     ("none", "boxes", "all-full", "nearest-1", "knapsack", ...: ``coopenv.baselines.policy_names()``) or a
-    callable ``(observation, action_space) -> action``. Every other keyword configures the parallel
-    environment."""
+    callable ``(observation, action_space) -> action``. ``replay``: the scene must be a recording
+    (``data_dir=``), as the Replay id asks. Every other keyword configures the parallel environment."""
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(self, ego: str | None = None, others: str | Callable = "none", render_mode: str | None = None,
-                 **config):
+                 replay: bool = False, **config):
+        if replay and config.get("data_dir") is None:
+            raise ValueError("coopenv/CoopPerceptionReplay-v0 replays a recording: give data_dir= (an OPV2V folder, "
+                             "CODD files or a coopenv export)")
         self.parallel = CoopPerceptionEnv(render_mode=render_mode, **config)
         if isinstance(others, str):
             if others not in policy_names():
@@ -75,7 +78,7 @@ class CoopPerceptionGym(gym.Env):
 
 
 _VARIANTS = {"": {}, "Intersection": {"scenario": "intersection"}, "Highway": {"scenario": "highway"},
-             "Roundabout": {"scenario": "roundabout"}, "Replay": {}}
+             "Roundabout": {"scenario": "roundabout"}, "Replay": {"replay": True}}
 
 
 def register_envs() -> None:

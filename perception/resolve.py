@@ -10,10 +10,8 @@ from pathlib import Path
 from perception.detector import CooperativeDetector
 from perception.pretrained import pretrained_names
 
-__all__ = ["CHECKPOINT_SUFFIXES", "DetectorNotFoundError", "resolve_detector"]
+__all__ = ["DetectorNotFoundError", "resolve_detector"]
 
-# A name with one of these suffixes is a path, never a shipped detector's name.
-CHECKPOINT_SUFFIXES = (".pt", ".pth")
 
 
 class DetectorNotFoundError(FileNotFoundError, ValueError):
@@ -22,14 +20,15 @@ class DetectorNotFoundError(FileNotFoundError, ValueError):
 
 
 def resolve_detector(name_or_path: str | os.PathLike, device: str | None = None) -> CooperativeDetector:
-    """The detector ``name_or_path`` names, on ``device``: a checkpoint file, or a shipped detector by name (its
-    checksum verified, in eval mode). Anything with a checkpoint suffix (``.pt``, ``.pth``) or that exists on
-    disk is taken as a path; :class:`DetectorNotFoundError` if it is not a file, or if a name is not shipped."""
+    """The detector ``name_or_path`` names, on ``device``: a shipped detector by name (its checksum verified,
+    in eval mode), or else a checkpoint file. A shipped name always means the shipped detector, whatever the
+    working directory holds (a stranger's file called ``lite-sada`` is never loaded in its place);
+    :class:`DetectorNotFoundError` if it is neither a shipped name nor a file."""
+    names = pretrained_names()
+    if isinstance(name_or_path, str) and name_or_path in names:
+        return CooperativeDetector.from_pretrained(name_or_path, device=device)
     path = Path(name_or_path)
     if path.is_file():
         return CooperativeDetector.load(path, device=device)
-    names = pretrained_names()
-    if path.suffix in CHECKPOINT_SUFFIXES or path.exists() or str(name_or_path) not in names:
-        raise DetectorNotFoundError(f"{name_or_path} is neither a checkpoint file nor a shipped detector "
-                                    f"({', '.join(names)})")
-    return CooperativeDetector.from_pretrained(str(name_or_path), device=device)
+    raise DetectorNotFoundError(f"{name_or_path} is neither a checkpoint file nor a shipped detector "
+                                f"({', '.join(names)})")

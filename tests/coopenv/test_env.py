@@ -321,3 +321,34 @@ def test_the_gymnasium_view_takes_any_baseline_as_the_others_policy():
     assert info["requested"] == {}
     with pytest.raises(ValueError, match="others must be one of"):
         gymnasium.make("coopenv/CoopPerception-v0", others="nearest", **FAST)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"shared_channel": "False"}, "shared_channel"), ({"team_reward": "False"}, "team_reward"),
+    ({"partners": 4}, "partners"), ({"partners": 0}, "partners"), ({"partners": 1.5}, "partners"),
+    ({"communication_range": float("nan")}, "communication_range"), ({"communication_range": 0}, "communication_range"),
+    ({"budget": 0.5}, "budget"), ({"cost_weight": float("nan")}, "cost_weight"),
+    ({"drop_penalty": float("inf")}, "drop_penalty"),
+])
+def test_options_python_would_accept_silently_raise(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        coopenv.parallel_env(**{**FAST, **kwargs})
+
+
+def test_seeds_must_be_integers_and_the_replay_id_needs_a_recording():
+    import gymnasium
+
+    env = coopenv.parallel_env(**FAST)
+    for bad in (1.5, -1, "3", True):
+        with pytest.raises(ValueError, match="seed"):
+            env.reset(seed=bad)
+    with pytest.raises(ValueError, match="data_dir"):
+        gymnasium.make("coopenv/CoopPerceptionReplay-v0", **FAST)
+
+
+def test_the_aec_view_checks_each_action_when_its_agent_steps():
+    aec = coopenv.env(**FAST)
+    aec.reset(seed=0)
+    first = aec.agent_selection
+    with pytest.raises(ValueError, match=f"action of {first!r}"):
+        aec.step(np.array([9, 0, 0]))

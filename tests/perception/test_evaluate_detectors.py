@@ -120,6 +120,16 @@ def test_checkpoints_and_shipped_names_resolve_the_same_everywhere(tmp_path):
             make_backend(missing)
 
 
+def test_a_shipped_name_means_the_shipped_detector_whatever_the_working_directory_holds(tmp_path, monkeypatch):
+    from perception.resolve import resolve_detector
+
+    monkeypatch.chdir(tmp_path)
+    CooperativeDetector(TINY, "none").save(tmp_path / "lite-late")  # a stranger's file under a shipped name
+    (tmp_path / "lite-sada").mkdir()  # and a folder under another
+    assert resolve_detector("lite-late").fusion_name == "late"  # not the stranger's "none"
+    assert resolve_detector("lite-sada").fusion_name == "sada"
+
+
 def test_the_plot_draws_every_run_with_a_sweep(recording, tmp_path):
     from perception.plots import plot_ap_vs_cavs
 
