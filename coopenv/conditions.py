@@ -21,6 +21,7 @@ the frame index and the vehicles' positions in the frame, so cached and live run
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -103,13 +104,17 @@ class Conditions:
         """Exact poses, no latency, no loss: what a receiver is served is the partner's current frame."""
         return self.pose_noise == (0.0, 0.0) and self.latency is None and self.loss is None
 
+    @functools.lru_cache(maxsize=256)  # noqa: B019 (the presets live as long as the module)
     def draw(self, episode_seed: int, frame_index: int, n: int) -> FrameDraws:
-        """The frame's draws for its ``n`` vehicles (each as a sender, and each link receiver x sender)."""
+        """The frame's draws for its ``n`` vehicles (each as a sender, and each link receiver x sender); kept,
+        read-only, for the frames a step asks about again (late deliveries, infos)."""
         rng = np.random.default_rng([_SEED, int(episode_seed) % 2 ** 63, int(frame_index)])
         metres, degrees = self.pose_noise
         errors = rng.standard_normal((n, 3)) * np.array([metres, metres, degrees]) + 0.0  # no -0.0
         jitter = rng.uniform(*self.latency.jitter_ms, (n, n)) if self.latency is not None else np.zeros((n, n))
         luck = rng.uniform(size=(n, n))
+        for array in (errors, jitter, luck):
+            array.flags.writeable = False
         return FrameDraws(errors, jitter, luck)
 
     def latency_ms(self, jitter: np.ndarray, payload_bytes: np.ndarray, link_rate: float) -> np.ndarray:

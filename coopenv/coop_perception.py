@@ -152,7 +152,7 @@ class CoopPerceptionEnv(ParallelEnv):
         self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
-        self._history: deque[tuple[int, FrameView]] = deque()  # recent live frames, for late deliveries
+        self._history: deque[FrameView] = deque()  # the recent live frames, the current one last (late deliveries)
         self._rng: np.random.Generator | None = None
         self._seed: int | None = None
         self._t = 0
@@ -202,7 +202,7 @@ class CoopPerceptionEnv(ParallelEnv):
         else:
             self._episode = None
             self._current = self._view(self._prepare(self._first_frame(episode), 0))
-            self._history = deque([(0, self._current)], maxlen=self.config.channel.conditions.history + 1)
+            self._history = deque([self._current], maxlen=self.config.channel.conditions.history + 1)
         view = self._now()
         self.agents = list(view.ids)
         self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
@@ -357,7 +357,7 @@ class CoopPerceptionEnv(ParallelEnv):
             self._t += 1
             if self._episode is None:
                 self._current = self._view(self._prepare(self._source.step(), self._t))
-                self._history.append((self._t, self._current))
+                self._history.append(self._current)
             next_view = self._now()
         terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
         truncations = {a: truncated for a in before}
@@ -423,10 +423,8 @@ class CoopPerceptionEnv(ParallelEnv):
         """Frame ``t`` of this episode, if still held (all of a cached episode; the recent ones live)."""
         if self._episode is not None:
             return self._episode[t]
-        for held_t, held in self._history:
-            if held_t == t:
-                return held
-        return None
+        back = self._t - t
+        return self._history[-1 - back] if back < len(self._history) else None
 
     # ------------------------------------------------------------------------------------ internals
     def _levels(self, agent: str, actions: dict) -> np.ndarray:
