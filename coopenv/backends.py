@@ -115,7 +115,8 @@ class LearnedBackend(Backend):
             clouds=encoding.clouds if self.detector.fusion_name == "early" else [],
             poses=encoding.poses, local=None if encoding.local is None else encoding.local.half(),
             stages=None if encoding.stages is None else [s.half() for s in encoding.stages],
-            confidence=encoding.confidence.half(), speeds=np.array([c.speed for c in cavs]))
+            confidence=encoding.confidence.half(), speeds=np.array([c.speed for c in cavs]),
+            headings=encoding.headings)
         state.solo = list(encoding.solo)
         return state, state.solo
 
@@ -145,7 +146,7 @@ class LearnedBackend(Backend):
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state; the transmitted and received maps (the channel
         compressor's output, decoded) are recomputed only when a request needs a map."""
-        encoding = Encoding(state.clouds, state.poses, solo=state.solo)
+        encoding = Encoding(state.clouds, state.poses, solo=state.solo, headings=state.headings)
         encoding.confidence = state.confidence.float()
         if any(kind in ("full", "sparse") for r in requests for kind in r.partners.values()):
             encoding.local = state.local.float()
@@ -156,7 +157,8 @@ class LearnedBackend(Backend):
 
 @dataclass
 class _Stored:
-    """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion."""
+    """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion;
+    ``headings`` the angles its maps were turned by (None: sensor frames)."""
 
     clouds: list
     poses: np.ndarray
@@ -165,6 +167,7 @@ class _Stored:
     confidence: torch.Tensor
     speeds: np.ndarray
     solo: list[Detections] = field(default_factory=list)
+    headings: np.ndarray | None = None
 
     @staticmethod
     def combine(parts: Sequence[tuple[_Stored, list[int], np.ndarray]]) -> _Stored:
@@ -180,7 +183,9 @@ class _Stored:
             stages=stages,
             confidence=torch.cat([state.confidence[indices] for state, indices, _ in parts]),
             speeds=np.concatenate([state.speeds[indices] for state, indices, _ in parts]),
-            solo=[state.solo[k] for state, indices, _ in parts for k in indices])
+            solo=[state.solo[k] for state, indices, _ in parts for k in indices],
+            headings=None if first.headings is None else np.concatenate(
+                [state.headings[indices] for state, indices, _ in parts]))
 
 
 def _values_per_cell(detector: CooperativeDetector) -> float:

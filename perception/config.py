@@ -87,6 +87,9 @@ class DetectorConfig:
     shrink_channels: int = 256
     compression_ratio: int = 0  # 0: no channel compressor
     max_cav: int = 7
+    # Each vehicle turns its cloud to world axes before encoding, so every map of a frame shares one
+    # orientation and a partner's map moves into a receiver's grid by a translation (perception.orientation).
+    align_to_world: bool = False
     communication_range: float = 70.0
     score_threshold: float = 0.2
     nms_threshold: float = 0.15

@@ -44,6 +44,7 @@ from perception.geometry import as_pose, relative
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
 from perception.loss import detection_loss
 from perception.merging import in_view, merge_boxes, merged_cloud
+from perception.orientation import from_map_frame, headings, to_map_frame, turn_clouds
 from perception.pillars import PillarEncoder
 from perception.pretrained import pretrained_path
 from perception.stacking import fusion_stack, plan_slots
@@ -108,28 +109,35 @@ class CooperativeDetector(nn.Module):
 
     # ------------------------------------------------------------------ encode, once per vehicle
     def encode(self, clouds: Sequence, poses, solo: bool = True) -> Encoding:
-        """Encode every vehicle's cloud ``(N, 4)`` in its own frame; ``poses`` ``(n, 4, 4)`` world_from_sensor.
-        With ``solo``, also each vehicle's own detections and confidence map."""
+        """Encode every vehicle's cloud ``(N, 4)``, given in its own frame; ``poses`` ``(n, 4, 4)``
+        world_from_sensor. The maps are in each sensor's frame, or turned to world axes when the preset has
+        ``align_to_world`` (:mod:`perception.orientation`). With ``solo``, also each vehicle's own detections
+        (in its sensor frame) and confidence map."""
         poses = as_pose(poses, "poses").reshape(-1, 4, 4)
         tensors = self._clouds(clouds)
         if len(tensors) != len(poses):
             raise ValueError(f"got {len(tensors)} clouds but {len(poses)} poses")
-        encoding = Encoding(tensors, poses)
+        encoding = Encoding(tensors, poses, headings=headings(poses) if self.config.align_to_world else None)
         if not tensors:
             return encoding
-        encoding.local, encoding.stages = self._local_maps(tensors)
+        encoding.local, encoding.stages = self._local_maps(turn_clouds(tensors, encoding.headings))
         encoding.sent, encoding.received = self.transmit(encoding.local)
         if solo:
             logits, residuals = self.head_outputs(self._solo_maps(encoding))
             encoding.confidence = torch.sigmoid(logits.view(len(tensors), *self.feature_size, -1)).amax(-1)
-            encoding.solo = [in_view(self.config, d) for d in self._decode(logits, residuals)]
+            encoding.solo = [in_view(self.config, self._in_sensor_frame(d, encoding, k))
+                             for k, d in enumerate(self._decode(logits, residuals))]
         return encoding
 
-    def encode_stages(self, stages: Sequence[torch.Tensor], poses) -> Encoding:
+    def encode_stages(self, stages: Sequence[torch.Tensor], poses, map_headings: np.ndarray | None = None
+                      ) -> Encoding:
         """The encoding of vehicles whose backbone stage maps (per stage, (n, C, H, W)) are given, as a stage
         cache stores them: the stages themselves for stage-fusing models, else the decoded (and shrunk) maps
-        and what they transmit. No clouds, no solo detections."""
-        encoding = Encoding([], as_pose(poses, "poses").reshape(-1, 4, 4))
+        and what they transmit. ``map_headings`` (n,): the angles the maps were turned by when encoded (None:
+        sensor frames); ``poses`` may differ from the poses they were encoded at (localisation error). No
+        clouds, no solo detections."""
+        encoding = Encoding([], as_pose(poses, "poses").reshape(-1, 4, 4),
+                            headings=None if map_headings is None else np.asarray(map_headings, np.float64))
         if self.fuses_stages:
             encoding.stages = list(stages)
         else:
@@ -203,6 +211,14 @@ class CooperativeDetector(nn.Module):
     def _decode(self, logits: torch.Tensor, residuals: torch.Tensor) -> list[Detections]:
         return [decode_detections(logits[k], residuals[k], self.anchors, self.config) for k in range(len(logits))]
 
+    @staticmethod
+    def _in_sensor_frame(detections: Detections, encoding: Encoding, vehicle: int) -> Detections:
+        """Detections decoded on ``vehicle``'s map, moved from its map frame into its sensor frame."""
+        if encoding.headings is None:
+            return detections
+        boxes = from_map_frame(detections.boxes, float(encoding.headings[vehicle])).astype(detections.boxes.dtype)
+        return Detections(boxes, detections.scores, detections.labels)
+
     # ------------------------------------------------------------------ detection
     @torch.no_grad()
     def detect_batch(self, encoding: Encoding, requests: Sequence[Request], speeds=None) -> list[Detections]:
@@ -219,7 +235,7 @@ class CooperativeDetector(nn.Module):
             if fused:
                 maps = self.fuse(encoding, [requests[k] for k in fused], speeds)
                 for k, detections in zip(fused, self._decode(*self.head_outputs(maps)), strict=True):
-                    own[k] = detections
+                    own[k] = self._in_sensor_frame(detections, encoding, requests[k].receiver)
         elif self.fusion_name == "early":
             own = self._early(encoding, requests)
         return [in_view(self.config, self._late(encoding, r, d)) for r, d in zip(requests, own, strict=True)]
@@ -239,8 +255,11 @@ class CooperativeDetector(nn.Module):
                                [p for p, k in r.partners.items() if k == "points"]) for r in requests]
         if all(len(m) == len(encoding.clouds[r.receiver]) for m, r in zip(merged, requests, strict=True)):
             return [encoding.solo[r.receiver] for r in requests]
-        maps, _ = self._local_maps(merged)
-        return self._decode(*self.head_outputs(maps))
+        receivers = [r.receiver for r in requests]
+        maps, _ = self._local_maps(turn_clouds(merged, None if encoding.headings is None
+                                               else encoding.headings[receivers]))
+        return [self._in_sensor_frame(d, encoding, r)
+                for d, r in zip(self._decode(*self.head_outputs(maps)), receivers, strict=True)]
 
     def _late(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
         """Late fusion: ``own`` merged with the solo detections of the partners asked for their boxes."""
@@ -290,11 +309,12 @@ class CooperativeDetector(nn.Module):
         else:
             maps = encoding.local[[r.receiver for r in requests]]
         logits, residuals = self.head_outputs(maps)
-        labels, deltas = zip(*(assign_targets(self.anchors, torch.as_tensor(np.asarray(s.gt_boxes, np.float32),
-                                                                            device=self.device).reshape(-1, 7),
-                                              torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
-                                                              device=self.device).reshape(-1))
-                               for s in samples), strict=True)
+        angles = [None if encoding.headings is None else float(encoding.headings[r.receiver]) for r in requests]
+        labels, deltas = zip(*(assign_targets(self.anchors, torch.as_tensor(
+            to_map_frame(np.asarray(s.gt_boxes, np.float64).reshape(-1, 7), angle), dtype=torch.float32,
+            device=self.device), torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
+                                                 device=self.device).reshape(-1))
+                               for s, angle in zip(samples, angles, strict=True)), strict=True)
         losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas))
         if reconstruction_weight > 0:
             losses["reconstruction"] = self.reconstruction_loss(encoding.local)

@@ -1,7 +1,8 @@
 """Training and evaluation samples from recorded frames (OPV2V folders, ``coopenv export`` output, CODD files).
 
 A sample is one receiver (the ego) and the CAVs that share with it, as :class:`perception.detector.Sample`:
-clouds in each vehicle's own frame, poses relative to the ego, and the ego's ground truth. How the group is
+clouds in each vehicle's own frame, poses centred on the ego (the world's axes, moved to the ego's sensor:
+see :func:`group_poses`), and the ego's ground truth in its frame. How the group is
 chosen follows the AdaFusion paper: in training a random ego and a random subset of the CAVs within
 communication range, at most ``max_cav`` in all; at validation and test the first CAV is the ego and the
 nearest CAVs in range join it, so every model sees the same groups. Ground truth is every object inside the
@@ -36,13 +37,14 @@ from torch.utils.data import Dataset
 
 from perception.config import DetectorConfig
 from perception.datasets.common import DatasetError, EpisodeSequence
-from perception.geometry import as_pose, invert_pose, relative, transform_boxes, wrap_angle
+from perception.geometry import as_pose, invert_pose, transform_boxes, wrap_angle
+from perception.orientation import headings, turn_clouds
 from perception.scene import Frame
 from perception.structures import Sample
 
 __all__ = ["open_frames", "FrameSubset", "SceneLayout", "fixed_group", "random_group", "group_ground_truth",
-           "crop_to_range", "perturb_poses", "Augmentation", "build_sample", "CooperativeDataset", "CachedSample",
-           "StageCache", "CachedStageDataset", "VISIBILITY"]
+           "crop_to_range", "group_poses", "perturb_poses", "Augmentation", "build_sample", "CooperativeDataset",
+           "CachedSample", "StageCache", "CachedStageDataset", "VISIBILITY"]
 
 VISIBILITY = ("group", "ego")
 _MANIFEST = "manifest.json"
@@ -214,10 +216,19 @@ def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig)
     return boxes[keep], labels[keep]
 
 
+def group_poses(world_from_sensor: np.ndarray) -> np.ndarray:
+    """A group's poses (ego first) in the world's axes moved to the ego's sensor: the relative poses are the
+    world's, and each pose keeps its heading in the world, which a preset with ``align_to_world`` turns its
+    maps by (:mod:`perception.orientation`)."""
+    poses = np.array(world_from_sensor, dtype=np.float64, copy=True).reshape(-1, 4, 4)
+    poses[:, :3, 3] -= poses[0, :3, 3]
+    return poses
+
+
 def perturb_poses(poses: np.ndarray, metres: float, degrees: float, rng: np.random.Generator) -> np.ndarray:
-    """Poses (n, 4, 4) relative to the ego (``poses[0]``, left as it is) with a localisation error on every
-    other member: its position moved by Gaussian errors of std ``metres`` along the ego's x and y axes, and
-    its yaw turned about its own origin by one of std ``degrees``. Draws 2 (n - 1) then n - 1 normals."""
+    """A group's poses (n, 4, 4), ego first (left as it is), with a localisation error on every other member:
+    its position moved by Gaussian errors of std ``metres`` along the poses' x and y axes, and its yaw turned
+    about its own origin by one of std ``degrees``. Draws 2 (n - 1) then n - 1 normals."""
     out = np.array(poses, dtype=np.float64, copy=True).reshape(-1, 4, 4)
     n = len(out) - 1
     if n <= 0:
@@ -306,13 +317,14 @@ def _without_own_vehicle(points: np.ndarray, config: DetectorConfig) -> np.ndarr
 def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, visibility: str = "group",
                  augmentation: Augmentation | None = None, rng: np.random.Generator | None = None) -> Sample:
     """The :class:`Sample` of ``group`` (indices into ``frame.cavs``, ego first): clouds in each member's
-    frame, poses relative to the ego, ground truth cropped to the preset's range, augmented if asked."""
+    frame, poses centred on the ego (:func:`group_poses`), ground truth in the ego's frame cropped to the
+    preset's range, augmented if asked."""
     layout = SceneLayout.from_frame(frame)
     if not group or any(not 0 <= k < len(layout) for k in group) or len(set(group)) != len(group):
         raise ValueError(f"group {list(group)} must list distinct CAVs of the frame's {len(layout)}")
     cavs = list(frame.cavs.values())
     clouds = [_without_own_vehicle(cavs[k].points, config) for k in group]
-    poses = np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group])
+    poses = group_poses(layout.poses[list(group)])
     boxes, labels = group_ground_truth(layout, group, visibility)
     if augmentation is not None:
         if rng is None:
@@ -399,13 +411,15 @@ class CooperativeDataset(_GroupSampler, Dataset):
 
 @dataclass
 class CachedSample:
-    """A group's cached backbone stage maps (per stage, (n, C, H, W) float16, ego first), its poses relative
-    to the ego and the ego's cropped ground truth."""
+    """A group's cached backbone stage maps (per stage, (n, C, H, W) float16, ego first), its poses centred
+    on the ego (:func:`group_poses`, with the partners' localisation error if asked), the ego's cropped ground
+    truth, and the angles the maps were turned by when cached (``map_headings``, None: sensor frames)."""
 
     stages: list[np.ndarray]
     poses: np.ndarray
     gt_boxes: np.ndarray
     gt_labels: np.ndarray
+    map_headings: np.ndarray | None = None
 
 
 class StageCache:
@@ -477,6 +491,8 @@ class StageCache:
                         continue
                     clouds = [torch.from_numpy(np.array(c.points, np.float32)).to(detector.device)
                               for c in frame.cavs.values()]
+                    if detector.config.align_to_world:
+                        clouds = turn_clouds(clouds, headings(np.stack([c.pose for c in frame.cavs.values()])))
                     with torch.no_grad():
                         stages = detector.backbone.stages(detector.encoder(clouds))
                     if handles is None:
@@ -529,5 +545,6 @@ class CachedStageDataset(_GroupSampler, Dataset):
         rng = self._rng(index)
         group = self._group(layout, rng)
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
-        poses = self._noisy(np.stack([relative(layout.poses[group[0]], layout.poses[k]) for k in group]), index)
-        return CachedSample(self.cache.maps(int(index), group), poses, boxes, labels)
+        poses = group_poses(layout.poses[list(group)])
+        angles = headings(poses) if self.config.align_to_world else None
+        return CachedSample(self.cache.maps(int(index), group), self._noisy(poses, index), boxes, labels, angles)

@@ -23,6 +23,7 @@ from perception.samples import (
     open_frames,
     random_group,
 )
+from perception.orientation import headings, turn_clouds
 from perception.scene import CAV, Frame, Objects
 from perception.synthetic import synthetic_cloud
 
@@ -73,7 +74,7 @@ def test_augmentation_keeps_the_group_consistent():
             before = transform_points(sample.clouds[k][:, :3].astype(np.float64), sample.poses[k]) @ transform[:3, :3].T
             after = transform_points(clouds[k][:, :3].astype(np.float64), poses[k])
             np.testing.assert_allclose(after, before, atol=1e-3)
-        np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+        np.testing.assert_allclose(poses[0][:3, 3], 0.0, atol=1e-12)
         moved_corners = box_corners(sample.gt_boxes) @ transform[:3, :3].T
         corners = box_corners(boxes)
         # A mirror reverses the corner order (left and right swap); compare as sets of points per box.
@@ -148,7 +149,7 @@ def test_dataset_samples_repeat_per_seed_epoch_and_index(tmp_path):
     dataset.set_epoch(1)
     assert any(not np.array_equal(a.clouds[0], dataset[i].clouds[0]) for i, a in enumerate(first))
     fixed = CooperativeDataset(frames, TINY, train=False)[0]
-    np.testing.assert_allclose(fixed.poses[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(fixed.poses[0][:3, 3], 0.0, atol=1e-9)
     assert len(fixed.clouds) == len(fixed_group(SceneLayout.from_frame(frames[0]), 3, 30.0))
 
 
@@ -177,14 +178,17 @@ def test_stage_cache_holds_the_backbone_maps_and_the_same_groups(tmp_path):
     cache = StageCache.build(tmp_path / "cache", frames, detector, tag={"test": 1}, progress=False)
     assert len(cache) == 2 and not list(tmp_path.glob(".cache*"))
     frame = frames[1]
+    assert TINY.align_to_world  # the cache holds each map turned to world axes, as the detector encodes it
+    clouds = turn_clouds([torch.from_numpy(np.array(c.points)) for c in frame.cavs.values()],
+                         headings(np.stack([c.pose for c in frame.cavs.values()])))
     with torch.no_grad():
-        expected = detector.backbone.stages(detector.encoder([torch.from_numpy(np.array(c.points))
-                                                              for c in frame.cavs.values()]))
+        expected = detector.backbone.stages(detector.encoder(clouds))
     for stored, exact in zip(cache.maps(1, [0, 1, 2]), expected, strict=True):
         np.testing.assert_allclose(stored.astype(np.float32), exact.numpy(), rtol=2e-3, atol=2e-3)
     cached = CachedStageDataset(cache, TINY, train=False)[1]
     raw = CooperativeDataset(frames, TINY, train=False)[1]
     np.testing.assert_allclose(cached.poses, raw.poses, atol=1e-9)
+    np.testing.assert_allclose(cached.map_headings, headings(raw.poses), atol=1e-12)
     np.testing.assert_allclose(cached.gt_boxes, raw.gt_boxes, atol=1e-9)
     np.testing.assert_array_equal(cached.gt_labels, raw.gt_labels)
     assert StageCache.build(tmp_path / "cache", frames, detector, tag={"test": 1}).manifest["frames"] == 2
@@ -201,8 +205,12 @@ def test_build_sample_rejects_bad_groups():
         build_sample(frame, [0], TINY, augmentation=Augmentation())
 
 
-def test_sample_poses_are_relative_to_the_ego():
+def test_sample_poses_are_centred_on_the_ego_in_world_axes():
+    """The relative poses are the world's, the ego sits at the origin, and each member keeps its world heading
+    (which an ``align_to_world`` preset turns its map by)."""
     frame = synthetic_frame(np.random.default_rng(8))
     sample = build_sample(frame, [1, 0], TINY)
     poses = [cav.pose for cav in frame.cavs.values()]
-    np.testing.assert_allclose(sample.poses[1], relative(poses[1], poses[0]), atol=1e-12)
+    np.testing.assert_allclose(relative(sample.poses[0], sample.poses[1]), relative(poses[1], poses[0]), atol=1e-12)
+    np.testing.assert_allclose(sample.poses[0][:3, 3], 0.0, atol=1e-12)
+    np.testing.assert_allclose(headings(sample.poses), headings(np.stack([poses[1], poses[0]])), atol=1e-12)

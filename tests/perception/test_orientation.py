@@ -1,0 +1,99 @@
+"""Maps in world axes (``align_to_world``): an aligned detector is a sensor-frame detector fed each cloud
+turned by its heading, its poses turned with it and its answers turned back; between aligned maps a
+partner's warp is a translation."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from perception.config import BackboneConfig, load_preset
+from perception.detector import CooperativeDetector
+from perception.geometry import invert_pose, pose_matrix, transform_boxes
+from perception.orientation import from_map_frame, headings, map_from_sensor, maps_relative, to_map_frame
+from perception.structures import Request, Sample
+from perception.synthetic import synthetic_cloud
+
+ALIGNED = dataclasses.replace(
+    load_preset("lite"), point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0), pfn_channels=16,
+    backbone=BackboneConfig((1, 1, 1), (2, 2, 2), (16, 32, 32), (1, 2, 4), (16, 16, 16)), shrink_channels=32,
+    compression_ratio=4, max_cav=3, align_to_world=True, score_threshold=0.005)  # untrained: low scores
+PLAIN = dataclasses.replace(ALIGNED, align_to_world=False)
+# A receiver heading north-east, a partner at a quarter turn to it, one nearly opposite.
+POSES = np.stack([pose_matrix(0, 0, 1.8, yaw=0.7), pose_matrix(4, -3, 1.8, yaw=0.7 + np.pi / 2),
+                  pose_matrix(-5, 6, 1.8, yaw=-2.6)])
+
+
+def _scene(rng):
+    cars = np.array([[x, y, 0.78, 4.0, 1.6, 1.56, rng.uniform(-np.pi, np.pi)]
+                     for x, y in ((7.0, 2.0), (-3.0, -8.0), (2.0, 9.0))])
+    clouds = [synthetic_cloud(rng, cars, invert_pose(p), per_box=100, ground=600, radius=14) for p in POSES]
+    return cars, clouds
+
+
+def _turned(clouds, poses):
+    """The clouds turned by their headings, and the poses turned with them (every heading becomes 0)."""
+    angles = headings(poses)
+    turns = map_from_sensor(angles)
+    clouds = [np.concatenate([c[:, :3] @ t[:3, :3].T, c[:, 3:]], axis=1).astype(np.float32)
+              for c, t in zip(clouds, turns, strict=True)]
+    return clouds, poses @ map_from_sensor(-angles)
+
+
+def _pair(fusion: str):
+    torch.manual_seed(0)
+    aligned = CooperativeDetector(ALIGNED, fusion).eval()
+    plain = CooperativeDetector(PLAIN, fusion).eval()
+    plain.load_state_dict(aligned.state_dict())
+    return aligned, plain
+
+
+def test_warps_between_aligned_maps_are_translations():
+    moved = maps_relative(POSES, headings(POSES), [0, 0, 1], [1, 2, 2])
+    np.testing.assert_allclose(moved[:, :3, :3], np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-12)
+    unaligned = maps_relative(POSES, None, [0], [1])
+    assert abs(np.arctan2(unaligned[0, 1, 0], unaligned[0, 0, 0]) - np.pi / 2) < 1e-9
+
+
+def test_boxes_go_to_the_map_frame_and_back():
+    boxes = np.array([[3.0, -1.0, 0.5, 4.0, 1.6, 1.5, 0.3], [-7.0, 2.0, 0.4, 0.6, 0.6, 1.7, -2.9]])
+    there = to_map_frame(boxes, 0.7)
+    np.testing.assert_allclose(there[0, :2], [3 * np.cos(0.7) + np.sin(0.7), 3 * np.sin(0.7) - np.cos(0.7)])
+    np.testing.assert_allclose(from_map_frame(there, 0.7), boxes, atol=1e-12)
+    assert to_map_frame(boxes, None) is boxes
+
+
+@pytest.mark.parametrize("fusion", ["max", "early"])
+def test_an_aligned_detector_is_a_plain_one_on_turned_clouds(fusion):
+    """Same weights: the aligned detector's detections (in the receiver's sensor frame) are the plain
+    detector's on the turned clouds and poses, turned back by the receiver's heading."""
+    aligned, plain = _pair(fusion)
+    _, clouds = _scene(np.random.default_rng(0))
+    kind = "points" if fusion == "early" else "full"
+    request = [Request(0, {1: kind, 2: kind})]
+    ours = aligned.detect_batch(aligned.encode(clouds, POSES), request)[0]
+    theirs = plain.detect_batch(plain.encode(*_turned(clouds, POSES)), request)[0]
+    expected = from_map_frame(theirs.boxes, headings(POSES)[0])
+    # Each keeps the boxes inside its own grid square and off its own footprint (in its own frame): compare
+    # in the ring both keep whatever the turn.
+    mine, their = ((3.5 < np.hypot(*boxes[:, :2].T)) & (np.hypot(*boxes[:, :2].T) < 11)
+                   for boxes in (ours.boxes, expected))
+    assert mine.sum() == their.sum() > 5
+    a, b = ours.boxes[mine], expected[their]
+    nearest = np.argmin(np.abs(a[:, None, :] - b[None, :, :]).max(-1), axis=1)  # box by box, any order
+    assert len(set(nearest)) == len(a)
+    np.testing.assert_allclose(a, b[nearest], atol=1e-2)  # float32 turns: a point may change pillar
+    np.testing.assert_allclose(ours.scores[mine], theirs.scores[their][nearest], atol=1e-3)
+
+
+def test_an_aligned_detector_trains_on_the_turned_ground_truth():
+    aligned, plain = _pair("sada")
+    cars, clouds = _scene(np.random.default_rng(1))
+    labels = np.zeros(len(cars), dtype=np.int64)
+    gt = transform_boxes(cars, invert_pose(POSES[0]))
+    ours = aligned.loss([Sample(clouds, POSES, gt, labels)])
+    turned_clouds, turned_poses = _turned(clouds, POSES)
+    theirs = plain.loss([Sample(turned_clouds, turned_poses, to_map_frame(gt, headings(POSES)[0]), labels)])
+    for key in ("loss", "cls", "reg"):
+        assert torch.allclose(ours[key], theirs[key], rtol=1e-4, atol=1e-5), key
