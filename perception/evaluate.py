@@ -18,6 +18,12 @@ cooperation can find) and the objects the ego sees itself (``ego_seen``), per cl
 scored at least :data:`RECALL_MIN_SCORE` that match at BEV IoU 0.5 for vehicles and 0.1 for pedestrians
 (:data:`RECALL_IOU`; 0.5 is out of reach of a 0.6 m box on 0.8 m anchors, so pedestrians keep their AP
 threshold). The Markdown table shows the vehicles' partner-only recall.
+
+``pose_noise = (metres, degrees)`` scores the frames again with every partner's pose off by Gaussian errors of
+those standard deviations in x, y and yaw (V2X-ViT's robustness setting is 0.2 m and 0.2 degrees), drawn per
+frame from ``(seed, frame index)``, so every model sees the same errors. The ground truth stays exact; what the
+receiver moves with the pose (partners' boxes, clouds or maps) moves wrongly, and a partner encodes its map
+in the orientation it believes it has.
 """
 
 from __future__ import annotations
@@ -39,7 +45,14 @@ from perception.detector import CooperativeDetector
 from perception.metrics import APEvaluator, matched_ground_truth
 from perception.pretrained import pretrained_names
 from perception.resolve import resolve_detector
-from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth, open_frames
+from perception.samples import (
+    SceneLayout,
+    crop_to_range,
+    fixed_group,
+    group_ground_truth,
+    open_frames,
+    perturb_poses,
+)
 from perception.structures import Request
 
 __all__ = ["IOU_THRESHOLDS", "RECALL_IOU", "RECALL_MIN_SCORE", "evaluate", "partner_only_mask", "load_detector",
@@ -94,10 +107,12 @@ def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: int | None = None,
-             by_cavs: bool = True, max_frames: int | None = None, stride: int = 1, progress: bool = True) -> dict:
+             by_cavs: bool = True, max_frames: int | None = None, stride: int = 1, progress: bool = True,
+             pose_noise: Sequence[float] = (0.0, 0.0), seed: int = 0) -> dict:
     """AP of ``detector`` over ``frames`` (every ``stride``-th of the first ``max_frames``), overall (the whole
     fixed group) and, with ``by_cavs``, for 1 to ``max_cav`` cooperating CAVs; the median time of one frame
-    (every member encoded with its own detections, then the ego's fused detection) in ms. Returns a JSON-able
+    (every member encoded with its own detections, then the ego's fused detection) in ms; with the partners'
+    poses off by ``pose_noise`` (metres, degrees) drawn from ``(seed, frame index)``. Returns a JSON-able
     dict."""
     from tqdm import tqdm
 
@@ -107,6 +122,9 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         raise ValueError(f"max_cav must be in [1, {config.max_cav}], got {max_cav}")
     if stride < 1:
         raise ValueError(f"stride must be at least 1, got {stride}")
+    pose_noise = tuple(float(v) for v in pose_noise)
+    if len(pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in pose_noise):
+        raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {pose_noise}")
     indices = range(0, len(frames) if max_frames is None else min(len(frames), int(max_frames)), stride)
     kind = detector.default_request
     overall = APEvaluator(IOU_THRESHOLDS)
@@ -126,6 +144,8 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         cavs = list(frame.cavs.values())
         clouds = [cavs[k].points for k in members]
         poses = layout.poses[members]
+        if any(pose_noise):
+            poses = perturb_poses(poses, *pose_noise, np.random.default_rng((seed, index)))
         with torch.no_grad():
             start = time.perf_counter()
             encoding = detector.encode(clouds, poses)
@@ -151,6 +171,7 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         "preset": config.name,
         "parameters": detector.num_parameters(),
         "frames": len(indices),
+        "pose_noise": list(pose_noise),
         "ground_truth": ground_truth,
         "mean_group_size": float(sizes.mean()) if len(sizes) else None,
         "ap": _ap_dict(overall.result()),
@@ -178,11 +199,11 @@ def format_table(runs: Sequence[dict]) -> str:
     """Markdown: one row per checkpoint, per data split AP@0.5 / 0.7 (vehicles) and AP@0.1 (pedestrians),
     then parameters and the median inference time of the first split, then per split the recall on the
     vehicles only partners see (``n/a`` for runs without them, or from before the column existed)."""
-    splits = list(dict.fromkeys(run["data"] for run in runs))
+    splits = list(dict.fromkeys(_split(run) for run in runs))
     models = list(dict.fromkeys(run["checkpoint"] for run in runs))
-    found = {(run["checkpoint"], run["data"]): run for run in runs}
-    header = "| model | " + " | ".join(f"{Path(s).name} veh AP@0.5 | veh AP@0.7 | ped AP@0.1" for s in splits)
-    recall_header = " | ".join(f"{Path(s).name} partner-only veh recall" for s in splits)
+    found = {(run["checkpoint"], _split(run)): run for run in runs}
+    header = "| model | " + " | ".join(f"{s} veh AP@0.5 | veh AP@0.7 | ped AP@0.1" for s in splits)
+    recall_header = " | ".join(f"{s} partner-only veh recall" for s in splits)
     lines = [header + " | parameters | ms / frame | " + recall_header + " |",
              "|" + " --- |" * (2 + 3 * len(splits) + 1 + len(splits))]
     for model in models:
@@ -203,6 +224,12 @@ def format_table(runs: Sequence[dict]) -> str:
         lines.append(f"| {model} | " + " | ".join(cells) + f" | {first['parameters']:,} | {ms} | "
                      + " | ".join(recalls) + " |")
     return "\n".join(lines)
+
+
+def _split(run: dict) -> str:
+    """A table column group: the recording's folder name, and the pose noise when there was some."""
+    metres, degrees = run.get("pose_noise", (0.0, 0.0))
+    return Path(run["data"]).name + (f" ({metres:g} m / {degrees:g} deg noise)" if metres or degrees else "")
 
 
 def format_by_cavs(run: dict) -> str:
@@ -234,6 +261,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=1, help="evaluate every k-th frame (default 1: all)")
     parser.add_argument("--max-cav", type=int, help="largest group (default: the preset's max_cav)")
     parser.add_argument("--no-by-cavs", action="store_true", help="skip the sweep over the number of CAVs")
+    parser.add_argument("--pose-noise", nargs=2, type=float, metavar=("METRES", "DEGREES"),
+                        help="also score every recording with the partners' poses off by Gaussian errors of these "
+                             "stds in x, y and yaw (V2X-ViT's: 0.2 0.2), drawn per frame from --seed")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pose errors (default 0)")
     parser.add_argument("--json", help="write every result to this JSON file")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -250,11 +281,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in names:
         detector = load_detector(name, device=args.device)
         for path, frames in recordings.items():
-            result = evaluate(detector, frames, max_cav=args.max_cav, by_cavs=not args.no_by_cavs,
-                              max_frames=args.max_frames, stride=args.stride, progress=not args.quiet)
-            runs.append({"checkpoint": name, "data": path, **result})
-            if not args.no_by_cavs:
-                print(f"\n{name} on {path}: AP (%) by number of CAVs\n\n{format_by_cavs(runs[-1])}")
+            for noise in [(0.0, 0.0)] + ([tuple(args.pose_noise)] if args.pose_noise else []):
+                result = evaluate(detector, frames, max_cav=args.max_cav, by_cavs=not args.no_by_cavs,
+                                  max_frames=args.max_frames, stride=args.stride, progress=not args.quiet,
+                                  pose_noise=noise, seed=args.seed)
+                runs.append({"checkpoint": name, "data": path, **result})
+                if not args.no_by_cavs:
+                    print(f"\n{name} on {_split(runs[-1])}: AP (%) by number of CAVs\n\n"
+                          f"{format_by_cavs(runs[-1])}")
     print(f"\nAP (%), frames scored for their first CAV, global sort, {args.threads} thread(s):\n")
     print(format_table(runs))
     if args.json:

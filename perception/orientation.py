@@ -72,4 +72,5 @@ def maps_relative(poses: np.ndarray, angles: np.ndarray | None, receivers: Seque
     out = np.stack([relative(poses[r], poses[s]) for r, s in zip(receivers, senders, strict=True)])
     if angles is None:
         return out
-    return map_from_sensor(np.asarray(angles)[list(receivers)]) @ out @ map_from_sensor(-np.asarray(angles)[list(senders)])
+    angles = np.asarray(angles, dtype=np.float64)
+    return map_from_sensor(angles[list(receivers)]) @ out @ map_from_sensor(-angles[list(senders)])

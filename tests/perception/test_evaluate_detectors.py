@@ -183,3 +183,20 @@ def test_matched_ground_truth_uses_the_ap_matching_rule():
     assert matched_ground_truth(pred, scores, gt, np.array([0, 0, 0, 1]), labels, 0.5).tolist() == [True, True, False]
     assert matched_ground_truth(pred, scores, gt, np.array([0, 0, 0, 0]), labels, 0.5).tolist() == [True, True, False]
     assert matched_ground_truth(np.zeros((0, 7)), np.zeros(0), gt, None, labels).tolist() == [False] * 3
+
+
+def test_pose_noise_moves_what_partners_send_and_not_the_ground_truth(recording, capsys):
+    """With the partners' poses off by metres, what they see lands in the wrong place (the oracle finds fewer
+    objects); the ground truth and the ego's own objects stay; the same seed draws the same errors."""
+    exact = evaluate(VisibilityOracle(), open_frames(recording), by_cavs=False, progress=False)
+    noisy = evaluate(VisibilityOracle(), open_frames(recording), by_cavs=False, progress=False,
+                     pose_noise=(3.0, 10.0), seed=1)
+    again = evaluate(VisibilityOracle(), open_frames(recording), by_cavs=False, progress=False,
+                     pose_noise=(3.0, 10.0), seed=1)
+    assert noisy["ground_truth"] == exact["ground_truth"] and noisy["pose_noise"] == [3.0, 10.0]
+    assert 0.5 <= noisy["ap"]["vehicle"]["0.3"] < exact["ap"]["vehicle"]["0.3"] == pytest.approx(1.0)
+    assert noisy["ap"] == again["ap"]
+    with pytest.raises(ValueError, match="pose_noise"):
+        evaluate(VisibilityOracle(), open_frames(recording), pose_noise=(-1.0, 0.0), progress=False)
+    table = format_table([{"checkpoint": "oracle", "data": str(recording), **run} for run in (exact, noisy)])
+    assert "(3 m / 10 deg noise) veh AP@0.5" in table.splitlines()[0]

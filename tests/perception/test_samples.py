@@ -11,6 +11,7 @@ from perception.datasets.common import DatasetError, count_points_in_boxes
 from perception.datasets.opv2v import write_frame
 from perception.detector import CooperativeDetector
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
+from perception.orientation import headings, turn_clouds
 from perception.samples import (
     Augmentation,
     CachedStageDataset,
@@ -23,7 +24,6 @@ from perception.samples import (
     open_frames,
     random_group,
 )
-from perception.orientation import headings, turn_clouds
 from perception.scene import CAV, Frame, Objects
 from perception.synthetic import synthetic_cloud
 
