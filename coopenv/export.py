@@ -7,6 +7,8 @@ Layout: ``<out>/<scenario>_seed<seed>/<cav>/<tick>.pcd|.yaml`` (see :mod:`percep
 ``<out>/manifest.json`` with the settings, each episode's seed and state, and the package versions.
 Episode ``k`` is reset with ``seed + k``.
 
+Arguments are checked, and the first unfinished episode's source is built and reset, before anything is
+written: settings the source refuses leave no manifest behind, so the corrected command starts afresh.
 Every file is written atomically (temp file, then rename) and each CAV's yaml comes after its cloud, so a
 frame is complete when every CAV of it has its yaml. A re-run with the same settings skips finished
 episodes, replays the unfinished one from its seed (traffic is deterministic for a seed), skips its
@@ -32,7 +34,7 @@ from tqdm import tqdm
 
 from coopenv.sources.base import FrameSource
 from perception.datasets.common import DatasetError, inside_root
-from perception.datasets.opv2v import ENCODINGS, frame_written, write_frame
+from perception.datasets.opv2v import ENCODINGS, TICKS_PER_SECOND, frame_written, write_frame
 from perception.io import atomic_write, remove_temporaries
 from perception.scene import Frame
 
@@ -103,8 +105,8 @@ def object_speeds(frame: Frame, before: Frame | None, after: Frame | None) -> di
     return speeds
 
 
-def _episode_frames(source: FrameSource, seed: int, frames: int) -> Iterator[Frame]:
-    yield source.reset(seed=seed)
+def _episode_frames(source: FrameSource, seed: int, frames: int, first: Frame | None = None) -> Iterator[Frame]:
+    yield source.reset(seed=seed) if first is None else first
     for _ in range(frames - 1):
         if source.remaining == 0:
             return
@@ -123,6 +125,8 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
     episode) under ``out``; returns the manifest. ``preset`` (JSON-able) records how the source was built."""
     if episodes < 1 or frames < 1:
         raise ExportError(f"episodes and frames must be at least 1, got {episodes} and {frames}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ExportError(f"seed must be an integer >= 0, got {seed!r}")
     if encoding not in ENCODINGS:
         raise ExportError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
     if not _EPISODE_NAME.fullmatch(scenario):
@@ -137,6 +141,8 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
         name = episode_name(scenario, seed + k)
         wanted.append(known.setdefault(name, {"name": name, "seed": seed + k, "frames": 0, "complete": False}))
     manifest["episodes"] = list(known.values())
+    pending = [episode for episode in wanted if not episode["complete"]]
+    started = _start(make_source, pending[0]) if pending else None  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
     _write_manifest(out, manifest)
 
@@ -145,10 +151,12 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
             if episode["complete"]:
                 bar.update(frames)
                 continue
+            source, first = started or _start(make_source, episode)
+            started = None
             folder = out / episode["name"]
             if folder.exists():
                 remove_temporaries(folder)
-            written = _export_episode(make_source(), folder, episode["seed"], frames, encoding, bar)
+            written = _export_episode(source, folder, episode["seed"], frames, encoding, bar, first)
             episode.update(frames=written, complete=True)
             _write_manifest(out, manifest)
     return manifest
@@ -170,10 +178,17 @@ def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", epi
 
     if scenario not in SCENARIOS:
         raise ExportError(f"scenario must be one of {', '.join(sorted(SCENARIOS))}, got {scenario!r}")
-    for name, value in (("episodes", episodes), ("frames", frames), ("cavs", cavs), ("frame_rate", frame_rate),
-                        ("substeps", substeps)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ExportError(f"{name} must be an integer >= 1, got {value!r}")
+    for name, value, low in (("episodes", episodes, 1), ("frames", frames, 1), ("cavs", cavs, 1),
+                             ("frame_rate", frame_rate, 1), ("substeps", substeps, 1), ("seed", seed, 0),
+                             ("pedestrians", 0 if pedestrians is None else pedestrians, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ExportError(f"{name} must be an integer >= {low}, got {value!r}")
+    if TICKS_PER_SECOND % frame_rate:
+        rates = ", ".join(str(rate) for rate in range(1, TICKS_PER_SECOND + 1) if TICKS_PER_SECOND % rate == 0)
+        raise ExportError(f"frame_rate must divide {TICKS_PER_SECOND} (one of {rates}): OPV2V file names are "
+                          f"CARLA ticks of 1/{TICKS_PER_SECOND} s, got {frame_rate}")
+    if pedestrians and SCENARIOS[scenario].sidewalks is None:
+        raise ExportError(f"pedestrians must be 0 for {scenario!r}, which has no sidewalks, got {pedestrians}")
     if env_config is not None and not isinstance(env_config, dict):
         raise ExportError(f"env_config must be a dict (a JSON object), got {type(env_config).__name__}")
     lidar = str(lidar)
@@ -218,11 +233,23 @@ def _resume(out: Path, settings: dict) -> dict:
     return manifest
 
 
-def _export_episode(source: FrameSource, folder: Path, seed: int, frames: int, encoding: str, bar) -> int:
-    """Write one episode, skipping frames already complete; returns the number of frames it has."""
+def _start(make_source: Callable[[], FrameSource], episode: dict) -> tuple[FrameSource, Frame]:
+    """A fresh source and the first frame of ``episode``; ``ExportError`` if the source refuses the settings
+    (e.g. more CAVs than its traffic has), so that the caller can check before writing anything."""
+    try:
+        source = make_source()
+        return source, source.reset(seed=episode["seed"])
+    except (ValueError, TypeError) as error:
+        raise ExportError(f"cannot start episode {episode['name']} with these settings: {error}") from error
+
+
+def _export_episode(source: FrameSource, folder: Path, seed: int, frames: int, encoding: str, bar,
+                    first: Frame | None = None) -> int:
+    """Write one episode (``first``: its first frame, already made), skipping frames already complete; returns
+    the number of frames it has."""
     window: list[Frame | None] = [None]  # previous, current, next: speeds need both neighbours
     count = 0
-    for frame in itertools.chain(_episode_frames(source, seed, frames), [None]):
+    for frame in itertools.chain(_episode_frames(source, seed, frames, first), [None]):
         window.append(frame)
         if len(window) < 3:
             continue

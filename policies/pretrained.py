@@ -23,12 +23,25 @@ DEFAULT_POLICY = "ppo-lite-sada"
 
 
 def _manifest() -> dict:
+    """The manifest of the shipped policies, checked: names mapped to entries with a plain file name and a
+    checksum (``ValueError`` naming the manifest otherwise); an empty one if there is none."""
     path = PRETRAINED_DIR / MANIFEST
     if not path.is_file():
         return {"format": FORMAT, "policies": {}}
-    manifest = json.loads(path.read_text())
-    if manifest.get("format") != FORMAT:
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: unreadable manifest of shipped policies ({error})") from error
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ValueError(f"{path}: not a manifest of shipped policies (format {FORMAT!r} expected)")
+    if not isinstance(manifest.get("policies"), dict):
+        raise ValueError(f"{path}: a manifest of shipped policies maps names to entries under 'policies'")
+    for name, entry in manifest["policies"].items():
+        if not isinstance(entry, dict) or not all(isinstance(entry.get(key), str) for key in ("file", "sha256")) \
+                or not isinstance(entry.get("label", ""), str):
+            raise ValueError(f"{path}: the entry of {name!r} needs 'file' and 'sha256' strings (and a string 'label')")
+        if Path(entry["file"]).name != entry["file"] or entry["file"] in ("", ".", ".."):
+            raise ValueError(f"{path}: file {entry['file']!r} of {name!r} is not a plain file name")
     return manifest
 
 

@@ -34,7 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from supersuit.vector import ConcatVecEnv
 
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
-from coopenv.comm import DEFAULT_SPARSE, MessageLevels
+from coopenv.comm import DEFAULT_SPARSE, MAX_LEVELS, MessageLevels
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
 from perception.io import atomic_write
@@ -228,6 +228,11 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
 
 
 POLICY_FORMAT = "coopenv-policy/2"  # /1: four request levels and the observation layout before channel conditions
+# Bounds on what a policy file may describe, checked before any space or network is built from it.
+MAX_PARTNERS = 256  # partner slots (a scene's CAVs but one)
+MAX_BEV_SIZE = 256  # cells a side of the dict observation's raster
+_MAX_LAYERS = 16  # hidden layers of each of net_arch's pi and vf
+_DESCRIPTION = ("partners", "levels", "action_mode", "observation", "bev_size", "net_arch", "state_dict")
 
 
 def _spaces(meta: Mapping) -> tuple[spaces.Space, spaces.Space]:
@@ -269,30 +274,94 @@ def _net_arch(policy) -> dict:
 
 
 def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
-    """A policy saved by :func:`save_policy`, ready to act in the PettingZoo or Gymnasium environment."""
-    import torch
+    """A policy saved by :func:`save_policy`, ready to act in the PettingZoo or Gymnasium environment; ``ValueError``
+    naming the file and the problem if it is not one (checked before anything is built from it)."""
     from stable_baselines3.common.policies import ActorCriticPolicy, MultiInputActorCriticPolicy
 
-    try:
-        saved = torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as error:
-        raise ValueError(f"{path}: not a readable policy file ({error})") from error
-    if isinstance(saved, dict) and saved.get("format") == "coopenv-policy/1":
+    from perception.checkpoint import load_plain
+
+    saved = load_plain(path, "policy file", map_location=device)
+    version = saved.get("format") if isinstance(saved, dict) else None
+    if version == "coopenv-policy/1":
         raise ValueError(f"{path}: a policy for the environment's earlier observation layout and four request levels "
                          "(coopenv-policy/1); retrain it with `coopenv train-policy`")
-    if not isinstance(saved, dict) or saved.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{path}: not a coopenv policy (format {POLICY_FORMAT!r} expected)")
+    if not isinstance(version, str) or version != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a valid policy file for this project (format {POLICY_FORMAT!r} expected)")
+    _check_description(saved, path)
     observation, action = _spaces(saved)
+    _check_weight_count(saved, observation, path)
     cls = MultiInputActorCriticPolicy if isinstance(observation, spaces.Dict) else ActorCriticPolicy
     policy = cls(observation, action, lr_schedule=lambda _: 0.0, net_arch=saved["net_arch"]).to(device)
     try:
         policy.load_state_dict(saved["state_dict"])
-    except RuntimeError as error:
+    except (RuntimeError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: weights do not fit the described policy: {error}") from error
     policy.set_training_mode(False)
     return SB3Policy(policy, name=saved.get("extra", {}).get("name", "ppo"))
+
+
+def _invalid(path, problem: str) -> ValueError:
+    """The error for a policy file that is not one, naming the file and the problem."""
+    return ValueError(f"{path}: not a valid policy file for this project: {problem}")
+
+
+def _is_int(value, low: int, high: int) -> bool:
+    """Whether ``value`` is an int (not a bool) from ``low`` to ``high``."""
+    return not isinstance(value, bool) and isinstance(value, int) and low <= value <= high
+
+
+def _check_description(saved: dict, path) -> None:
+    """Check each entry of a loaded policy file (types, ranges) before spaces and networks are built from it:
+    a file could otherwise describe millions of partners and take minutes and gigabytes to refuse."""
+    import torch
+
+    missing = [key for key in _DESCRIPTION if key not in saved]
+    if missing:
+        raise _invalid(path, f"it lacks {', '.join(missing)}")
+    for key, high in (("partners", MAX_PARTNERS), ("bev_size", MAX_BEV_SIZE)):
+        if not _is_int(saved[key], 1, high):
+            raise _invalid(path, f"{key} must be an integer from 1 to {high}, got {saved[key]!r}")
+    for key, known in (("action_mode", ("levels", "whom")), ("observation", ("flat", "dict"))):
+        if not isinstance(saved[key], str) or saved[key] not in known:
+            raise _invalid(path, f"{key} must be one of {', '.join(known)}, got {saved[key]!r}")
+    levels = saved["levels"]
+    if not isinstance(levels, list | tuple) or len(levels) > MAX_LEVELS \
+            or not all(isinstance(f, float | int) and not isinstance(f, bool) for f in levels):
+        raise _invalid(path, f"levels must be a list of sparse cell fractions, got {levels!r}")
+    try:
+        MessageLevels(tuple(levels))
+    except ValueError as error:
+        raise _invalid(path, str(error)) from None
+    arch = _arch(saved["net_arch"])
+    if not isinstance(arch, dict) or set(arch) != {"pi", "vf"} or not all(
+            isinstance(layers, list) and len(layers) <= _MAX_LAYERS and all(_is_int(w, 1, 1 << 20) for w in layers)
+            for layers in arch.values()):
+        raise _invalid(path, f"net_arch must be {{'pi': [widths], 'vf': [widths]}} (or one list for both) with at "
+                             f"most {_MAX_LAYERS} positive widths each, got {saved['net_arch']!r}")
+    state = saved["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise _invalid(path, "state_dict must map parameter names to tensors")
+    extra = saved.get("extra", {})
+    if not isinstance(extra, dict) or not isinstance(extra.get("name", "ppo"), str):
+        raise _invalid(path, "extra must be a mapping whose 'name' is a string")
+
+
+def _arch(net_arch):
+    """``net_arch`` as SB3 reads it: one list of widths means the same layers for pi and vf."""
+    return {"pi": net_arch, "vf": net_arch} if isinstance(net_arch, list) else net_arch
+
+
+def _check_weight_count(saved: dict, observation: spaces.Space, path) -> None:
+    """Refuse a description whose first hidden layers alone need more weights than the file stores, before
+    the network is allocated (its weights could not fit anyway)."""
+    inputs = spaces.flatdim(observation)
+    described = sum(fan_in * width for layers in _arch(saved["net_arch"]).values()
+                    for fan_in, width in zip([inputs, *layers[:-1]], layers, strict=True))
+    stored = sum(tensor.numel() for tensor in saved["state_dict"].values())
+    if described > stored:
+        raise _invalid(path, f"its net_arch needs at least {described} weights for {inputs} inputs, the file stores "
+                             f"{stored}")
 
 
 class SB3Policy:

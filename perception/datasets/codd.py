@@ -15,9 +15,14 @@ across frames. Rows left at zero (an actor that was never spawned) are absent. C
 CAV's speed is its LiDAR's horizontal displacement to the previous frame (the next one for frame 0) over the
 frame period. ``num_points`` counts each CAV's points inside each box.
 
-Bad input: a missing, truncated or corrupt file, a missing dataset or inconsistent shapes raise
-:class:`DatasetError` naming the file; NaN or infinite points are dropped with a :class:`DatasetWarning`;
-a NaN pose or box raises.
+Bad input: a missing, truncated or corrupt file, a missing dataset, inconsistent shapes or a dtype that is not
+real numbers (compound, complex, strings) raise :class:`DatasetError` naming the file; NaN or infinite
+points are dropped with a :class:`DatasetWarning`; a NaN pose or box raises. A snippet must hold its own
+data: a dataset with external storage, a virtual dataset or one reached through an external link (or a
+soft link through one) is refused before anything is read, since it would read files outside the dataset
+root. Sizes are checked before anything is allocated: at most :data:`MAX_FRAMES` frames,
+:data:`MAX_VEHICLES` vehicles, :data:`MAX_PEDESTRIANS` pedestrians and :data:`MAX_FRAME_POINTS` points (all
+vehicles' padded clouds together) in a frame, and HDF5 chunks of at most :data:`MAX_CHUNK_BYTES` bytes.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from h5py import h5d
 
 from perception.datasets.common import DatasetError, EpisodeSequence, count_points_in_boxes, finite_points, inside_root
 from perception.geometry import (
@@ -40,12 +46,21 @@ from perception.geometry import (
 )
 from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 
-__all__ = ["CODD", "FPS"]
+__all__ = ["CODD", "FPS", "MAX_FRAMES", "MAX_VEHICLES", "MAX_PEDESTRIANS", "MAX_FRAME_POINTS", "MAX_CHUNK_BYTES"]
 
 FPS = 5.0
 SUFFIXES = (".hdf5", ".h5")
+# Bounds on what a snippet may declare, far above the official release (125 frames, a few dozen actors, 50k
+# points per cloud): a tiny file can declare any shape, and a frame read allocates what the shape says.
+MAX_FRAMES = 1 << 20
+MAX_VEHICLES = 512
+MAX_PEDESTRIANS = 4096
+MAX_FRAME_POINTS = 1 << 23  # padded points of all vehicles' clouds in one frame (~64 MB as float16)
+MAX_CHUNK_BYTES = 1 << 28  # HDF5 decompresses a whole chunk to read any part of it
 _POINT_KEYS = ("point_cloud", "pointcloud")
+_KEYS = ("lidar_pose", "vehicle_boundingbox", "pedestrian_boundingbox")
 _OPEN_FILES = 8
+_MAX_SOFT_LINKS = 16
 
 
 @dataclass(frozen=True)
@@ -114,19 +129,20 @@ class CODD(EpisodeSequence):
 
     @staticmethod
     def _layout(path: Path, handle: h5py.File) -> _Snippet:
-        points_key = next((key for key in _POINT_KEYS if key in handle), None)
-        missing = [key for key in ("lidar_pose", "vehicle_boundingbox", "pedestrian_boundingbox") if key not in handle]
+        points_key = next((key for key in _POINT_KEYS if handle.get(key, getlink=True) is not None), None)
+        missing = [key for key in _KEYS if handle.get(key, getlink=True) is None]
         if points_key is None or missing:
             missing = ([] if points_key else ["point_cloud"]) + missing
             raise DatasetError(f"{path}: not a CODD snippet, missing dataset(s) {', '.join(missing)}")
-        shapes = {key: handle[key].shape for key in (points_key, "lidar_pose", "vehicle_boundingbox",
-                                                     "pedestrian_boundingbox")}
+        datasets = _datasets(path, handle, points_key)
+        shapes = {key: dataset.shape for key, dataset in datasets.items()}
         clouds, poses = shapes[points_key], shapes["lidar_pose"]
         vehicles, pedestrians = shapes["vehicle_boundingbox"], shapes["pedestrian_boundingbox"]
         if (len(clouds) != 4 or clouds[3] != 4 or poses != clouds[:2] + (6,) or vehicles != clouds[:2] + (8,)
                 or len(pedestrians) != 3 or pedestrians[0] != clouds[0] or pedestrians[2] != 8):
             raise DatasetError(f"{path}: inconsistent CODD shapes {shapes}; expected [frames, vehicles, points, 4], "
                                "[frames, vehicles, 6], [frames, vehicles, 8], [frames, pedestrians, 8]")
+        _check_sizes(path, datasets, clouds, pedestrians[1])
         return _Snippet(path, points_key, clouds[0], clouds[1], pedestrians[1])
 
     def close(self) -> None:
@@ -164,10 +180,13 @@ class CODD(EpisodeSequence):
         neighbour = index - 1 if index > 0 else min(index + 1, info.frames - 1)
         first = min(index, neighbour)
         try:
-            clouds = handle[info.points_key][index].astype(np.float32)
-            raw_poses = handle["lidar_pose"][first:max(index, neighbour) + 1].astype(np.float64)
-            vehicle_rows = handle["vehicle_boundingbox"][index].astype(np.float64)
-            pedestrian_rows = handle["pedestrian_boundingbox"][index].astype(np.float64)
+            datasets = _datasets(info.path, handle, info.points_key)
+            clouds = datasets[info.points_key][index].astype(np.float32)
+            raw_poses = datasets["lidar_pose"][first:max(index, neighbour) + 1].astype(np.float64)
+            vehicle_rows = datasets["vehicle_boundingbox"][index].astype(np.float64)
+            pedestrian_rows = datasets["pedestrian_boundingbox"][index].astype(np.float64)
+        except DatasetError:
+            raise
         except (OSError, KeyError, RuntimeError, ValueError) as error:
             raise DatasetError(f"{where}: unreadable data, truncated or corrupt file ({error})") from error
         poses_now, poses_then = raw_poses[index - first], raw_poses[neighbour - first]
@@ -202,3 +221,68 @@ class CODD(EpisodeSequence):
         if snippet not in self._snippets:
             raise KeyError(f"no snippet {snippet!r}; snippets are {self.episodes}")
         return self._snippets[snippet]
+
+
+def _datasets(path: Path, handle: h5py.File, points_key: str) -> dict[str, h5py.Dataset]:
+    """The snippet's four datasets, each checked to hold its own real-valued data inside the file."""
+    datasets = {}
+    for key in (points_key, *_KEYS):
+        dataset = datasets[key] = _own_dataset(path, handle, key)
+        layout = dataset.id.get_create_plist().get_layout()
+        if dataset.is_virtual or layout not in (h5d.COMPACT, h5d.CONTIGUOUS, h5d.CHUNKED):
+            raise DatasetError(f"{path}: dataset {key} is virtual (it maps other files); a CODD snippet must "
+                               "hold its own data")
+        if dataset.external:
+            raise DatasetError(f"{path}: dataset {key} keeps its data in external files "
+                               f"({', '.join(str(entry[0]) for entry in dataset.external)}); a CODD snippet must "
+                               "hold its own data")
+        if dataset.dtype.kind not in "fiu":
+            raise DatasetError(f"{path}: dataset {key} has dtype {dataset.dtype}; CODD stores real numbers "
+                               "(float or integer)")
+    return datasets
+
+
+def _own_dataset(path: Path, handle: h5py.File, key: str) -> h5py.Dataset:
+    """The dataset at ``key``, following soft links inside the file but never an external link (which would
+    open another file: HDF5 resolves it on access, so each link is looked at before it is followed)."""
+    node, pending, hops = handle, [key], 0
+    while pending:
+        name = pending.pop(0)
+        if not isinstance(node, h5py.Group):
+            raise DatasetError(f"{path}: {key} leads through {node.name}, which is not a group")
+        link = node.get(name, getlink=True)
+        if link is None:
+            raise DatasetError(f"{path}: {key} leads to {name!r}, which does not exist in the file")
+        if isinstance(link, h5py.HardLink):
+            node = node[name]
+        elif isinstance(link, h5py.SoftLink):
+            hops += 1
+            if hops > _MAX_SOFT_LINKS:
+                raise DatasetError(f"{path}: {key} leads through more than {_MAX_SOFT_LINKS} soft links (a loop?)")
+            if link.path.startswith("/"):
+                node = handle
+            pending = [part for part in link.path.split("/") if part and part != "."] + pending
+        else:
+            raise DatasetError(f"{path}: {key} is reached through an external link ({link.path!r} in "
+                               f"{getattr(link, 'filename', '?')!r}); a CODD snippet must hold its own data")
+    if not isinstance(node, h5py.Dataset):
+        raise DatasetError(f"{path}: {key} is a {type(node).__name__}, not a dataset")
+    return node
+
+
+def _check_sizes(path: Path, datasets: dict[str, h5py.Dataset], clouds: tuple[int, ...], pedestrians: int) -> None:
+    """Refuse shapes and chunks past the documented bounds before a frame read allocates them."""
+    frames, vehicles, points = clouds[:3]
+    for what, value, bound in (("frames", frames, MAX_FRAMES), ("vehicles", vehicles, MAX_VEHICLES),
+                               ("pedestrians", pedestrians, MAX_PEDESTRIANS),
+                               ("points in a frame (vehicles x points per cloud)", vehicles * points,
+                                MAX_FRAME_POINTS)):
+        if value > bound:
+            raise DatasetError(f"{path}: the snippet declares {value} {what}, more than the {bound} a CODD "
+                               f"snippet may hold (shape {clouds})")
+    for key, dataset in datasets.items():
+        if dataset.chunks is not None:
+            chunk_bytes = int(np.prod(dataset.chunks, dtype=np.float64)) * dataset.dtype.itemsize
+            if chunk_bytes > MAX_CHUNK_BYTES:
+                raise DatasetError(f"{path}: dataset {key} has chunks {dataset.chunks} of {chunk_bytes} bytes, "
+                                   f"more than {MAX_CHUNK_BYTES}")

@@ -26,13 +26,20 @@ What the writer adds (OpenCOOD-style tools ignore keys and PCD fields they do no
 Bad input: a missing, truncated or corrupt file raises :class:`DatasetError` naming it; points with NaN or
 infinite coordinates are dropped with a :class:`DatasetWarning` giving their number; an empty cloud gives a
 CAV without points; a CAV folder without yaml files is skipped with a warning; a file or folder that
-resolves outside the root (a symbolic link) is refused.
+resolves outside the root (a symbolic link) is refused. A PCD header must agree with itself (one SIZE, TYPE
+and COUNT entry per field, WIDTH x HEIGHT = POINTS) and with its data (exactly POINTS points, at most
+:data:`MAX_PCD_POINTS`). Sizes are checked before anything is built: a yaml file over
+:data:`MAX_YAML_BYTES` bytes, or whose nodes (aliases expanded) exceed :data:`MAX_YAML_NODES` or nest
+deeper than :data:`MAX_YAML_DEPTH`, is refused, so that a few anchors and aliases cannot expand into
+millions of numbers; object ids must fit int64 and a stored ``lidar_points`` must be a whole number up to
+:data:`MAX_POINT_COUNT`.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import struct
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from pypcd4 import Encoding, PointCloud
+from pypcd4 import Encoding, MetaData, PointCloud
 
 from perception.datasets.common import (
     DatasetError,
@@ -63,7 +70,8 @@ from perception.geometry import (
 from perception.io import atomic_write
 from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 
-__all__ = ["OPV2V", "write_frame", "frame_written", "read_pcd", "write_pcd", "TICK", "TICKS_PER_SECOND", "ENCODINGS"]
+__all__ = ["OPV2V", "write_frame", "frame_written", "read_pcd", "write_pcd", "TICK", "TICKS_PER_SECOND", "ENCODINGS",
+           "MAX_YAML_BYTES", "MAX_YAML_NODES", "MAX_YAML_DEPTH", "MAX_POINT_COUNT", "MAX_PCD_POINTS"]
 
 TICKS_PER_SECOND = 20  # CARLA's 0.05 s step
 TICK = 1.0 / TICKS_PER_SECOND
@@ -75,6 +83,16 @@ _INTEGER = re.compile(r"-?\d+")
 # The C build of PyYAML's SafeLoader / SafeDumper when present (same safe subset of YAML, ~10x faster).
 _SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _SAFE_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+# An OPV2V yaml is a few kB with a few thousand nodes and a nesting depth of 4.
+MAX_YAML_BYTES = 16 << 20
+MAX_YAML_NODES = 1_000_000
+MAX_YAML_DEPTH = 32
+MAX_POINT_COUNT = 2**31 - 1  # a stored lidar_points count
+_INT64 = np.iinfo(np.int64)
+MAX_PCD_POINTS = 1 << 24  # an OPV2V cloud holds ~100k points; a 128-channel LiDAR sweep a few million
+_PCD_HEADER_LINES = 10  # pypcd4 reads the header up to DATA or this many lines
+_PCD_VALUES = 1024  # values per point (the sum of COUNT): pypcd4 makes one dtype field of each
+_PCD_LINE_BYTES = 1 << 16  # longest header line read
 _PCD_FIELDS = ("x", "y", "z", "intensity", "rgb")
 _PCD_TYPES = (np.float32, np.float32, np.float32, np.float32, np.uint32)
 
@@ -89,15 +107,19 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
     OPV2V stores it), else it is 0. Points with NaN or infinite coordinates are dropped with a warning.
     """
     try:
+        _check_pcd_header(path)
         cloud = PointCloud.from_path(path)
     except FileNotFoundError:
         raise DatasetError(f"missing point cloud {path}") from None
+    except DatasetError:
+        raise
     except Exception as error:  # pypcd4 and numpy raise many kinds on a corrupt file; name the file instead
         raise DatasetError(f"{path}: unreadable PCD file ({type(error).__name__}: {error})") from error
     data, meta = np.atleast_1d(cloud.pc_data), cloud.metadata  # ascii with one point gives a 0-d array
-    if len(data) != meta.points or meta.width * meta.height != meta.points:
-        raise DatasetError(f"{path}: truncated PCD file: the header announces {meta.points} points "
-                           f"({meta.width} x {meta.height}), the data holds {len(data)}")
+    if len(data) != meta.points:
+        problem = "truncated PCD file" if len(data) < meta.points else "PCD data longer than its header says"
+        raise DatasetError(f"{path}: {problem}: the header announces {meta.points} points, the data holds "
+                           f"{len(data)}")
     names = data.dtype.names or ()
     if not {"x", "y", "z"} <= set(names):
         raise DatasetError(f"{path}: PCD file without x, y, z fields (fields: {', '.join(names)})")
@@ -112,6 +134,57 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
     else:
         points[:, 3] = 0.0
     return finite_points(points, path)
+
+
+def _check_pcd_header(path: str | os.PathLike) -> None:
+    """Check a PCD header against itself and against the bytes after it, before pypcd4 allocates what it
+    declares: one SIZE, TYPE and COUNT entry per field, WIDTH x HEIGHT = POINTS <= :data:`MAX_PCD_POINTS`,
+    and binary data holding exactly POINTS points (pypcd4 would ignore the rest or shift the columns)."""
+    with open(path, "rb") as handle:
+        lines: list[str] = []
+        for raw in iter(lambda: handle.readline(_PCD_LINE_BYTES), b""):  # as pypcd4 reads it
+            if len(raw) == _PCD_LINE_BYTES and not raw.endswith(b"\n"):
+                raise DatasetError(f"{path}: not a PCD file (a header line longer than {_PCD_LINE_BYTES} bytes)")
+            line = raw.decode("utf-8").strip()
+            if line and not line.startswith("#"):
+                lines.append(line)
+                if line.startswith("DATA") or len(lines) >= _PCD_HEADER_LINES:
+                    break
+        meta = MetaData.parse_header(lines)
+        lengths = {key.upper(): len(getattr(meta, key)) for key in ("fields", "size", "type", "count")}
+        if len(set(lengths.values())) != 1:
+            raise DatasetError(f"{path}: the PCD header's entries do not match the fields: "
+                               + ", ".join(f"{count} {key}" for key, count in lengths.items()))
+        if sum(meta.count) > _PCD_VALUES:
+            raise DatasetError(f"{path}: the PCD header declares {sum(meta.count)} values per point (COUNT), more "
+                               f"than {_PCD_VALUES}")
+        if meta.width * meta.height != meta.points:
+            raise DatasetError(f"{path}: the PCD header announces {meta.points} points but WIDTH x HEIGHT is "
+                               f"{meta.width} x {meta.height}")
+        if meta.points > MAX_PCD_POINTS:
+            raise DatasetError(f"{path}: the PCD header announces {meta.points} points, more than the "
+                               f"{MAX_PCD_POINTS} a cloud may hold")
+        point_bytes = meta.build_dtype().itemsize
+        expected, remaining = meta.points * point_bytes, os.fstat(handle.fileno()).st_size - handle.tell()
+        if meta.data == Encoding.ASCII:
+            if meta.points == 0 and handle.read(1 << 16).strip():
+                raise DatasetError(f"{path}: PCD data longer than its header says: the header announces 0 points")
+        elif meta.data == Encoding.BINARY:
+            if remaining < expected or remaining >= expected + point_bytes:
+                problem = "truncated PCD file" if remaining < expected else "PCD data longer than its header says"
+                raise DatasetError(f"{path}: {problem}: the header announces {meta.points} points of {point_bytes} "
+                                   f"bytes, the data holds {remaining} bytes")
+        elif remaining >= 8 or meta.points:
+            sizes = handle.read(8)
+            if len(sizes) < 8:
+                raise DatasetError(f"{path}: truncated PCD file: no compressed data")
+            compressed, uncompressed = struct.unpack("II", sizes)  # as pypcd4 reads them
+            if uncompressed != expected:
+                raise DatasetError(f"{path}: the PCD header announces {meta.points} points of {point_bytes} bytes "
+                                   f"({expected} bytes), the compressed data holds {uncompressed} bytes")
+            if compressed > remaining - 8:
+                raise DatasetError(f"{path}: truncated PCD file: {compressed} compressed bytes announced, "
+                                   f"{remaining - 8} present")
 
 
 def write_pcd(path: str | os.PathLike, points, encoding: str = "binary_compressed") -> Path:
@@ -130,10 +203,21 @@ def write_pcd(path: str | os.PathLike, points, encoding: str = "binary_compresse
 
 
 def read_yaml(path: str | os.PathLike) -> dict:
-    """A yaml file that must hold a mapping, parsed with the safe loader."""
+    """A yaml file that must hold a mapping, parsed with the safe loader; its size and its node graph (aliases
+    expanded) are checked before any Python object is built."""
     try:
         with open(path, "rb") as handle:
-            content = yaml.load(handle, Loader=_SAFE_LOADER)
+            size = os.fstat(handle.fileno()).st_size
+            if size > MAX_YAML_BYTES:
+                raise DatasetError(f"{path}: a yaml file of {size} bytes, more than the {MAX_YAML_BYTES} allowed")
+            loader = _SAFE_LOADER(handle)
+            try:
+                node = loader.get_single_node()
+                if node is not None:
+                    _check_yaml_size(node, path)
+                content = None if node is None else loader.construct_document(node)
+            finally:
+                loader.dispose()
     except FileNotFoundError:
         raise DatasetError(f"missing yaml file {path}") from None
     except (OSError, yaml.YAMLError, UnicodeDecodeError) as error:
@@ -141,6 +225,37 @@ def read_yaml(path: str | os.PathLike) -> dict:
     if not isinstance(content, dict):
         raise DatasetError(f"{path}: expected a mapping at the top level, got {type(content).__name__}")
     return content
+
+
+def _check_yaml_size(root: yaml.Node, path) -> None:
+    """Refuse a composed yaml graph that expands (every alias as a copy of its anchor) to more than
+    :data:`MAX_YAML_NODES` nodes, nests deeper than :data:`MAX_YAML_DEPTH` or refers to itself; each shared
+    node is counted once, so the check takes time in the size of the file, not of the expansion."""
+    expanded: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(node: yaml.Node, depth: int) -> int:
+        if isinstance(node, yaml.ScalarNode):
+            return 1
+        if id(node) in expanded:
+            return expanded[id(node)]
+        if id(node) in active:
+            raise DatasetError(f"{path}: a yaml alias refers to a node that contains it")
+        if depth > MAX_YAML_DEPTH:
+            raise DatasetError(f"{path}: yaml nested deeper than {MAX_YAML_DEPTH} levels")
+        active.add(id(node))
+        children = node.value if isinstance(node, yaml.SequenceNode) else [n for pair in node.value for n in pair]
+        total = 1
+        for child in children:
+            total += size(child, depth + 1)
+            if total > MAX_YAML_NODES:
+                raise DatasetError(f"{path}: the yaml expands (aliases included) to more than {MAX_YAML_NODES} "
+                                   "nodes")
+        active.discard(id(node))
+        expanded[id(node)] = total
+        return total
+
+    size(root, 0)
 
 
 def write_yaml(path: str | os.PathLike, content: dict) -> Path:
@@ -164,9 +279,21 @@ def _vectors(values: Sequence, length: int, what: str, path) -> np.ndarray:
 
 
 def _object_id(key, path) -> int:
+    """An object id of a yaml section, an integer (or digits) that fits int64."""
     if isinstance(key, bool) or not isinstance(key, int | str) or not _INTEGER.fullmatch(str(key)):
         raise DatasetError(f"{path}: object id {key!r} is not an integer")
+    if not _INT64.min <= int(key) <= _INT64.max:
+        raise DatasetError(f"{path}: object id {key!r} is out of range (a 64-bit integer)")
     return int(key)
+
+
+def _point_count(entry: dict, path) -> int:
+    """An entry's stored ``lidar_points`` (-1 where absent): a whole number from 0 to :data:`MAX_POINT_COUNT`."""
+    value = entry.get("lidar_points", -1)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not -1 <= value <= MAX_POINT_COUNT \
+            or value != round(value):
+        raise DatasetError(f"{path}: lidar_points must be a whole number from 0 to {MAX_POINT_COUNT}, got {value!r}")
+    return int(value)
 
 
 # ------------------------------------------------------------------------------------------- conversion
@@ -191,10 +318,8 @@ def boxes_from_entries(section, path) -> tuple[np.ndarray, np.ndarray, np.ndarra
     if np.any(extent < 0):
         raise DatasetError(f"{path}: negative extent")
     left_handed = np.concatenate([location + center, 2.0 * extent, np.radians(angle[:, 1:2])], axis=1)
-    counts = np.array([entry.get("lidar_points", -1) for entry in entries], dtype=np.float64)
-    if not np.isfinite(counts).all() or np.any(counts != np.round(counts)) or np.any(counts < -1):
-        raise DatasetError(f"{path}: lidar_points must be non-negative integers")
-    return ids, boxes_from_left_handed(left_handed.reshape(-1, 7)), counts.astype(np.int64)
+    counts = np.array([_point_count(entry, path) for entry in entries], dtype=np.int64)
+    return ids, boxes_from_left_handed(left_handed.reshape(-1, 7)), counts
 
 
 def entries_from_boxes(ids, boxes, speeds_kmh, counts) -> dict:

@@ -212,3 +212,47 @@ def test_export_command_end_to_end(tmp_path, capsys):
     before = files_of(out)
     assert main(arguments) == 0  # resuming a finished export changes nothing
     assert files_of(out) == before
+
+
+class RefusingSource(FakeSource):
+    """A source that refuses its settings when reset, as the live source does for more CAVs than its traffic."""
+
+    def reset(self, seed=None):
+        raise ValueError("n_cavs=50 but the traffic has 12 vehicles")
+
+
+def test_settings_the_source_refuses_write_nothing(tmp_path):
+    with pytest.raises(ExportError, match="cannot start episode fake_seed0 .*n_cavs=50"):
+        export(RefusingSource, tmp_path / "out", scenario="fake", episodes=1, frames=2, progress=False)
+    with pytest.raises(ExportError, match="seed must be an integer >= 0, got -5"):
+        export(FakeSource, tmp_path / "out", scenario="fake", episodes=1, frames=2, seed=-5, progress=False)
+    assert not (tmp_path / "out").exists()
+    export(FakeSource, tmp_path / "out", scenario="fake", episodes=1, frames=2, progress=False)  # a fresh start
+    assert len(OPV2V(tmp_path / "out")) == 2
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--seed", "-5"], "seed must be an integer >= 0, got -5"),
+    (["--pedestrians", "-3"], "pedestrians must be an integer >= 0, got -3"),
+    (["--frame-rate", "3"], "frame_rate must divide 20 .*got 3"),
+    (["--scenario", "highway", "--pedestrians", "2"], "pedestrians must be 0 for 'highway'"),
+], ids=["seed", "pedestrians", "frame-rate", "pedestrians-without-sidewalks"])
+def test_export_command_checks_its_arguments_before_writing(tmp_path, bad, message):
+    pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
+    from policies.cli import main
+
+    with pytest.raises(SystemExit, match=f"coopenv export: {message}"):
+        main(["export", "--frames", "2", "--out", str(tmp_path / "out"), "--cavs", "2", "--lidar", "16", *bad])
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_command_refuses_more_cavs_than_traffic_and_the_corrected_rerun_works(tmp_path):
+    pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
+    from policies.cli import main
+
+    arguments = ["export", "--frames", "1", "--out", str(tmp_path / "out"), "--lidar", "16"]
+    with pytest.raises(SystemExit, match="coopenv export: cannot start episode intersection_seed0 .*n_cavs=50"):
+        main([*arguments, "--cavs", "50"])
+    assert not (tmp_path / "out").exists()
+    assert main([*arguments, "--cavs", "2"]) == 0
+    assert len(OPV2V(tmp_path / "out")) == 1

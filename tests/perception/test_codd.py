@@ -137,3 +137,95 @@ def test_corrupt_bytes_give_a_named_error_or_finite_frames(tmp_path, at):
         assert "noisy.hdf5" in str(error)
     else:
         assert all(np.isfinite(cav.points).all() for frame in frames for cav in frame.cavs.values())
+
+
+def _replace(path, key, make):
+    """A snippet whose dataset ``key`` is made by ``make(handle, key, array)`` (the others as usual)."""
+    arrays = snippet_arrays()
+    with h5py.File(path, "w") as handle:
+        for name, value in arrays.items():
+            if name == key:
+                make(handle, name, value)
+            else:
+                handle.create_dataset(name, data=value)
+    return path
+
+
+def _external_storage(handle, key, value, raw):
+    value.tofile(raw)
+    handle.create_dataset(key, shape=value.shape, dtype=value.dtype, external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+
+
+def _virtual(handle, key, value, other):
+    layout = h5py.VirtualLayout(shape=value.shape, dtype=value.dtype)
+    layout[:] = h5py.VirtualSource(str(other), "data", shape=value.shape)
+    handle.create_virtual_dataset(key, layout)
+
+
+def _soft_through_external(handle, key, value, other):
+    handle["elsewhere"] = h5py.ExternalLink(str(other), "/")
+    handle[key] = h5py.SoftLink("/elsewhere/data")
+
+
+@pytest.mark.parametrize("make, message", [
+    (_external_storage, "external files"),
+    (lambda handle, key, value, other: handle.__setitem__(key, h5py.ExternalLink(str(other), "data")),
+     "external link"),
+    (_virtual, "virtual"),
+    (_soft_through_external, "external link"),
+], ids=["external-storage", "external-link", "virtual", "soft-link-through-external-link"])
+def test_data_outside_the_snippet_file_is_refused_before_reading(tmp_path, make, message):
+    outside, root = tmp_path / "outside", tmp_path / "data"
+    outside.mkdir()
+    root.mkdir()
+    other = outside / ("secret.bin" if make is _external_storage else "other.h5")
+    if make is not _external_storage:
+        with h5py.File(other, "w") as handle:
+            handle.create_dataset("data", data=snippet_arrays()["point_cloud"])
+    path = _replace(root / "s.hdf5", "point_cloud", lambda handle, key, value: make(handle, key, value, other))
+    with pytest.raises(DatasetError, match=f"s.hdf5: .*point_cloud.*{message}"):
+        CODD(path)
+
+
+def test_soft_links_inside_the_file_are_followed_and_loops_refused(tmp_path):
+    def inside(handle, key, value):
+        handle.create_dataset("stored/clouds", data=value)
+        handle[key] = h5py.SoftLink("/stored/clouds")
+
+    assert CODD(_replace(tmp_path / "soft.hdf5", "point_cloud", inside))[0].cavs["0"].points.shape == (3, 4)
+
+    def loop(handle, key, value):
+        handle[key] = h5py.SoftLink("/other")
+        handle["other"] = h5py.SoftLink(f"/{key}")
+
+    with pytest.raises(DatasetError, match="loop.hdf5: point_cloud leads through more than 16 soft links"):
+        CODD(_replace(tmp_path / "loop.hdf5", "point_cloud", loop))
+
+
+@pytest.mark.parametrize("shapes, chunks, message", [
+    ((FRAMES, VEHICLES, 10**8, PEDESTRIANS), (1, 1, 1 << 16, 4), "300000000 points in a frame"),
+    ((1 << 20, 1, 64, PEDESTRIANS), (1 << 20, 1, 64, 4), "chunks .* of 536870912 bytes"),
+    ((FRAMES, VEHICLES, POINTS, 10**9), None, "1000000000 pedestrians"),
+    ((FRAMES, 10**4, POINTS, PEDESTRIANS), None, "10000 vehicles"),
+], ids=["points", "chunk", "pedestrians", "vehicles"])
+def test_declared_sizes_are_checked_before_allocating(tmp_path, shapes, chunks, message):
+    frames, vehicles, points, pedestrians = shapes
+    path = tmp_path / "huge.hdf5"
+    with h5py.File(path, "w") as handle:  # chunked and never written: a tiny file declaring huge datasets
+        handle.create_dataset("point_cloud", (frames, vehicles, points, 4), np.float16, chunks=chunks or True)
+        handle.create_dataset("lidar_pose", (frames, vehicles, 6), np.float32, chunks=True)
+        handle.create_dataset("vehicle_boundingbox", (frames, vehicles, 8), np.float32, chunks=True)
+        handle.create_dataset("pedestrian_boundingbox", (frames, pedestrians, 8), np.float32, chunks=True)
+    assert path.stat().st_size < 100_000
+    with pytest.raises(DatasetError, match=f"huge.hdf5: .*{message}"):
+        CODD(path)
+
+
+@pytest.mark.parametrize("dtype, name", [(np.complex64, "complex64"), ([("a", "f4"), ("b", "f4")], r"\[\('a'")],
+                         ids=["complex", "compound"])
+def test_datasets_of_other_than_real_numbers_are_named(tmp_path, dtype, name):
+    arrays = snippet_arrays()
+    arrays["lidar_pose"] = np.zeros(arrays["lidar_pose"].shape, dtype)
+    arrays["lidar_pose"][0, 0] = (1j if dtype is np.complex64 else (1.0, 2.0))
+    with pytest.raises(DatasetError, match=f"bad.hdf5: dataset lidar_pose has dtype {name}.*real numbers"):
+        CODD(write_snippet(tmp_path / "bad.hdf5", arrays))

@@ -188,6 +188,48 @@ def test_corrupt_point_clouds_are_named(tmp_path, content):
         read_pcd(tmp_path / "bad.pcd")
 
 
+def pcd_bytes(points: int, data: str, body: bytes, fields="x y z intensity", sizes="4 4 4 4", types="F F F F",
+              counts="1 1 1 1") -> bytes:
+    header = (f"VERSION 0.7\nFIELDS {fields}\nSIZE {sizes}\nTYPE {types}\nCOUNT {counts}\nWIDTH {points}\n"
+              f"HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n")
+    return header.encode() + body
+
+
+def compressed_body(points: np.ndarray, declared: int | None = None) -> bytes:
+    import struct
+
+    import lzf
+
+    columns = b"".join(np.ascontiguousarray(points[:, i]).tobytes() for i in range(points.shape[1]))
+    packed = lzf.compress(columns)
+    return struct.pack("II", len(packed), len(columns) if declared is None else declared) + packed
+
+
+TEN = np.arange(40, dtype=np.float32).reshape(10, 4)
+
+
+@pytest.mark.parametrize("content, message", [
+    (pcd_bytes(5, "binary", TEN.tobytes()), "longer than its header says: .* 5 points of 16 bytes, .* 160 bytes"),
+    (pcd_bytes(0, "binary", TEN.tobytes()), "longer than its header says"),
+    (pcd_bytes(5, "binary_compressed", compressed_body(TEN)), "5 points .* the compressed data holds 160 bytes"),
+    (pcd_bytes(10, "binary_compressed", compressed_body(TEN, 2**32 - 1)), "compressed data holds 4294967295 bytes"),
+    (pcd_bytes(5, "ascii", b"".join(b"%g %g %g %g\n" % tuple(row) for row in TEN)),
+     "longer than its header says: the header announces 5 points, the data holds 10"),
+    (pcd_bytes(10, "binary", TEN.tobytes(), fields="x y z"), "do not match the fields: 3 FIELDS, 4 SIZE"),
+    (pcd_bytes(10, "binary", TEN.tobytes(), sizes="4 4 4", types="F F F", counts="1 1 1"),
+     "do not match the fields: 4 FIELDS, 3 SIZE, 3 TYPE, 3 COUNT"),
+    (pcd_bytes(1, "binary", TEN.tobytes(), counts="1 1 1 100000000"), "100000003 values per point"),
+    (pcd_bytes(2**30, "binary", TEN.tobytes()), "1073741824 points, more than"),
+], ids=["binary-more-points", "binary-points-0", "compressed-more-points", "compressed-declares-4GB",
+        "ascii-more-points", "fewer-fields", "more-fields", "huge-count", "huge-points"])
+def test_pcd_headers_that_disagree_with_their_data_are_refused(tmp_path, content, message):
+    (tmp_path / "bad.pcd").write_bytes(content)
+    with pytest.raises(DatasetError, match=f"bad.pcd: .*{message}"):
+        read_pcd(tmp_path / "bad.pcd")
+    (tmp_path / "good.pcd").write_bytes(pcd_bytes(10, "binary_compressed", compressed_body(TEN)))
+    np.testing.assert_array_equal(read_pcd(tmp_path / "good.pcd"), TEN)
+
+
 def test_non_finite_points_are_dropped_with_a_warning(tmp_path):
     points = np.ones((10, 4), np.float32)
     points[2, 0], points[5, 2] = np.nan, np.inf
@@ -223,6 +265,52 @@ def test_bad_yaml_is_named(scene, text, message):
     with pytest.raises(DatasetError, match=message) as error:
         OPV2V(scene)[0]
     assert "000006.yaml" in str(error.value)
+
+
+ENTRY = "location: [0, 0, 0], center: [0, 0, 0], extent: [1, 1, 1], angle: [0, 0, 0]"
+
+
+@pytest.mark.parametrize("text, message", [
+    (f"lidar_pose: [0, 0, 0, 0, 0, 0]\nvehicles: {{{2**70}: {{{ENTRY}}}}}", f"object id {2**70} is out of range"),
+    (f"lidar_pose: [0, 0, 0, 0, 0, 0]\nvehicles: {{5: {{{ENTRY}, lidar_points: many}}}}",
+     "lidar_points must be a whole number .* got 'many'"),
+    (f"lidar_pose: [0, 0, 0, 0, 0, 0]\nvehicles: {{5: {{{ENTRY}, lidar_points: 1.0e+30}}}}",
+     "lidar_points must be a whole number .* got 1e\\+30"),
+    (f"lidar_pose: [0, 0, 0, 0, 0, 0]\nvehicles: {{5: {{{ENTRY}, lidar_points: 2.5}}}}", "lidar_points"),
+], ids=["huge-object-id", "lidar-points-word", "lidar-points-1e30", "lidar-points-fraction"])
+def test_yaml_values_of_the_wrong_kind_or_range_are_named(scene, text, message):
+    (scene / "11" / "000006.yaml").write_text(text)
+    with pytest.raises(DatasetError, match=f"000006.yaml: {message}"):
+        OPV2V(scene)[0]
+
+
+def alias_bomb(levels: int = 8) -> str:
+    """A few hundred bytes of yaml whose anchors and aliases expand to 10 ** levels numbers."""
+    lines = ["a0: &a0 [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]"]
+    lines += [f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 10) + "]" for k in range(1, levels)]
+    return "\n".join(lines) + f"\nlidar_pose: *a{levels - 1}\n"
+
+
+@pytest.mark.parametrize("text, message", [
+    (alias_bomb(), "expands .* to more than 1000000 nodes"),
+    ("lidar_pose: &a [0, 0, 0, 0, 0, *a]", "alias refers to a node that contains it"),
+    ("lidar_pose: " + "[" * 40 + "]" * 40, "nested deeper than 32 levels"),
+], ids=["alias-bomb", "recursive-alias", "deep-nesting"])
+def test_yaml_that_expands_past_the_bounds_is_refused_before_it_is_built(scene, text, message):
+    (scene / "11" / "000006.yaml").write_text(text)
+    assert len(text) < 2048
+    with pytest.raises(DatasetError, match=f"000006.yaml: .*{message}"):
+        OPV2V(scene)[0]
+
+
+def test_yaml_with_a_few_aliases_still_reads(scene):
+    path = scene / "11" / "000006.yaml"
+    content = yaml.safe_load(path.read_text())
+    content["predicted_ego_pos"] = content["true_ego_pos"]  # one list twice: the dumper writes an alias
+    text = yaml.safe_dump(content)
+    assert "*id" in text
+    path.write_text(text)
+    assert OPV2V(scene)[0].cavs["cav_b"].object_id == 11
 
 
 def test_cav_folder_without_yaml_is_skipped_with_a_warning(scene):

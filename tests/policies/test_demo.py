@@ -44,3 +44,21 @@ def test_shipped_policies_verify_their_checksums(tmp_path, monkeypatch):
         pretrained.load_pretrained_policy("tiny")
     with pytest.raises(ValueError, match="no shipped policy 'other'"):
         pretrained.load_pretrained_policy("other")
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"format": "coopenv-policies/1", "policies": {', "unreadable manifest of shipped policies"),
+    ("[1, 2]", "not a manifest of shipped policies"),
+    ('{"format": "coopenv-policies/1", "policies": []}', "a manifest of shipped policies maps names to entries"),
+    ('{"format": "coopenv-policies/1", "policies": {"p": {"file": 5, "sha256": "00"}}}',
+     "the entry of 'p' needs 'file' and 'sha256' strings"),
+    ('{"format": "coopenv-policies/1", "policies": {"p": {"file": "../p.pt", "sha256": "00"}}}',
+     "file '../p.pt' of 'p' is not a plain file name"),
+], ids=["truncated-json", "list", "policies-list", "file-number", "file-path"])
+def test_a_corrupt_policies_manifest_is_named(tmp_path, monkeypatch, text, message):
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path)
+    (tmp_path / "manifest.json").write_text(text)
+    with pytest.raises(ValueError, match=f"manifest.json: {message}"):
+        pretrained.policy_names()
+    with pytest.raises(ValueError, match="manifest.json"):
+        pretrained.load_pretrained_policy("p")

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -140,3 +142,46 @@ def test_copies_with_their_own_budgets_share_one_detector_and_cache():
     env.seed(0)
     env.reset()
     assert len(inner[0]._cache) <= 2
+
+
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-sada.pt"
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"partners": 10**7}, "partners must be an integer from 1 to 256, got 10000000"),
+    ({"partners": "3"}, "partners must be an integer from 1 to 256, got '3'"),
+    ({"observation": "dict", "bev_size": 10**5}, "bev_size must be an integer from 1 to 256"),
+    ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 60 inputs"),
+    ({"net_arch": "64x64"}, "net_arch must be"),
+    ({"levels": 5}, "levels must be a list of sparse cell fractions, got 5"),
+    ({"levels": [0.5, 0.1]}, "levels must be distinct ascending fractions"),
+    ({"extra": [1]}, "extra must be a mapping"),
+    ({"state_dict": [1, 2]}, "state_dict must map parameter names to tensors"),
+    ({"observation": "weird"}, "observation must be one of flat, dict, got 'weird'"),
+    ({"action_mode": None}, "action_mode must be one of levels, whom"),
+    ({"net_arch": None}, "it lacks net_arch"),
+], ids=["huge-partners", "partners-string", "huge-bev", "huge-net-arch", "net-arch-string", "levels-int",
+        "levels-order", "extra-list", "state-dict-list", "observation-name", "action-mode-none", "no-net-arch"])
+def test_policy_files_with_wrong_types_or_sizes_are_named_before_anything_is_built(tmp_path, change, message):
+    import torch
+
+    from policies.sb3 import load_policy
+
+    saved = {**torch.load(SHIPPED_POLICY, weights_only=True), **change}
+    saved = {key: value for key, value in saved.items() if value is not None or key != "net_arch"}
+    torch.save(saved, tmp_path / "p.pt")
+    with pytest.raises(ValueError, match=f"p.pt: not a valid policy file for this project: {message}"):
+        load_policy(tmp_path / "p.pt")
+
+
+def test_policy_files_with_objects_are_refused_without_the_unsafe_hint(tmp_path):
+    import pickle
+
+    from policies.sb3 import load_policy
+
+    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/2", "hook": print}, protocol=2))
+    with pytest.raises(ValueError, match="p.pt: not a valid policy file for this project") as error:
+        load_policy(tmp_path / "p.pt")
+    assert "GLOBAL print" in str(error.value)
+    for hint in ("weights_only", "will likely succeed", "add_safe_globals", "trust"):
+        assert hint not in str(error.value)
