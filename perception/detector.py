@@ -376,8 +376,11 @@ class CooperativeDetector(nn.Module):
     def load(cls, path: str | Path, device: str | None = None) -> CooperativeDetector:
         """A detector rebuilt from a checkpoint's preset and fusion name, with its weights."""
         checkpoint = read_checkpoint(path)
-        detector = cls(checkpoint_config(checkpoint, path), checkpoint["fusion"], device=device,
-                       **checkpoint.get("fusion_options", {}))
+        try:
+            detector = cls(checkpoint_config(checkpoint, path), checkpoint["fusion"], device=device,
+                           **checkpoint.get("fusion_options", {}))
+        except (TypeError, ValueError) as error:  # an unknown fusion name, options the model does not take
+            raise ValueError(f"{path}: not a valid detector checkpoint for this project: {error}") from error
         load_state(detector, checkpoint, path)
         return detector
 

@@ -60,3 +60,14 @@ def test_unsafe_or_corrupt_files_are_refused_without_the_unsafe_hint(tmp_path, c
         assert hint not in str(error.value)
     with pytest.raises(FileNotFoundError):
         read_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("changes, message", [({"fusion": "magic"}, "unknown fusion 'magic'"),
+                                              ({"fusion_options": {"colour": "red"}}, "colour")],
+                         ids=["unknown-fusion", "unknown-option"])
+def test_a_detector_the_checkpoint_cannot_describe_is_named(tmp_path, changes, message):
+    from perception.detector import CooperativeDetector
+
+    path = tiny_checkpoint(tmp_path / "bad.pt", **changes)
+    with pytest.raises(ValueError, match=f"bad.pt: not a valid detector checkpoint for this project: .*{message}"):
+        CooperativeDetector.load(path)
