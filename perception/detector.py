@@ -44,7 +44,7 @@ from perception.geometry import as_pose, relative
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
 from perception.loss import detection_loss
 from perception.merging import in_view, merge_boxes, merged_cloud
-from perception.orientation import from_map_frame, headings, to_map_frame, turn_clouds
+from perception.orientation import from_map_frame, headings, into_map_frames, to_map_frame
 from perception.pillars import PillarEncoder
 from perception.pretrained import pretrained_path
 from perception.stacking import fusion_stack, plan_slots
@@ -120,7 +120,7 @@ class CooperativeDetector(nn.Module):
         encoding = Encoding(tensors, poses, headings=headings(poses) if self.config.align_to_world else None)
         if not tensors:
             return encoding
-        encoding.local, encoding.stages = self._local_maps(turn_clouds(tensors, encoding.headings))
+        encoding.local, encoding.stages = self._local_maps(into_map_frames(self.config, tensors, encoding.headings))
         encoding.sent, encoding.received = self.transmit(encoding.local)
         if solo:
             logits, residuals = self.head_outputs(self._solo_maps(encoding))
@@ -256,8 +256,8 @@ class CooperativeDetector(nn.Module):
         if all(len(m) == len(encoding.clouds[r.receiver]) for m, r in zip(merged, requests, strict=True)):
             return [encoding.solo[r.receiver] for r in requests]
         receivers = [r.receiver for r in requests]
-        maps, _ = self._local_maps(turn_clouds(merged, None if encoding.headings is None
-                                               else encoding.headings[receivers]))
+        maps, _ = self._local_maps(into_map_frames(self.config, merged, None if encoding.headings is None
+                                                   else encoding.headings[receivers]))
         return [self._in_sensor_frame(d, encoding, r)
                 for d, r in zip(self._decode(*self.head_outputs(maps)), receivers, strict=True)]
 

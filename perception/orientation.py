@@ -19,9 +19,11 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from perception.config import DetectorConfig
 from perception.geometry import as_pose, relative, transform_boxes
 
-__all__ = ["headings", "map_from_sensor", "to_map_frame", "from_map_frame", "maps_relative", "turn_clouds"]
+__all__ = ["headings", "map_from_sensor", "to_map_frame", "from_map_frame", "maps_relative", "into_map_frames",
+           "turn_clouds"]
 
 
 def headings(poses) -> np.ndarray:
@@ -39,6 +41,18 @@ def map_from_sensor(angles) -> np.ndarray:
     turn[:, 0, 1] = -turn[:, 1, 0]
     turn[:, 2, 2] = turn[:, 3, 3] = 1.0
     return turn
+
+
+def into_map_frames(config: DetectorConfig, clouds: Sequence[torch.Tensor], angles: np.ndarray | None
+                    ) -> list[torch.Tensor]:
+    """What the pillar encoder takes: each cloud without its vehicle's own footprint (``config.own_vehicle``,
+    a box of the sensor frame, so removed before the turn), turned by its angle into its map frame; the clouds
+    as they are when ``angles`` is None (the encoder then removes the footprint itself)."""
+    if angles is None:
+        return list(clouds)
+    if config.own_vehicle is not None:
+        clouds = [cloud[~config.on_own_vehicle(cloud)] for cloud in clouds]
+    return turn_clouds(clouds, angles)
 
 
 def turn_clouds(clouds: Sequence[torch.Tensor], angles: np.ndarray | None) -> list[torch.Tensor]:

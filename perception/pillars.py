@@ -186,7 +186,8 @@ class PillarEncoder(nn.Module):
         self.grid = PillarGrid.from_config(config)
         self.max_points_per_pillar = config.max_points_per_pillar
         self.max_pillars = (config.max_pillars_train, config.max_pillars_test)
-        self.own_vehicle = config.own_vehicle
+        # Maps in world axes get clouds already turned: their own points go before the turn (into_map_frames).
+        self.own_vehicle = None if config.align_to_world else config.own_vehicle
         self.channels = config.pfn_channels
         self.linear = nn.Linear(POINT_FEATURES, config.pfn_channels, bias=False)
         self.norm = nn.BatchNorm1d(config.pfn_channels, eps=1e-3, momentum=0.01)

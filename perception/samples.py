@@ -38,7 +38,7 @@ from torch.utils.data import Dataset
 from perception.config import DetectorConfig
 from perception.datasets.common import DatasetError, EpisodeSequence
 from perception.geometry import as_pose, invert_pose, transform_boxes, wrap_angle
-from perception.orientation import headings, turn_clouds
+from perception.orientation import headings, into_map_frames
 from perception.scene import Frame
 from perception.structures import Sample
 
@@ -492,7 +492,8 @@ class StageCache:
                     clouds = [torch.from_numpy(np.array(c.points, np.float32)).to(detector.device)
                               for c in frame.cavs.values()]
                     if detector.config.align_to_world:
-                        clouds = turn_clouds(clouds, headings(np.stack([c.pose for c in frame.cavs.values()])))
+                        clouds = into_map_frames(detector.config, clouds,
+                                                 headings(np.stack([c.pose for c in frame.cavs.values()])))
                     with torch.no_grad():
                         stages = detector.backbone.stages(detector.encoder(clouds))
                     if handles is None:

@@ -11,7 +11,14 @@ import torch
 from perception.config import BackboneConfig, load_preset
 from perception.detector import CooperativeDetector
 from perception.geometry import invert_pose, pose_matrix, transform_boxes
-from perception.orientation import from_map_frame, headings, map_from_sensor, maps_relative, to_map_frame
+from perception.orientation import (
+    from_map_frame,
+    headings,
+    into_map_frames,
+    map_from_sensor,
+    maps_relative,
+    to_map_frame,
+)
 from perception.structures import Request, Sample
 from perception.synthetic import synthetic_cloud
 
@@ -29,7 +36,13 @@ def _scene(rng):
     cars = np.array([[x, y, 0.78, 4.0, 1.6, 1.56, rng.uniform(-np.pi, np.pi)]
                      for x, y in ((7.0, 2.0), (-3.0, -8.0), (2.0, 9.0))])
     clouds = [synthetic_cloud(rng, cars, invert_pose(p), per_box=100, ground=600, radius=14) for p in POSES]
-    return cars, clouds
+    # Nothing near any sensor: each detector drops a footprint box in its own frame, which the turn moves.
+    kept = []
+    for cloud, pose in zip(clouds, POSES, strict=True):
+        world = cloud[:, :2] @ pose[:2, :2].T + pose[:2, 3]
+        far = np.hypot(*(world[:, None, :] - POSES[None, :, :2, 3]).transpose(2, 0, 1)).min(1) > 4
+        kept.append(cloud[far])
+    return cars, kept
 
 
 def _turned(clouds, poses):
@@ -97,3 +110,13 @@ def test_an_aligned_detector_trains_on_the_turned_ground_truth():
     theirs = plain.loss([Sample(turned_clouds, turned_poses, to_map_frame(gt, headings(POSES)[0]), labels)])
     for key in ("loss", "cls", "reg"):
         assert torch.allclose(ours[key], theirs[key], rtol=1e-4, atol=1e-5), key
+
+
+def test_the_own_footprint_is_removed_in_the_sensor_frame_before_the_turn():
+    """The footprint is a box of the sensor frame: a point on it goes, a point that the quarter turn brings
+    into the same box coordinates stays, and the encoder itself removes nothing more."""
+    cloud = torch.tensor([[2.5, 0.0, -1.0, 0.5], [0.0, -2.5, -1.0, 0.5], [8.0, 3.0, -1.0, 0.5]])
+    kept = into_map_frames(ALIGNED, [cloud], np.array([np.pi / 2]))[0]
+    np.testing.assert_allclose(kept[:, :2].numpy(), [[2.5, 0.0], [-3.0, 8.0]], atol=1e-6)
+    assert CooperativeDetector(ALIGNED, "none").encoder.own_vehicle is None
+    assert into_map_frames(PLAIN, [cloud], None)[0] is cloud

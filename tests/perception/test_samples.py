@@ -11,7 +11,7 @@ from perception.datasets.common import DatasetError, count_points_in_boxes
 from perception.datasets.opv2v import write_frame
 from perception.detector import CooperativeDetector
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
-from perception.orientation import headings, turn_clouds
+from perception.orientation import headings, into_map_frames
 from perception.samples import (
     Augmentation,
     CachedStageDataset,
@@ -179,8 +179,8 @@ def test_stage_cache_holds_the_backbone_maps_and_the_same_groups(tmp_path):
     assert len(cache) == 2 and not list(tmp_path.glob(".cache*"))
     frame = frames[1]
     assert TINY.align_to_world  # the cache holds each map turned to world axes, as the detector encodes it
-    clouds = turn_clouds([torch.from_numpy(np.array(c.points)) for c in frame.cavs.values()],
-                         headings(np.stack([c.pose for c in frame.cavs.values()])))
+    clouds = into_map_frames(TINY, [torch.from_numpy(np.array(c.points)) for c in frame.cavs.values()],
+                             headings(np.stack([c.pose for c in frame.cavs.values()])))
     with torch.no_grad():
         expected = detector.backbone.stages(detector.encoder(clouds))
     for stored, exact in zip(cache.maps(1, [0, 1, 2]), expected, strict=True):
