@@ -49,6 +49,9 @@ class Backend:
     name: str
     payload: PayloadSizes
     extent: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max of a vehicle's detection range
+    # Whether each receiver's detections are the same whoever else is in the batch (the environment's fusion
+    # memo then keeps them per receiver; otherwise per batch).
+    batch_invariant: bool = False
 
     def prepare(self, frame: Frame, key: int) -> tuple[object, list[Detections]]:
         """Per-frame state and every vehicle's own detections (in its own frame)."""
@@ -74,6 +77,7 @@ class OracleBackend(Backend):
     """The visibility detector, with messages sized as ``preset``'s learned detector would send them."""
 
     name = "oracle"
+    batch_invariant = True  # each receiver on its own
 
     def __init__(self, preset: str = "lite", bytes_per_value: int = 2, seed: int = 0, **oracle_options):
         config = load_preset(preset)
@@ -105,6 +109,13 @@ class LearnedBackend(Backend):
         self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value)
         self.extent = _extent(detector.config)
 
+    @property
+    def batch_invariant(self) -> bool:
+        """On the CPU a receiver's fused detections do not depend on the other receivers of the batch
+        (tests/coopenv/test_memo.py checks it); GPU kernels may pick other algorithms for other batch sizes."""
+        parameter = next(self.detector.parameters(), None)
+        return parameter is None or parameter.device.type == "cpu"
+
     @torch.no_grad()
     def prepare(self, frame: Frame, key: int):
         """Encode every vehicle once; keep its map in float16 (a frame's state may be cached for a whole
@@ -127,12 +138,13 @@ class LearnedBackend(Backend):
 
     @torch.no_grad()
     def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
-        """Each delivery becomes one more vehicle of the frame (its data from the frame it was captured in, at
-        its reported pose), which its receiver asks for."""
-        n = len(state.poses)
-        parts = [(state, list(range(n)), state.poses)]
+        """Each delivery becomes one more vehicle (its data from the frame it was captured in, at its reported
+        pose), which its receiver asks for; of the frame's own vehicles only the receivers take part."""
+        receivers = list(receivers)
+        n = len(receivers)
+        parts = [(state, receivers, state.poses[receivers])]
         requests = []
-        for receiver, got in zip(receivers, deliveries, strict=True):
+        for receiver, got in enumerate(deliveries):
             partners, fractions = {}, {}
             for d in got:
                 partners[n] = d.kind
@@ -145,13 +157,21 @@ class LearnedBackend(Backend):
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state; the transmitted and received maps (the channel
-        compressor's output, decoded) are recomputed only when a request needs a map."""
+        compressor's output, decoded) are recomputed only for the vehicles whose maps a request asks for (zero
+        for the others, which no request reads; ``sent`` is then left out, as fusion reads only what arrives)."""
         encoding = Encoding(state.clouds, state.poses, solo=state.solo, headings=state.headings)
         encoding.confidence = state.confidence.float()
-        if any(kind in ("full", "sparse") for r in requests for kind in r.partners.values()):
+        senders = sorted({p for r in requests for p, kind in r.partners.items() if kind in ("full", "sparse")})
+        if senders:
             encoding.local = state.local.float()
             encoding.stages = None if state.stages is None else [s.float() for s in state.stages]
-            encoding.sent, encoding.received = self.detector.transmit(encoding.local)
+            if len(senders) == len(encoding.local):
+                encoding.sent, encoding.received = self.detector.transmit(encoding.local)
+            else:
+                index = torch.tensor(senders, device=encoding.local.device)
+                _, received = self.detector.transmit(encoding.local[index])  # fusion reads the received maps
+                encoding.received = received.new_zeros((len(encoding.local), *received.shape[1:])).index_copy_(
+                    0, index, received)
         return encoding
 
 

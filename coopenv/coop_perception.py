@@ -23,10 +23,11 @@ Configuration is by keyword (see :class:`CoopPerceptionEnv`; grouped and checked
 from __future__ import annotations
 
 from collections import OrderedDict, deque
-from collections.abc import Iterable
+from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec
@@ -35,14 +36,20 @@ from coopenv.backends import DEFAULT_DETECTOR, Delivery, make_backend
 from coopenv.comm import DEFAULT_SPARSE, NOTHING, Allocation, allocate
 from coopenv.conditions import Conditions, FrameDraws, Latency, Loss
 from coopenv.config import RENDER_MODES, EnvConfig
-from coopenv.episode_cache import EpisodeCache, FramePrep
+from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
 from coopenv.rewards import Outcome, Reward, qualities
 from coopenv.sources.registry import open_source
+from perception.boxes import _bev_iou_pairs
 from perception.head import Detections
+from perception.metrics import FrameQuality
 from perception.structures import Request
 
-__all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
+__all__ = ["CoopPerceptionEnv", "parallel_env", "env", "DEFAULT_FUSION_MEMO"]
+
+# Receiver visits the fusion memo keeps by default: one request pattern of every receiver of 25 four-CAV episodes
+# of 100 frames, or several of fewer (an entry is a few kB: the key and the fused boxes).
+DEFAULT_FUSION_MEMO = 10_000
 
 
 @dataclass
@@ -61,8 +68,8 @@ class Requests:
 class Served:
     """Stage 2's output: the channel's allocation, per receiver index ``{sender index: level}`` transmitted
     within the budget, and under non-ideal conditions what arrived (``deliveries``, None when the channel is
-    ideal and every transmitted message arrives as the partner's current data), each link's latency and the
-    lost messages."""
+    ideal and every transmitted message arrives as the partner's current data, with ``captured`` the frame
+    index each delivery's data is of), each link's latency and the lost messages."""
 
     allocation: Allocation
     levels: dict[int, dict[int, int]]
@@ -70,10 +77,23 @@ class Served:
     latency_ms: dict[int, dict[int, float]]
     lost: dict[int, list[int]]
     draws: FrameDraws
+    captured: dict[int, dict[int, int]] | None = None
 
     def arrived(self, receiver: int) -> Iterable[int]:
         """The senders whose message reached ``receiver``."""
         return self.levels[receiver] if self.deliveries is None else self.deliveries[receiver]
+
+
+@dataclass
+class Fused:
+    """Stage 3's output, per live receiver (in agent order): its detections and, where already known, their
+    quality (its ego-only quality where nothing arrived, the remembered one on a memo hit); ``unscored``: the
+    positions stage 4 scores; ``pending``: the memo entries (key, positions) to keep once scored."""
+
+    detections: list[Detections]
+    quality: np.ndarray
+    unscored: list[int]
+    pending: list[tuple[Hashable, list[int]]]
 
 
 class CoopPerceptionEnv(ParallelEnv):
@@ -96,7 +116,11 @@ class CoopPerceptionEnv(ParallelEnv):
     so that revisiting a seed costs no simulation; cached and live runs agree exactly. An
     :class:`~coopenv.episode_cache.EpisodeCache` may be shared by environments with the same detector.
     ``episode_seeds``: unseeded resets draw their episode seed from ``range(episode_seeds)`` (a fixed pool
-    of scenes, which ``cache`` then holds), instead of from all seeds.
+    of scenes, which ``cache`` then holds), instead of from all seeds. ``fusion_memo``: in pre-rolled episodes,
+    keep the fused detections (and their quality) of that many receiver visits, least recently used out, by
+    exactly what was fused (frame, receiver, each delivery's sender, level, capture frame and reported pose),
+    so that a repeated request costs a lookup (0: off; never used for live traffic); results are the same
+    either way. ``env.fusion_memo.stats()`` counts its hits.
     """
 
     metadata = {"name": "coop_perception_v0", "render_modes": list(RENDER_MODES), "render_fps": 10,
@@ -112,7 +136,7 @@ class CoopPerceptionEnv(ParallelEnv):
                  reward: Reward | None = None, observation: str = "flat", bev_size: int = 32,
                  max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
                  lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
-                 render_mode: str | None = None):
+                 fusion_memo: int = DEFAULT_FUSION_MEMO, render_mode: str | None = None):
         self.config = config = EnvConfig.from_keywords(
             scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles,
             communication_range=communication_range, episode_seeds=episode_seeds, detector=detector, device=device,
@@ -144,6 +168,9 @@ class CoopPerceptionEnv(ParallelEnv):
         self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
             spaces.MultiDiscrete([self.levels.count] * self.partners)
         self._cache = _episode_cache(cache)
+        self.fusion_memo = FusionMemo(fusion_memo)
+        self._episode_key: tuple | None = None
+        self._level_names = self.levels.names
         if self._cache is not None:
             s = config.scoring
             self._cache.bind((id(self.backend), s.quality, s.iou_threshold, s.score_threshold, scene.data_dir,
@@ -199,8 +226,10 @@ class CoopPerceptionEnv(ParallelEnv):
                 while len(self._views) > self._cache.capacity:
                     self._views.popitem(last=False)
             self._episode = self._views[key]
+            self._episode_key = key
         else:
             self._episode = None
+            self._episode_key = None
             self._current = self._view(self._prepare(self._first_frame(episode), 0))
             self._history = deque([self._current], maxlen=self.config.channel.conditions.history + 1)
         view = self._now()
@@ -220,29 +249,24 @@ class CoopPerceptionEnv(ParallelEnv):
         view = self._now()
         requests = self._requests(view, actions)
         served = self._channel(view, requests)
-        detections = self._fuse(view, served)
-        quality = self._quality(view, detections)
+        fused = self._fuse(view, served)
+        quality = self._quality(view, fused)
         rewards, terms = self.reward(self._outcome(view, served, quality))
-        infos = self._infos(view, requests, served, detections, quality, terms)
-        self._remember(view, served, detections)
+        infos = self._infos(view, requests, served, fused.detections, quality, terms)
+        self._remember(view, served, fused.detections)
         return self._advance(view, rewards, infos)
 
     # ------------------------------------------------------------------------------------ the step's stages
     def _requests(self, view: FrameView, actions: dict) -> Requests:
         """Requests: every live agent's action as levels per slot, and the requests to partners in a slot."""
         levels = {agent: self._levels(agent, actions) for agent in self.agents}
-        receivers, senders, asked, costs = [], [], [], []
-        for agent in self.agents:
-            i = view.index[agent]
-            for slot, level in enumerate(levels[agent]):
-                k = view.slots[i, slot]
-                if level != NOTHING and k >= 0:
-                    receivers.append(i)
-                    senders.append(k)
-                    asked.append(level)
-                    costs.append(view.costs[k, level])
-        return Requests(levels, np.array(receivers, dtype=np.int64), np.array(senders, dtype=np.int64),
-                        np.array(asked, dtype=np.int64), np.array(costs, dtype=np.int64))
+        live = np.array([view.index[a] for a in self.agents], dtype=np.int64)
+        asked = np.stack([levels[a] for a in self.agents]).reshape(len(live), self.partners)
+        slots = view.slots[live]
+        wanted = (asked != NOTHING) & (slots >= 0)  # row-major: agent order, then slot order
+        receivers = np.broadcast_to(live[:, None], wanted.shape)[wanted]
+        senders, asked = slots[wanted], asked[wanted]
+        return Requests(levels, receivers, senders, asked, view.costs[senders, asked].astype(np.int64))
 
     def _channel(self, view: FrameView, requests: Requests) -> Served:
         """Channel: serve requests cheapest first within the budget (handshakes first); then, under the
@@ -251,10 +275,10 @@ class CoopPerceptionEnv(ParallelEnv):
         allocation = allocate(requests.receivers, requests.costs, view.handshake_in, channel.budget,
                               channel.shared_channel)
         levels: dict[int, dict[int, int]] = {view.index[a]: {} for a in self.agents}
-        for r, k, level, served in zip(requests.receivers, requests.senders, requests.asked, allocation.served,
-                                       strict=True):
-            if served:
-                levels[int(r)][int(k)] = int(level)
+        served = allocation.served
+        for r, k, level in zip(requests.receivers[served].tolist(), requests.senders[served].tolist(),
+                               requests.asked[served].tolist(), strict=True):
+            levels[r][k] = level
         conditions = channel.conditions
         latency = {r: dict.fromkeys(got, 0.0) for r, got in levels.items()}
         lost: dict[int, list[int]] = {r: [] for r in levels}
@@ -262,40 +286,86 @@ class CoopPerceptionEnv(ParallelEnv):
         if conditions.ideal:
             return Served(allocation, levels, None, latency, lost, draws)
         deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in levels}
-        for r, got in levels.items():
-            for k, level in got.items():
-                if conditions.lost(draws.luck[r, k], np.linalg.norm(view.relative[r, k, :2, 3])):
+        captured: dict[int, dict[int, int]] = {r: {} for r in levels}
+        links = [(r, k, level) for r, got in levels.items() for k, level in got.items()]
+        if links:
+            r_, k_, level_ = (np.array(column, dtype=np.int64) for column in zip(*links, strict=True))
+            # Every link's latency at once (elementwise sums and products: the same numbers one at a time).
+            ms = conditions.latency_ms(draws.jitter[r_, k_], view.costs[k_, level_], channel.link_rate).tolist()
+            for (r, k, level), link_ms in zip(links, ms, strict=True):
+                if conditions.loss is not None and conditions.lost(draws.luck[r, k],
+                                                                   np.linalg.norm(view.relative[r, k, :2, 3])):
                     lost[r].append(k)
                     continue
-                latency[r][k] = float(conditions.latency_ms(draws.jitter[r, k], view.costs[k, level],
-                                                            channel.link_rate))
-                deliveries[r][k] = self._delivery(view, k, level, latency[r][k])
-        return Served(allocation, levels, deliveries, latency, lost, draws)
+                latency[r][k] = link_ms
+                captured[r][k], deliveries[r][k] = self._delivery(view, k, level, link_ms)
+        return Served(allocation, levels, deliveries, latency, lost, draws, captured)
 
-    def _fuse(self, view: FrameView, served: Served) -> list[Detections]:
-        """Fusion: each live receiver's detections with what reached it (its own where nothing did); the
-        receivers that got something are fused in one batch."""
+    def _fuse(self, view: FrameView, served: Served) -> Fused:
+        """Fusion: each live receiver's detections with what reached it (its own where nothing did, scored
+        already: its ego-only quality); the receivers that got something are fused in one batch, those the
+        fusion memo holds (pre-rolled episodes) looked up instead."""
         live = [view.index[a] for a in self.agents]
-        levels = self.levels
-        if served.deliveries is None:
-            to_fuse = [Request(i, {k: levels.kind(level) for k, level in served.levels[i].items()},
-                               fractions={k: levels.fraction(level) for k, level in served.levels[i].items()
-                                          if levels.kind(level) == "sparse"})
-                       for i in live if served.levels[i]]
-            detected = self.backend.detect(view.state, to_fuse)
-            fused = dict(zip([r.receiver for r in to_fuse], detected, strict=True))
-        else:
-            receivers = [i for i in live if served.deliveries[i]]
-            detected = self.backend.detect_delivered(view.state, receivers,
-                                                     [list(served.deliveries[i].values()) for i in receivers])
-            fused = dict(zip(receivers, detected, strict=True))
-        return [fused.get(i, view.solo[i]) for i in live]
+        detections = [view.solo[i] for i in live]
+        quality = view.alone[live].astype(np.float64)
+        got = [j for j, i in enumerate(live) if served.arrived(i)]
+        pending: list[tuple[Hashable, list[int]]] = []
+        todo = got
+        if got and self.fusion_memo and self._episode is not None:
+            # A backend whose receivers do not depend on who else is in the batch is remembered per receiver;
+            # any other per frame (the whole batch, so that the memo gives what fusing the batch gives).
+            groups = [[j] for j in got] if self.backend.batch_invariant else [got]
+            todo = []
+            for group in groups:
+                key = (self._episode_key, self._t, tuple((live[j], self._arrived_key(served, live[j])) for j in group))
+                remembered = self.fusion_memo.get(key)
+                if remembered is None:
+                    todo += group
+                    pending.append((key, group))
+                    continue
+                for j, (d, q) in zip(group, remembered, strict=True):
+                    detections[j], quality[j] = d, q
+        if todo:
+            for j, d in zip(todo, self._detect(view, served, [live[j] for j in todo]), strict=True):
+                detections[j] = d
+        return Fused(detections, quality, todo, pending)
 
-    def _quality(self, view: FrameView, detections: list[Detections]) -> np.ndarray:
-        """Quality: each live receiver's detections against its ground truth."""
-        s = self.config.scoring
-        truth = [view.ground_truth[view.index[a]] for a in self.agents]
-        return qualities(detections, truth, s.quality, s.iou_threshold, s.score_threshold)
+    def _detect(self, view: FrameView, served: Served, receivers: list[int]) -> list[Detections]:
+        """The backend's detections of ``receivers`` (each got something), fused in one batch."""
+        if served.deliveries is None:
+            levels = self.levels
+            return self.backend.detect(view.state, [
+                Request(i, {k: levels.kind(level) for k, level in served.levels[i].items()},
+                        fractions={k: levels.fraction(level) for k, level in served.levels[i].items()
+                                   if levels.kind(level) == "sparse"})
+                for i in receivers])
+        return self.backend.detect_delivered(view.state, receivers,
+                                             [list(served.deliveries[i].values()) for i in receivers])
+
+    @staticmethod
+    def _arrived_key(served: Served, receiver: int) -> tuple:
+        """What reached ``receiver``, exactly and in order: per sender its index, level and, under conditions,
+        the frame its data was captured in and the pose it reported (the ideal channel: the current frame at
+        the true pose)."""
+        levels = served.levels[receiver]
+        if served.deliveries is None:
+            return tuple(levels.items())
+        captured = served.captured[receiver]
+        return tuple((k, levels[k], captured[k], d.pose.tobytes()) for k, d in served.deliveries[receiver].items())
+
+    def _quality(self, view: FrameView, fused: Fused) -> np.ndarray:
+        """Quality: each live receiver's detections against its ground truth (those not known yet scored in
+        one batch); what was fused this step is remembered with its quality."""
+        quality = fused.quality
+        if fused.unscored:
+            s = self.config.scoring
+            receivers = [view.index[self.agents[j]] for j in fused.unscored]
+            quality[fused.unscored] = step_qualities([fused.detections[j] for j in fused.unscored],
+                                                     [view.ground_truth[i] for i in receivers],
+                                                     s.quality, s.iou_threshold, s.score_threshold)
+        for key, group in fused.pending:
+            self.fusion_memo.put(key, tuple((_read_only(fused.detections[j]), quality[j]) for j in group))
+        return quality
 
     def _outcome(self, view: FrameView, served: Served, quality: np.ndarray) -> Outcome:
         """What the reward reads, per live receiver."""
@@ -308,29 +378,35 @@ class CoopPerceptionEnv(ParallelEnv):
         """Infos: per live agent what it asked, was served and paid, its detections, ground truth, quality and
         reward terms."""
         allocation = served.allocation
-        errors = served.draws.pose_errors
+        errors = served.draws.pose_errors.tolist()
+        names, ids, budget = self._level_names, view.ids, self.budget
+        taken, costs = allocation.bytes.tolist(), view.costs.tolist()
+        quality, alone, handshake = quality.tolist(), view.alone.tolist(), view.handshake_in.tolist()
+        terms = {name: np.asarray(term, dtype=np.float64).tolist() for name, term in terms.items()}
         infos = {}
         for j, agent in enumerate(self.agents):
             i = view.index[agent]
             got = served.levels[i]
-            slots = view.slots[i]
-            requested = {view.ids[slots[s]]: self.levels.name(int(level))
-                         for s, level in enumerate(requests.levels[agent]) if level != NOTHING and slots[s] >= 0}
-            served_names = {view.ids[k]: self.levels.name(level) for k, level in got.items()}
+            slots = view.slots[i].tolist()
+            requested = {ids[k]: names[level] for k, level in zip(slots, requests.levels[agent].tolist(), strict=True)
+                         if level != NOTHING and k >= 0}
+            served_names = {ids[k]: names[level] for k, level in got.items()}
+            lost = served.lost[i]
             gt_boxes, gt_labels = view.ground_truth[i]
+            detections_j = detections[j]
             infos[agent] = {
-                "frame": self._t, "quality": float(quality[j]), "quality_alone": float(view.alone[i]),
-                "bytes": int(allocation.bytes[i]), "budget": self.budget, "requested": requested,
+                "frame": self._t, "quality": quality[j], "quality_alone": alone[i],
+                "bytes": taken[i], "budget": budget, "requested": requested,
                 "served": served_names,
-                "link_bytes": {view.ids[k]: int(view.costs[k, level]) for k, level in got.items()},
-                "handshake_bytes": int(view.handshake_in[i]), "dropped": sorted(set(requested) - set(served_names)),
-                "lost": sorted(view.ids[k] for k in served.lost[i]),
-                "latency_ms": {view.ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in served.lost[i]},
-                "pose_errors": {view.ids[k]: tuple(float(e) for e in errors[k]) for k in slots if k >= 0},
-                "detections": {"boxes": detections[j].boxes, "scores": detections[j].scores,
-                               "labels": detections[j].labels},
+                "link_bytes": {ids[k]: costs[k][level] for k, level in got.items()},
+                "handshake_bytes": handshake[i], "dropped": sorted(set(requested) - set(served_names)),
+                "lost": sorted(ids[k] for k in lost),
+                "latency_ms": {ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in lost},
+                "pose_errors": {ids[k]: tuple(errors[k]) for k in slots if k >= 0},
+                "detections": {"boxes": detections_j.boxes, "scores": detections_j.scores,
+                               "labels": detections_j.labels},
                 "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
-                "reward_terms": {name: float(term[j]) for name, term in terms.items()},
+                "reward_terms": {name: term[j] for name, term in terms.items()},
             }
         return infos
 
@@ -399,9 +475,10 @@ class CoopPerceptionEnv(ParallelEnv):
         """The conditions' draws of frame ``t`` of this episode (a pure function of the seed and ``t``)."""
         return self.config.channel.conditions.draw(self._seed, t, len(view.ids))
 
-    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
+    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> tuple[int, Delivery]:
         """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at
-        least that long before this one (within the history kept), at the pose it reported then."""
+        least that long before this one (within the history kept), at the pose it reported then; with the
+        index of that frame."""
         cav_id = view.ids[sender]
         deadline = view.frame.timestamp - latency_ms / 1000.0 + 1e-9
         chosen = (self._t, view)
@@ -415,9 +492,13 @@ class CoopPerceptionEnv(ParallelEnv):
                     break
         t, past = chosen
         index = past.index[cav_id]
-        pose = self._draws(past, t).reported_pose(past.frame.cavs[cav_id].pose, index)
+        pose = past.reported.get(index)  # one report per sender and frame, whoever receives it
+        if pose is None:
+            pose = self._draws(past, t).reported_pose(past.frame.cavs[cav_id].pose, index)
+            pose.flags.writeable = False
+            past.reported[index] = pose
         kind = self.levels.kind(level)
-        return Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
+        return t, Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
 
     def _past(self, t: int) -> FrameView | None:
         """Frame ``t`` of this episode, if still held (all of a cached episode; the recent ones live)."""
@@ -437,8 +518,9 @@ class CoopPerceptionEnv(ParallelEnv):
         if action.dtype.kind not in "biu" and not (action.dtype.kind == "f" and np.all(action == np.round(action))):
             raise ValueError(f"action of {agent!r} must hold integers, got dtype {action.dtype}")
         high = 1 if self.action_mode == "whom" else self.levels.full
-        if np.any(action < 0) or np.any(action > high):
-            raise ValueError(f"action of {agent!r} must be in [0, {high}] per slot, got {action.tolist()}")
+        values = action.tolist()  # a few slots: cheaper in Python than as array reductions
+        if min(values) < 0 or max(values) > high:
+            raise ValueError(f"action of {agent!r} must be in [0, {high}] per slot, got {values}")
         action = action.astype(np.int64)
         return np.where(action > 0, self.levels.full, NOTHING) if self.action_mode == "whom" else action
 
@@ -492,6 +574,60 @@ class CoopPerceptionEnv(ParallelEnv):
         while len(preps) < self.max_cycles and (source.remaining is None or source.remaining > 0):
             preps.append(self._prepare(source.step(), len(preps)))
         return preps
+
+
+def step_qualities(detections: list[Detections], ground_truth: list[tuple[np.ndarray, np.ndarray]],
+                   measure: str, iou_threshold: float, score_threshold: float) -> np.ndarray:
+    """:func:`coopenv.rewards.qualities`, the same numbers (tests/coopenv/test_memo.py compares them), with less
+    overhead for the few receivers of a step. The F1 family matches greedily -- each frame's detections in
+    descending score order, each taking the remaining ground-truth box of its class with the highest BEV IoU
+    (the first of equal ones), a hit when that IoU reaches the threshold -- so only the pairs at or above the
+    threshold can decide anything: the receivers are laid out together and matched on those pairs alone, their
+    IoUs from one call. AP goes to ``qualities``."""
+    threshold = float(iou_threshold)
+    if measure == "ap" or not 0.0 < threshold <= 1.0 or not detections:
+        return qualities(detections, ground_truth, measure, iou_threshold, score_threshold)
+    n = len(detections)
+    scores = np.concatenate([np.asarray(d.scores, dtype=np.float64).reshape(-1) for d in detections])
+    frame = np.repeat(np.arange(n), [len(d.scores) for d in detections])
+    keep = np.flatnonzero(scores >= score_threshold)
+    order = keep[np.lexsort((-scores[keep], frame[keep]))]  # frame by frame, each by descending score (stable)
+    kept = np.bincount(frame[keep], minlength=n).tolist()
+    gt_frame = np.repeat(np.arange(n), [len(labels) for _, labels in ground_truth])
+    tp = [0] * n
+    if len(order) and len(gt_frame):
+        labels = np.concatenate([np.asarray(d.labels, dtype=np.int64).reshape(-1) for d in detections])[order]
+        gt_labels = np.concatenate([np.asarray(labels, dtype=np.int64).reshape(-1) for _, labels in ground_truth])
+        rank, gt = np.nonzero((frame[order][:, None] == gt_frame[None, :]) & (labels[:, None] == gt_labels[None, :]))
+        if len(rank):
+            boxes = np.concatenate([np.asarray(d.boxes, dtype=np.float64).reshape(-1, 7) for d in detections])
+            gt_boxes = np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 7) for b, _ in ground_truth])
+            # The pairwise IoU perception.metrics matches on (its inputs are the backend's finite boxes).
+            iou = _bev_iou_pairs(torch.from_numpy(boxes[order[rank]]), torch.from_numpy(gt_boxes[gt])).numpy()
+            hits = np.flatnonzero(iou >= threshold)
+            rows, gts, values = rank[hits].tolist(), gt[hits].tolist(), iou[hits].tolist()
+            owner = frame[order].tolist()
+            taken: set[int] = set()
+            k = 0
+            while k < len(rows):  # detection by detection (rank order), its candidates in ground-truth order
+                row, chosen, top = rows[k], -1, -1.0
+                while k < len(rows) and rows[k] == row:
+                    if values[k] > top and gts[k] not in taken:
+                        chosen, top = gts[k], values[k]
+                    k += 1
+                if chosen >= 0:
+                    taken.add(chosen)
+                    tp[owner[row]] += 1
+    return np.array([getattr(FrameQuality(tp=t, fp=d - t, fn=len(labels) - t), measure)
+                     for t, d, (_, labels) in zip(tp, kept, ground_truth, strict=True)], dtype=np.float64)
+
+
+def _read_only(detections: Detections) -> Detections:
+    """``detections`` with its arrays made read-only: the fusion memo hands the same ones out again."""
+    for array in (detections.boxes, detections.scores, detections.labels):
+        if isinstance(array, np.ndarray):
+            array.flags.writeable = False
+    return detections
 
 
 def _episode_cache(cache) -> EpisodeCache | None:

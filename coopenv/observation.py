@@ -19,7 +19,7 @@ A ``Dict`` observation adds ``bev``: a (3, S, S) raster of the receiver's range 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from gymnasium import spaces
@@ -40,6 +40,7 @@ AGE_CAP = 10
 _POINTS_SCALE = np.log1p(1e5)
 _COST_CAP = 10.0
 _NEW_BOX_RADIUS = 2.0
+_AGE_COLUMN = len(OWN) + SLOT.index("age")
 
 
 def flat_space(partners: int) -> spaces.Box:
@@ -73,10 +74,14 @@ class FrameView:
     slots: np.ndarray  # (n, K) partner index per slot, -1 where empty
     static: np.ndarray  # (n, len(OWN) + K len(SLOT)) observation without the ages
     relative: np.ndarray  # (n, n, 4, 4) receiver_from_sender
+    index: dict[str, int] = field(init=False)  # each CAV id's index (built once, read every stage)
+    valid: np.ndarray = field(init=False)  # (n, K) which slots hold a partner
+    reported: dict[int, np.ndarray] = field(init=False, repr=False)  # sender -> the pose it reported (lazy)
 
-    @property
-    def index(self) -> dict[str, int]:
-        return {cav_id: k for k, cav_id in enumerate(self.ids)}
+    def __post_init__(self):
+        self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
+        self.valid = self.slots >= 0
+        self.reported = {}
 
 
 def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth: list, alone: np.ndarray,
@@ -153,9 +158,7 @@ def slot_features(observation) -> np.ndarray:
 def with_ages(view: FrameView, agent: int, ages: np.ndarray) -> np.ndarray:
     """The agent's flat observation with the ages of its slots' last data filled in."""
     obs = view.static[agent].copy()
-    column = len(OWN) + SLOT.index("age")
-    valid = view.slots[agent] >= 0
-    obs[column::len(SLOT)] = np.where(valid, np.minimum(ages, AGE_CAP) / AGE_CAP, 0.0)
+    obs[_AGE_COLUMN::len(SLOT)] = np.where(view.valid[agent], np.minimum(ages, AGE_CAP) / AGE_CAP, 0.0)
     return obs
 
 

@@ -10,22 +10,26 @@ object, keeping the most confident detection. Each vehicle also raises a few see
 score, which reach a receiver that asks for its boxes. Under channel conditions
 (:meth:`OracleDetector.detect_delivered`) a partner's evidence is that of the frame its data was captured in,
 placed with the pose it reported. Everything is a pure function of the frame, the requests and a frame key, so
-cached and live runs agree.
+cached and live runs agree; what a partner's message adds to a receiver's evidence is computed once per frame
+and kept with it (:attr:`OracleFrame.kept`), since pre-rolled frames are visited again and again.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from perception.geometry import invert_pose, transform_boxes, wrap_angle
+from perception.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted, wrap_angle
 from perception.head import Detections
 from perception.scene import Frame
 from perception.structures import Request
 
 __all__ = ["OracleDetector", "OracleFrame"]
+
+_SERIALS = itertools.count()  # tells frames apart in the keys of what is kept of them
 
 
 @dataclass
@@ -33,7 +37,8 @@ class OracleFrame:
     """Per-frame evidence: every object's box in every vehicle's frame (n, M, 7), which objects each vehicle
     may report (in its range, not itself) (n, M), the points each vehicle has on each object (n, M), seeded
     noise draws, which objects each vehicle finds alone, each vehicle's false alarms, and the vehicles'
-    relative transforms ``receiver_from_sender`` (n, n, 4, 4)."""
+    relative transforms ``receiver_from_sender`` (n, n, 4, 4). ``kept``: what detection worked out from it
+    (each partner's contribution to a receiver, by an exact key), for the next request that needs it."""
 
     boxes: np.ndarray
     reportable: np.ndarray
@@ -45,6 +50,8 @@ class OracleFrame:
     relative: np.ndarray
     poses: np.ndarray
     ids: np.ndarray
+    serial: int = field(default_factory=lambda: next(_SERIALS), compare=False)
+    kept: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 class OracleDetector:
@@ -113,15 +120,26 @@ class OracleDetector:
         scores = np.clip(1.0 - np.exp(-support / 10.0), 0.2, 0.99)
         return Detections(boxes, scores, evidence.classes[index]), index
 
+    def _signature(self) -> tuple:
+        """The settings what is kept of a frame depends on (a frame may be seen by several detectors)."""
+        return self.extent, self.cell_area, self.cells, self.position_noise, self.yaw_noise, self.size_noise
+
     def _solo(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
         """A vehicle's own detections in its frame and their objects (-1 - k for its k-th false alarm)."""
+        key = ("solo", self._signature(), vehicle)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            kept = evidence.kept[key] = _frozen(self._own(evidence, vehicle))
+        return kept
+
+    def _own(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
         found, index = self._found(evidence, vehicle, evidence.points[vehicle], evidence.solo_found[vehicle])
         alarm = evidence.false_alarms[vehicle]
         return _concat([found, alarm]), np.concatenate([index, -1 - np.arange(len(alarm))])
 
     def solo(self, evidence: OracleFrame) -> list[Detections]:
-        """Each vehicle's own detections, in its own frame."""
-        return [self._solo(evidence, k)[0] for k in range(len(evidence.boxes))]
+        """Each vehicle's own detections, in its own frame (arrays of their own, apart from what is kept)."""
+        return [self._own(evidence, k)[0] for k in range(len(evidence.boxes))]
 
     def _request(self, evidence: OracleFrame, receiver: int) -> np.ndarray:
         """(M,) the receiver's request on each object: 1 - its confidence, 0 outside its range."""
@@ -140,7 +158,7 @@ class OracleDetector:
 
     def detect(self, evidence: OracleFrame, requests: Sequence[Request]) -> list[Detections]:
         """Each request's detections in its receiver's frame."""
-        x0, y0, x1, y1 = self.extent
+        signature = self._signature()
         out = []
         for request in requests:
             i = request.receiver
@@ -149,24 +167,47 @@ class OracleDetector:
                 if kind == "full":
                     points += evidence.points[partner]
                 elif kind == "sparse":
-                    cover = self._sparse_cover(evidence, partner, request.fraction(partner), self._request(evidence, i))
-                    points += evidence.points[partner] * cover
+                    points += self._sparse_points(evidence, signature, i, partner, request.fraction(partner))
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
             fused, index = self._found(evidence, i, points, found)
-            alarm = evidence.false_alarms[i]
-            parts = [(fused, index), (alarm, np.full(len(alarm), -1 - 1000 * (i + 1)) - np.arange(len(alarm)))]
+            parts = [(fused, index), self._own_alarms(evidence, i)]
             for partner, kind in request.partners.items():
                 if kind == "boxes":  # late fusion: the partner's boxes moved into the receiver's frame
-                    theirs, objects = self._solo(evidence, partner)
-                    moved = transform_boxes(theirs.boxes, evidence.relative[i, partner])
-                    inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
-                    # Not the receiver's own vehicle, which its partners see.
-                    inside &= np.where(objects >= 0, evidence.reportable[i, np.maximum(objects, 0)], True)
-                    objects = np.where(objects < 0, objects - 1000 * (partner + 1), objects)
-                    parts.append((Detections(moved[inside], theirs.scores[inside], theirs.labels[inside]),
-                                  objects[inside]))
+                    parts.append(self._late(evidence, signature, i, partner))
             out.append(_merge_by_object(parts))
         return out
+
+    def _own_alarms(self, evidence: OracleFrame, receiver: int) -> tuple[Detections, np.ndarray]:
+        """The receiver's false alarms, with ids of their own."""
+        alarm = evidence.false_alarms[receiver]
+        return alarm, np.full(len(alarm), -1 - 1000 * (receiver + 1)) - np.arange(len(alarm))
+
+    def _sparse_points(self, evidence: OracleFrame, signature: tuple, receiver: int, partner: int,
+                       fraction: float) -> np.ndarray:
+        """(M,) the points a partner's sparse message of ``fraction`` gives the receiver (current frame)."""
+        key = ("sparse", signature, receiver, partner, fraction)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            cover = self._sparse_cover(evidence, partner, fraction, self._request(evidence, receiver))
+            kept = evidence.kept[key] = _frozen(evidence.points[partner] * cover)
+        return kept
+
+    def _late(self, evidence: OracleFrame, signature: tuple, receiver: int, partner: int
+              ) -> tuple[Detections, np.ndarray]:
+        """A partner's boxes moved into the receiver's frame (current frame, true poses), with their objects."""
+        key = ("late", signature, receiver, partner)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            x0, y0, x1, y1 = self.extent
+            theirs, objects = self._solo(evidence, partner)
+            moved = transform_boxes_trusted(theirs.boxes, evidence.relative[receiver, partner])
+            inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
+            # Not the receiver's own vehicle, which its partners see.
+            inside &= np.where(objects >= 0, evidence.reportable[receiver, np.maximum(objects, 0)], True)
+            objects = np.where(objects < 0, objects - 1000 * (partner + 1), objects)
+            kept = evidence.kept[key] = _frozen((Detections(moved[inside], theirs.scores[inside],
+                                                            theirs.labels[inside]), objects[inside]))
+        return kept
 
 
     def detect_delivered(self, evidence: OracleFrame, receivers: Sequence[int], deliveries: Sequence[Sequence]
@@ -180,56 +221,74 @@ class OracleDetector:
         points times the receiver's need there (1 - its own confidence), as an attentive fusion model trusts
         itself where it sees well. A partner's boxes are its stale detections moved with its reported pose, merged
         by object as in :meth:`detect` (the most confident wins)."""
-        x0, y0, x1, y1 = self.extent
+        signature = self._signature()
         out = []
         for i, got in zip(receivers, deliveries, strict=True):
             points = evidence.points[i].astype(float)
             pull = np.zeros((len(evidence.ids), 3))
             weight = points.copy()
             late = []
-            request_now = self._request(evidence, i)
             for d in got:
-                kind, then, k = d.kind, d.state, d.sender
-                receiver_from_sender = invert_pose(evidence.poses[i]) @ d.pose
-                now = _index_now(evidence.ids, then.ids)
-                seen = now >= 0
-                if kind in ("full", "sparse"):
-                    theirs = then.points[k]
-                    if kind == "sparse":
-                        request = np.where(seen, request_now[np.maximum(now, 0)], 0.0)
-                        theirs = theirs * self._sparse_cover(then, k, d.fraction, request)
-                    placed = transform_boxes(then.boxes[k, seen], receiver_from_sender)
-                    truth = evidence.boxes[i, now[seen]]
-                    offset = np.stack([placed[:, 0] - truth[:, 0], placed[:, 1] - truth[:, 1],
-                                       wrap_angle(placed[:, 6] - truth[:, 6])], axis=1)
-                    trust = theirs[seen] * request_now[now[seen]]
-                    np.add.at(points, now[seen], theirs[seen])
-                    np.add.at(weight, now[seen], trust)
-                    np.add.at(pull, now[seen], trust[:, None] * offset)
-                elif kind == "boxes":
-                    detections, objects = self._solo(then, k)
-                    moved = transform_boxes(detections.boxes, receiver_from_sender)
-                    inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
-                    current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
-                    # Not the receiver's own vehicle; an object gone since the capture keeps its own id.
-                    inside &= np.where(current >= 0, evidence.reportable[i, np.maximum(current, 0)], True)
+                if d.kind in ("full", "sparse"):
+                    now, theirs, trust, offset = self._delivered(evidence, signature, i, d)
+                    np.add.at(points, now, theirs)
+                    np.add.at(weight, now, trust)
+                    np.add.at(pull, now, offset)
+                elif d.kind == "boxes":
+                    detections, current, stale = self._delivered(evidence, signature, i, d)
                     # Stale detections that match no current object get ids of their own, apart from every other
                     # part's (objects of the capture odd, its false alarms even).
-                    stale = np.where(objects >= 0, 2 * objects + 1, -2 * objects)
-                    objects = np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)
-                    late.append((Detections(moved[inside], detections.scores[inside], detections.labels[inside]),
-                                 objects[inside]))
+                    late.append((detections, np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)))
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
             fused, index = self._found(evidence, i, points.astype(np.int64), found)
             shift = pull[index] / np.maximum(weight[index], 1e-9)[:, None]
             boxes = fused.boxes.copy()
             boxes[:, :2] += shift[:, :2]
             boxes[:, 6] = wrap_angle(boxes[:, 6] + shift[:, 2])
-            alarm = evidence.false_alarms[i]
-            parts = [(Detections(boxes, fused.scores, fused.labels), index),
-                     (alarm, np.full(len(alarm), -1 - 1000 * (i + 1)) - np.arange(len(alarm))), *late]
+            parts = [(Detections(boxes, fused.scores, fused.labels), index), self._own_alarms(evidence, i), *late]
             out.append(_merge_by_object(parts))
         return out
+
+    def _delivered(self, evidence: OracleFrame, signature: tuple, receiver: int, delivery) -> tuple:
+        """What one delivery adds to the receiver's evidence, kept with the frame by the delivery's sender, kind,
+        fraction, captured frame and reported pose. A map: the current objects it has points on, those
+        points, their weights in the pull (the points times the receiver's need there) and the weighted
+        offsets (x, y, yaw) of where it places them; boxes: the partner's detections moved into the receiver's
+        frame and in its range, each one's current object (-1: none) and its id in the capture."""
+        then, k = delivery.state, delivery.sender
+        key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
+               delivery.pose.tobytes())
+        kept = evidence.kept.get(key)
+        if kept is not None:
+            return kept
+        receiver_from_sender = invert_trusted(evidence.poses[receiver]) @ delivery.pose
+        now = _index_now(evidence.ids, then.ids)
+        seen = now >= 0
+        request_now = self._request(evidence, receiver)
+        if delivery.kind in ("full", "sparse"):
+            theirs = then.points[k]
+            if delivery.kind == "sparse":
+                request = np.where(seen, request_now[np.maximum(now, 0)], 0.0)
+                theirs = theirs * self._sparse_cover(then, k, delivery.fraction, request)
+            placed = transform_boxes_trusted(then.boxes[k, seen], receiver_from_sender)
+            truth = evidence.boxes[receiver, now[seen]]
+            offset = np.stack([placed[:, 0] - truth[:, 0], placed[:, 1] - truth[:, 1],
+                               wrap_angle(placed[:, 6] - truth[:, 6])], axis=1)
+            trust = theirs[seen] * request_now[now[seen]]
+            kept = (now[seen], theirs[seen], trust, trust[:, None] * offset)
+        else:
+            x0, y0, x1, y1 = self.extent
+            detections, objects = self._solo(then, k)
+            moved = transform_boxes_trusted(detections.boxes, receiver_from_sender)
+            inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
+            current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
+            # Not the receiver's own vehicle; an object gone since the capture keeps its own id.
+            inside &= np.where(current >= 0, evidence.reportable[receiver, np.maximum(current, 0)], True)
+            stale = np.where(objects >= 0, 2 * objects + 1, -2 * objects)
+            kept = (Detections(moved[inside], detections.scores[inside], detections.labels[inside]),
+                    current[inside], stale[inside])
+        evidence.kept[key] = kept = _frozen(kept)
+        return kept
 
 
 def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
@@ -252,6 +311,15 @@ def _merge_by_object(parts: list[tuple[Detections, np.ndarray]]) -> Detections:
     first[1:] = objects[order][1:] != objects[order][:-1]
     keep = np.sort(order[first])
     return Detections(boxes[keep], scores[keep], labels[keep])
+
+
+def _frozen(kept):
+    """``kept`` (an array, Detections, or a tuple of them) with every array read-only: what a frame keeps is
+    shared by every request after."""
+    for item in kept if isinstance(kept, tuple) else (kept,):
+        for array in (item.boxes, item.scores, item.labels) if isinstance(item, Detections) else (item,):
+            array.flags.writeable = False
+    return kept
 
 
 def _concat(parts: list[Detections]) -> Detections:

@@ -15,9 +15,11 @@ __all__ = [
     "pose_matrix",
     "pose_to_xyzrpy",
     "invert_pose",
+    "invert_trusted",
     "relative",
     "transform_points",
     "transform_boxes",
+    "transform_boxes_trusted",
     "wrap_angle",
     "carla_matrix",
     "pose_from_carla",
@@ -100,7 +102,11 @@ def pose_to_xyzrpy(pose) -> np.ndarray:
 
 def invert_pose(pose) -> np.ndarray:
     """Invert rigid transforms: ``sensor_from_world`` from ``world_from_sensor``."""
-    pose = as_pose(pose)
+    return invert_trusted(as_pose(pose))
+
+
+def invert_trusted(pose: np.ndarray) -> np.ndarray:
+    """:func:`invert_pose` of float64 rigid transforms already checked (hot loops skip the checks)."""
     rotation_t = np.swapaxes(pose[..., :3, :3], -1, -2)
     inverse = np.zeros_like(pose)
     inverse[..., :3, :3] = rotation_t
@@ -139,6 +145,12 @@ def transform_boxes(boxes, a_from_b) -> np.ndarray:
     transform = as_pose(a_from_b, "a_from_b")
     if boxes.ndim != 2:
         raise ValueError(f"boxes must have shape (M, 7), got {boxes.shape}")
+    return transform_boxes_trusted(boxes, transform)
+
+
+def transform_boxes_trusted(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """:func:`transform_boxes` of (M, 7) boxes and float64 rigid transforms already checked."""
+    boxes = np.asarray(boxes, dtype=np.float64)
     rotation_t = np.swapaxes(transform[..., :3, :3], -1, -2)
     moved = np.empty(transform.shape[:-2] + boxes.shape)
     moved[...] = boxes

@@ -66,3 +66,40 @@ def test_false_alarms_reach_receivers_that_ask_for_boxes():
     alone, boxes = detector.detect(evidence, [Request(0, {}), Request(0, {1: "boxes"})])
     assert len(boxes) > len(alone)
     assert (boxes.scores < 0.5).sum() > (alone.scores < 0.5).sum()
+
+
+def test_what_a_frame_keeps_changes_no_detection():
+    """Kept contributions are served again only to the same detector settings, and give what computing gives."""
+    from coopenv.backends import Delivery
+
+    def deliveries(evidence):
+        return [[Delivery("full", evidence, 1, evidence.poses[1] @ pose_matrix(0.3, -0.2, yaw=0.01)),
+                 Delivery("boxes", evidence, 1, evidence.poses[1])],
+                [Delivery("sparse", evidence, 0, evidence.poses[0], 0.002)]]
+
+    def answers(detector, evidence):
+        return (detector.detect(evidence, [Request(0, {1: "sparse"}), Request(1, {0: "boxes"}),
+                                           Request(0, {1: "full"}, fractions={})])
+                + detector.detect_delivered(evidence, [0, 1], deliveries(evidence)))
+
+    detector = oracle()
+    evidence = detector.prepare(frame(), key=3)
+    first = answers(detector, evidence)
+    assert evidence.kept  # the frame now keeps contributions
+    again = answers(detector, evidence)
+    fresh = answers(detector, detector.prepare(frame(), key=3))
+    for a, b, c in zip(first, again, fresh, strict=True):
+        for x, y, z in ((a.boxes, b.boxes, c.boxes), (a.scores, b.scores, c.scores), (a.labels, b.labels, c.labels)):
+            np.testing.assert_array_equal(x, y)
+            np.testing.assert_array_equal(x, z)
+    # Another detector's settings on the same frame: its own answers, not the kept ones.
+    noisier = oracle(position_noise=3.0)
+    for a, b in zip(answers(noisier, evidence), answers(noisier, noisier.prepare(frame(), key=3)), strict=True):
+        np.testing.assert_array_equal(a.boxes, b.boxes)
+    assert not np.array_equal(answers(noisier, evidence)[3].boxes, first[3].boxes)
+    # What is kept is read-only, and the own detections handed out are not what is kept.
+    assert all(not v.flags.writeable for v in evidence.kept.values() if isinstance(v, np.ndarray))
+    solo = detector.solo(evidence)
+    solo[0].boxes[...] = 0.0
+    for a, b in zip(answers(detector, evidence), first, strict=True):
+        np.testing.assert_array_equal(a.boxes, b.boxes)
