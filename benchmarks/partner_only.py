@@ -46,6 +46,7 @@ from perception.geometry import relative, transform_boxes  # noqa: E402
 from perception.head import Detections  # noqa: E402
 from perception.merging import in_view  # noqa: E402
 from perception.metrics import matched_ground_truth  # noqa: E402
+from perception.orientation import to_map_frame  # noqa: E402
 from perception.resolve import resolve_detector  # noqa: E402
 from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth  # noqa: E402
 from perception.stacking import fusion_stack, plan_slots  # noqa: E402
@@ -114,17 +115,19 @@ def detect_full(detector, encoding, partners, received=None, nearest=False) -> D
         encoding.received = saved
 
 
-def detect_map(detector, maps: torch.Tensor, mask: torch.Tensor) -> Detections:
-    """The head on (1, C, H, W) ``maps`` fused alone in slot 0 (valid where ``mask``)."""
+def detect_map(detector, encoding, maps: torch.Tensor, mask: torch.Tensor) -> Detections:
+    """The head on (1, C, H, W) ``maps`` of the ego's grid fused alone in slot 0 (valid where ``mask``), in the
+    ego's sensor frame (maps in world axes are turned back)."""
     fused = detector.fusion(maps[:, None], mask[:, None], None)
-    return in_view(detector.config, detector._decode(*detector.head_outputs(fused))[0])
+    detections = detector._decode(*detector.head_outputs(fused))[0]
+    return in_view(detector.config, detector._in_sensor_frame(detections, encoding, 0))
 
 
 def partner_alone(detector, encoding, partner: int, source: torch.Tensor, nearest: bool) -> Detections:
     plan = plan_slots(detector.config, encoding, [Request(0, {partner: "full"})])
     with warping(nearest):
         stack, mask = fusion_stack(plan, encoding.local, source)
-    return detect_map(detector, stack[:, 1], mask[:, 1])
+    return detect_map(detector, encoding, stack[:, 1], mask[:, 1])
 
 
 def found(detections: Detections, gt_boxes, gt_labels, config) -> np.ndarray:
@@ -146,9 +149,11 @@ class Tally:
         return f"{hit / n:.2f} ({hit}/{n})" if n else "n/a"
 
 
-def run(frames, models, threads: int) -> dict:
+def run(frames, models, threads: int, checkpoints: dict[str, str] | None = None) -> dict:
+    """The study of ``models`` (shipped ``lite-<model>``, or the file ``checkpoints[model]``) over ``frames``."""
     torch.set_num_threads(threads)
-    detectors = {m: resolve_detector(f"lite-{m}").eval() for m in models}
+    checkpoints = checkpoints or {}
+    detectors = {m: resolve_detector(checkpoints.get(m, f"lite-{m}")).eval() for m in models}
     tally = Tally()
     errors, cada_ego, cada_alone, max_wins = defaultdict(list), [], [], []
     scale, pca, yaw_errors = defaultdict(list), defaultdict(list), defaultdict(list)
@@ -186,7 +191,7 @@ def run(frames, models, threads: int) -> dict:
                 ones = torch.ones(1, *encoding.local.shape[2:], dtype=torch.bool)
                 for variant, own in (("ego local, alone", encoding.local[:1]),
                                      ("ego decoded, alone", encoding.received[:1])):
-                    hits = found(detect_map(detector, own, ones), gt_boxes, gt_labels, config)
+                    hits = found(detect_map(detector, encoding, own, ones), gt_boxes, gt_labels, config)
                     tally.add((name, variant, "ego-seen"), hits[seen])
                 # Each partner-only object, with one partner that sees it (the one with most points on it).
                 world_rows = np.flatnonzero(_kept_rows(layout, group, config))
@@ -370,6 +375,8 @@ def _max_share(detector, encoding, partners, box) -> float:
     """Share of (cell, channel) pairs inside ``box`` (ego frame) where some partner's map is above the ego's."""
     plan = plan_slots(detector.config, encoding, [Request(0, {j: "full" for j in partners})])
     stack, mask = fusion_stack(plan, encoding.local, encoding.received)
+    if encoding.headings is not None:  # the ego's grid is in its map frame
+        box = to_map_frame(np.asarray(box, np.float64).reshape(1, 7), float(encoding.headings[0]))[0]
     x_min, y_min, _, x_max, y_max, _ = detector.config.point_range
     h, w = stack.shape[-2:]
     col = int((box[0] - x_min) / (x_max - x_min) * w)
@@ -389,11 +396,17 @@ def main(argv=None) -> int:
     parser.add_argument("--data", help="a recording instead of live traffic")
     parser.add_argument("--max-frames", type=int)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="MODEL=PATH",
+                        help="study the checkpoint PATH as MODEL instead of the shipped lite-MODEL (repeatable)")
     parser.add_argument("--json", help="write the counts here")
     args = parser.parse_args(argv)
+    checkpoints = dict(item.split("=", 1) for item in args.checkpoint)
+    unknown = sorted(set(checkpoints) - set(args.models))
+    if unknown or any("=" not in item for item in args.checkpoint):
+        parser.error(f"--checkpoint takes MODEL=PATH for a model of --models, got {args.checkpoint}")
     frames = (recorded_frames(args.data, args.max_frames) if args.data
               else highway_frames(args.episodes, args.frames, args.seed))
-    result = run(frames, args.models, args.threads)
+    result = run(frames, args.models, args.threads, checkpoints)
     print(result["text"])
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
