@@ -38,6 +38,9 @@ def median_time(function, repeats: int, warm_up: bool = True) -> tuple[float, ob
     return statistics.median(times), result
 
 
+AGREEMENT = 1e-6  # largest |ours - reference| accepted for IoU and AP; the script fails beyond it
+
+
 def random_boxes(rng: np.random.Generator, n: int, spread: float) -> np.ndarray:
     boxes = np.zeros((n, 7))
     boxes[:, :2] = rng.uniform(-spread, spread, (n, 2))
@@ -87,7 +90,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    rows = []
+    rows, failures = [], []
 
     n = max(int(1000 * args.scale), 10)
     for name, spread in (("scene, 100 m square", 50.0), ("dense, 6 m square", 3.0)):
@@ -96,6 +99,8 @@ def main() -> None:
         ours, got = median_time(lambda a=a, b=b: bev_iou(a, b), args.repeats)
         theirs, expected = median_time(lambda pa=pa, pb=pb: shapely_iou(pa, pb), max(args.repeats // 2, 1))
         error = np.abs(got - expected).max()
+        if not error <= AGREEMENT:
+            failures.append(f"bev_iou ({name}) differs from shapely by {error:.1e}")
         name += f": {(expected > 0).mean():.1%} of pairs overlap"
         rows.append((f"bev_iou {n} x {n}, {name}", ours, theirs, f"max |diff| {error:.1e}"))
 
@@ -108,6 +113,8 @@ def main() -> None:
     ours, kept = median_time(lambda: nms(boxes, scores, 0.15), args.repeats)
     theirs, kept_ref = median_time(lambda: shapely_nms(polygons, scores, 0.15), max(args.repeats // 2, 1))
     same = "same boxes kept" if list(kept) == kept_ref else "DIFFERENT boxes kept"
+    if list(kept) != kept_ref:
+        failures.append("nms keeps other boxes than the shapely reference")
     rows.append((f"nms {len(boxes)} boxes ({len(kept)} kept), IoU 0.15", ours, theirs, same))
 
     n_frames = max(int(2000 * args.scale), 5)
@@ -124,6 +131,8 @@ def main() -> None:
     theirs, ap_ref = median_time(
         lambda: {t: ref.average_precision(frames, t, sort="frame") for t in thresholds}, 1, warm_up=False)
     error = max(abs(ap[t] - ap_ref[t]) for t in thresholds)
+    if not error <= AGREEMENT:
+        failures.append(f"APEvaluator differs from the reference AP by {error:.1e}")
     rows.append((f"APEvaluator {n_frames} frames x (30 det, 20 gt), 3 IoU thresholds", ours, theirs,
                  f"AP@0.5 {100 * ap[0.5]:.2f}, max |diff| {error:.1e}"))
 
@@ -133,6 +142,8 @@ def main() -> None:
     print("| --- | ---: | ---: | ---: | --- |")
     for name, ours, theirs, check in rows:
         print(f"| {name} | {1e3 * ours:.1f} | {1e3 * theirs:.1f} | {theirs / ours:.1f}x | {check} |")
+    if failures:
+        raise SystemExit("disagreement with the reference: " + "; ".join(failures))
 
 
 if __name__ == "__main__":

@@ -92,8 +92,9 @@ def numpy_slab(origin: np.ndarray, directions: np.ndarray, boxes: np.ndarray, ma
     return np.concatenate(ranges), np.concatenate(index)
 
 
-def lidar_rows(repeats: int) -> list[str]:
-    rows = []
+def lidar_rows(repeats: int) -> tuple[list[str], list[str]]:
+    """The LiDAR rows, and the sweeps whose hits per box disagree with the numpy slab test."""
+    rows, disagreements = [], []
     rng = np.random.default_rng(0)
     boxes = car_scene(rng)
     for preset in ("32", "64"):
@@ -106,6 +107,8 @@ def lidar_rows(repeats: int) -> list[str]:
                                                          lidar.max_range), max(2, repeats // 10), warmup=0)
         baseline_box_hits = np.bincount(index[index >= 0], minlength=len(boxes))
         agree = np.array_equal(baseline_box_hits, scan.counts(len(boxes)))
+        if not agree:
+            disagreements.append(f"{preset}-channel sweep: hits per box differ from the numpy slab test")
         rays = lidar.rays
         rows.append(f"| LiDAR sweep {lidar.channels} x {lidar.azimuth_steps}, 30 boxes | {ours * 1e3:.2f} ms "
                     f"({rays / ours / 1e6:.1f} M rays/s) | numpy slab test: {base * 1e3:.1f} ms "
@@ -117,7 +120,7 @@ def lidar_rows(repeats: int) -> list[str]:
     rows.append(f"| LiDAR, 4 sensors of 32 x 1024 in one call | {ours * 1e3:.2f} ms "
                 f"({4 * lidar.rays / ours / 1e6:.1f} M rays/s) | one call per sensor: {base * 1e3:.2f} ms | "
                 f"{base / ours:.2f}x | one Embree scene for all sensors |")
-    return rows
+    return rows, disagreements
 
 
 def highway_env_step_time(frames: int) -> float:
@@ -169,7 +172,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     args = parser.parse_args()
     repeats, frames = (10, 60) if args.quick else (40, 200)
-    rows = lidar_rows(repeats) + traffic_rows(frames)
+    rows, disagreements = lidar_rows(repeats)
+    rows += traffic_rows(frames)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"Scene benchmarks ({os.cpu_count()} CPUs, load average {load:.2f}; medians):\n")
     print("| what | ours | baseline (same run) | baseline / ours | note |")
@@ -178,6 +182,8 @@ def main() -> None:
         print(row)
     print()
     readers.main(["--repeats", "2"] if args.quick else [])
+    if disagreements:
+        raise SystemExit("disagreement with the baseline: " + "; ".join(disagreements))
 
 
 if __name__ == "__main__":
