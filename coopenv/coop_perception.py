@@ -27,7 +27,6 @@ from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec
@@ -38,11 +37,9 @@ from coopenv.conditions import Conditions, FrameDraws, Latency, Loss
 from coopenv.config import RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
 from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
-from coopenv.rewards import Outcome, Reward, qualities
+from coopenv.rewards import Outcome, Reward, qualities, step_qualities
 from coopenv.sources.registry import open_source
-from perception.boxes import _bev_iou_pairs
 from perception.head import Detections
-from perception.metrics import FrameQuality
 from perception.structures import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env", "DEFAULT_FUSION_MEMO"]
@@ -574,52 +571,6 @@ class CoopPerceptionEnv(ParallelEnv):
         while len(preps) < self.max_cycles and (source.remaining is None or source.remaining > 0):
             preps.append(self._prepare(source.step(), len(preps)))
         return preps
-
-
-def step_qualities(detections: list[Detections], ground_truth: list[tuple[np.ndarray, np.ndarray]],
-                   measure: str, iou_threshold: float, score_threshold: float) -> np.ndarray:
-    """:func:`coopenv.rewards.qualities`, the same numbers (tests/coopenv/test_memo.py compares them), with less
-    overhead for the few receivers of a step. The F1 family matches greedily -- each frame's detections in
-    descending score order, each taking the remaining ground-truth box of its class with the highest BEV IoU
-    (the first of equal ones), a hit when that IoU reaches the threshold -- so only the pairs at or above the
-    threshold can decide anything: the receivers are laid out together and matched on those pairs alone, their
-    IoUs from one call. AP goes to ``qualities``."""
-    threshold = float(iou_threshold)
-    if measure == "ap" or not 0.0 < threshold <= 1.0 or not detections:
-        return qualities(detections, ground_truth, measure, iou_threshold, score_threshold)
-    n = len(detections)
-    scores = np.concatenate([np.asarray(d.scores, dtype=np.float64).reshape(-1) for d in detections])
-    frame = np.repeat(np.arange(n), [len(d.scores) for d in detections])
-    keep = np.flatnonzero(scores >= score_threshold)
-    order = keep[np.lexsort((-scores[keep], frame[keep]))]  # frame by frame, each by descending score (stable)
-    kept = np.bincount(frame[keep], minlength=n).tolist()
-    gt_frame = np.repeat(np.arange(n), [len(labels) for _, labels in ground_truth])
-    tp = [0] * n
-    if len(order) and len(gt_frame):
-        labels = np.concatenate([np.asarray(d.labels, dtype=np.int64).reshape(-1) for d in detections])[order]
-        gt_labels = np.concatenate([np.asarray(labels, dtype=np.int64).reshape(-1) for _, labels in ground_truth])
-        rank, gt = np.nonzero((frame[order][:, None] == gt_frame[None, :]) & (labels[:, None] == gt_labels[None, :]))
-        if len(rank):
-            boxes = np.concatenate([np.asarray(d.boxes, dtype=np.float64).reshape(-1, 7) for d in detections])
-            gt_boxes = np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 7) for b, _ in ground_truth])
-            # The pairwise IoU perception.metrics matches on (its inputs are the backend's finite boxes).
-            iou = _bev_iou_pairs(torch.from_numpy(boxes[order[rank]]), torch.from_numpy(gt_boxes[gt])).numpy()
-            hits = np.flatnonzero(iou >= threshold)
-            rows, gts, values = rank[hits].tolist(), gt[hits].tolist(), iou[hits].tolist()
-            owner = frame[order].tolist()
-            taken: set[int] = set()
-            k = 0
-            while k < len(rows):  # detection by detection (rank order), its candidates in ground-truth order
-                row, chosen, top = rows[k], -1, -1.0
-                while k < len(rows) and rows[k] == row:
-                    if values[k] > top and gts[k] not in taken:
-                        chosen, top = gts[k], values[k]
-                    k += 1
-                if chosen >= 0:
-                    taken.add(chosen)
-                    tp[owner[row]] += 1
-    return np.array([getattr(FrameQuality(tp=t, fp=d - t, fn=len(labels) - t), measure)
-                     for t, d, (_, labels) in zip(tp, kept, ground_truth, strict=True)], dtype=np.float64)
 
 
 def _read_only(detections: Detections) -> Detections:

@@ -1,33 +1,20 @@
 """The fusion memo and the step's shortcuts change no result: the same episodes run with the memo on and off
 give the same observations, rewards, terminations, truncations and infos, step by step."""
 
-import dataclasses
 
 import numpy as np
 import pytest
-import torch
 
 import coopenv
 from coopenv.backends import Delivery
 from coopenv.baselines import make_policy
-from coopenv.coop_perception import step_qualities
 from coopenv.episode_cache import FusionMemo
 from coopenv.lidar import LidarSimulator
-from coopenv.rewards import qualities
+from coopenv.rewards import qualities, step_qualities
 from perception.head import Detections
+from tests.coopenv.test_env import tiny_detector
 
 SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 10}
-
-
-def tiny_detector():
-    from perception.config import BackboneConfig, load_preset
-    from perception.detector import CooperativeDetector
-
-    torch.manual_seed(0)
-    config = dataclasses.replace(load_preset("lite"), point_range=(-25.6, -25.6, -3.0, 25.6, 25.6, 1.0),
-                                 pfn_channels=8, shrink_channels=16, compression_ratio=4,
-                                 backbone=BackboneConfig((1, 1, 1), (2, 2, 2), (8, 16, 16), (1, 2, 4), (8, 8, 8)))
-    return CooperativeDetector(config, "sada").eval()
 
 
 def identical(a, b, where="") -> None:
