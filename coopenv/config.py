@@ -15,24 +15,12 @@ import numpy as np
 from coopenv.comm import FRAME_RATE, MessageLevels, budget_bytes
 from coopenv.conditions import Conditions, make_conditions
 from coopenv.rewards import QUALITIES, Reward
-from perception._validate import non_negative_number
+from perception._validate import flag, integer, non_negative_number
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig",
            "RENDER_MODES"]
 
 RENDER_MODES = ("rgb_array", "human")
-
-
-def _flag(name: str, value) -> None:
-    """A yes / no setting must be a bool: ``"False"`` is a string that Python would read as true."""
-    if not isinstance(value, bool | np.bool_):
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-
-
-def _positive_int(name: str, value) -> int:
-    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -49,7 +37,7 @@ class SceneConfig:
     episode_seeds: int | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "max_cycles", _positive_int("max_cycles", self.max_cycles))
+        object.__setattr__(self, "max_cycles", integer(self.max_cycles, "max_cycles", 1))
         if non_negative_number(self.communication_range, "communication_range") == 0:
             raise ValueError("communication_range must be positive, got 0")
         object.__setattr__(self, "communication_range", float(self.communication_range))
@@ -83,7 +71,7 @@ class AgentConfig:
             raise ValueError(f"action_mode must be 'levels' or 'whom', got {self.action_mode!r}")
         if self.observation not in ("flat", "dict"):
             raise ValueError(f"observation must be 'flat' or 'dict', got {self.observation!r}")
-        object.__setattr__(self, "bev_size", _positive_int("bev_size", self.bev_size))
+        object.__setattr__(self, "bev_size", integer(self.bev_size, "bev_size", 1))
 
 
 @dataclass(frozen=True)
@@ -100,8 +88,7 @@ class ChannelConfig:
     conditions: Conditions = Conditions("ideal")
 
     def __post_init__(self):
-        _flag("shared_channel", self.shared_channel)
-        object.__setattr__(self, "shared_channel", bool(self.shared_channel))
+        object.__setattr__(self, "shared_channel", flag(self.shared_channel, "shared_channel"))
         if not isinstance(self.levels, MessageLevels):
             object.__setattr__(self, "levels", MessageLevels(self.levels))
 

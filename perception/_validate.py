@@ -1,11 +1,14 @@
-"""Argument checks shared by the public functions: shapes and finiteness, with errors naming the argument."""
+"""Argument checks shared by the public functions: shapes and finiteness, with errors naming the argument.
+
+Loads no torch of its own (a config can be checked without it): a tensor is recognised once torch is loaded.
+"""
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+import math
+import sys
 
-ArrayLike = np.ndarray | torch.Tensor
+import numpy as np
 
 
 def as_float_array(value, name: str, trailing: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
@@ -13,7 +16,7 @@ def as_float_array(value, name: str, trailing: tuple[int | None, ...], dtype=np.
 
     Raises ``ValueError`` naming ``name`` when the shape does not fit or a value is NaN or infinite.
     """
-    if isinstance(value, torch.Tensor):
+    if _is_tensor(value):
         value = value.detach().cpu().numpy()
     try:
         array = np.asarray(value, dtype=dtype)
@@ -23,6 +26,12 @@ def as_float_array(value, name: str, trailing: tuple[int | None, ...], dtype=np.
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} contains NaN or infinite values")
     return array
+
+
+def _is_tensor(value) -> bool:
+    """Whether ``value`` is a torch tensor (there is none unless torch is loaded)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(value, torch.Tensor)
 
 
 def check_shape(shape: tuple[int, ...], name: str, trailing: tuple[int | None, ...]) -> None:
@@ -35,15 +44,58 @@ def check_shape(shape: tuple[int, ...], name: str, trailing: tuple[int | None, .
             raise ValueError(f"{name} must have shape {wanted}, got {tuple(shape)}")
 
 
-def check_finite_tensor(tensor: torch.Tensor, name: str) -> None:
-    """Raise ``ValueError`` if ``tensor`` holds NaN or infinite values."""
-    if tensor.numel() and not bool(torch.isfinite(tensor).all()):
+def check_finite_tensor(tensor, name: str) -> None:
+    """Raise ``ValueError`` if the torch ``tensor`` holds NaN or infinite values."""
+    if tensor.numel() and not bool(tensor.isfinite().all()):
         raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def real_number(value, name: str, low: float = -math.inf, high: float = math.inf) -> float:
+    """``value`` as a float, after checking that it is a finite real number (not a bool, not a string) from
+    ``low`` to ``high``."""
+    real = not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+    if not real or not np.isfinite(value) or not low <= value <= high:
+        raise ValueError(f"{name} must be a finite number{_bounds(low, high)}, got {value!r}")
+    return float(value)
+
+
+def _bounds(low: float, high: float) -> str:
+    """The finite ones of ``low`` and ``high`` in words, for an error message."""
+    if math.isfinite(low) and math.isfinite(high):
+        return f" from {low:g} to {high:g}"
+    if math.isfinite(low):
+        return f" >= {low:g}"
+    return f" <= {high:g}" if math.isfinite(high) else ""
 
 
 def non_negative_number(value, name: str) -> float:
     """``value`` as a float, after checking that it is a finite real number >= 0 (not a bool, not a string)."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
-            or not np.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return real_number(value, name, low=0.0)
+
+
+def positive_number(value, name: str) -> float:
+    """``value`` as a float, after checking that it is a finite real number > 0 (not a bool, not a string)."""
+    if real_number(value, name) <= 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return float(value)
+
+
+def real_numbers(value, name: str, length: int | None = None) -> tuple[float, ...]:
+    """``value``, a list or tuple of ``length`` finite real numbers (None: one or more), as a tuple of floats."""
+    if not isinstance(value, list | tuple) or (len(value) != length if length is not None else not value):
+        raise ValueError(f"{name} must be a list of {length or 'one or more'} numbers, got {value!r}")
+    return tuple(real_number(v, f"{name}[{k}]") for k, v in enumerate(value))
+
+
+def integer(value, name: str, minimum: int = 0) -> int:
+    """``value`` as an int, after checking that it is an integer (not a bool, a float or a string) >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def flag(value, name: str) -> bool:
+    """``value`` as a bool, after checking that it is one: ``"False"`` is a string that Python would read as true."""
+    if not isinstance(value, bool | np.bool_):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)

@@ -8,15 +8,21 @@ counts of its Table 1), ``paper-codd`` the same on CODD's height range, ``lite``
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-__all__ = ["AnchorClass", "BackboneConfig", "DetectorConfig", "load_preset", "preset_names"]
+from perception._validate import flag, integer, positive_number, real_number, real_numbers
+from perception.io import read_yaml
+
+__all__ = ["AnchorClass", "BackboneConfig", "DetectorConfig", "load_preset", "preset_names", "MAX_GRID_CELLS"]
+
+MAX_GRID_CELLS = 1 << 22  # pillars of the BEV grid: 2048 x 2048; paper-opv2v has 704 x 200
+PRESETS_DIR = Path(str(resources.files("perception.configs")))
 
 
 @dataclass(frozen=True)
@@ -34,13 +40,15 @@ class AnchorClass:
     negative: float = 0.45
 
     def __post_init__(self):
-        if len(self.size) != 3 or min(self.size) <= 0:
-            raise ValueError(f"anchor class {self.name!r}: size must be three positive numbers, got {self.size}")
-        if not 0 <= self.negative <= self.positive <= 1:
-            raise ValueError(f"anchor class {self.name!r}: need 0 <= negative <= positive <= 1, "
-                             f"got {self.negative} and {self.positive}")
-        if not self.yaws:
-            raise ValueError(f"anchor class {self.name!r}: yaws must not be empty")
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"anchor class name must be a non-empty string, got {self.name!r}")
+        where = f"anchor class {self.name!r}"
+        _set(self, "label", integer(self.label, f"{where} label"))
+        _set(self, "size", _positive_numbers(self.size, f"{where} size", 3))
+        _set(self, "z", real_number(self.z, f"{where} z"))
+        _set(self, "yaws", real_numbers(self.yaws, f"{where} yaws"))
+        _set(self, "positive", real_number(self.positive, f"{where} positive", 0.0, 1.0))
+        _set(self, "negative", real_number(self.negative, f"{where} negative", 0.0, self.positive))
 
 
 @dataclass(frozen=True)
@@ -55,9 +63,15 @@ class BackboneConfig:
     num_upsample_filters: tuple[int, ...] = (128, 128, 128)
 
     def __post_init__(self):
+        for key in (f.name for f in dataclasses.fields(self)):
+            _set(self, key, _integers(getattr(self, key), f"backbone.{key}", 0 if key == "layer_nums" else 1))
         lengths = {len(v) for v in dataclasses.astuple(self)}
         if len(lengths) != 1:
             raise ValueError(f"backbone lists must have equal lengths, got {dataclasses.asdict(self)}")
+        strides = [math.prod(self.layer_strides[:k + 1]) / up for k, up in enumerate(self.upsample_strides)]
+        if len(set(strides)) != 1 or strides[0] != int(strides[0]):
+            raise ValueError(f"backbone.upsample_strides {self.upsample_strides} must bring every block of "
+                             f"layer_strides {self.layer_strides} to one whole stride, got {strides}")
 
     @property
     def out_channels(self) -> int:
@@ -97,12 +111,14 @@ class DetectorConfig:
     max_detections: int = 100
 
     def __post_init__(self):
+        self._check_types()
         x0, y0, z0, x1, y1, z1 = self.point_range
         if not (x0 < x1 and y0 < y1 and z0 < z1):
             raise ValueError(f"point_range must be (x_min, y_min, z_min, x_max, y_max, z_max), got "
                              f"{self.point_range}")
-        if min(self.pillar_size) <= 0:
-            raise ValueError(f"pillar_size must be positive, got {self.pillar_size}")
+        if self.own_vehicle is not None and not (self.own_vehicle[0] < self.own_vehicle[2]
+                                                 and self.own_vehicle[1] < self.own_vehicle[3]):
+            raise ValueError(f"own_vehicle must be (x_min, y_min, x_max, y_max) or None, got {self.own_vehicle}")
         for size, extent, axis in ((self.pillar_size[0], x1 - x0, "x"), (self.pillar_size[1], y1 - y0, "y")):
             cells = extent / size
             if abs(cells - round(cells)) > 1e-6:
@@ -114,10 +130,38 @@ class DetectorConfig:
         if self.grid_size[0] % stride or self.grid_size[1] % stride:
             raise ValueError(f"the pillar grid {self.grid_size} must be divisible by the backbone's total "
                              f"stride {stride}")
+        if self.grid_size[0] * self.grid_size[1] > MAX_GRID_CELLS:
+            raise ValueError(f"the pillar grid {self.grid_size} has more than {MAX_GRID_CELLS} cells: point_range "
+                             "too wide or pillar_size too small")
         if not self.anchors or sorted(a.label for a in self.anchors) != list(range(len(self.anchors))):
             raise ValueError("anchors must list one class per label 0, 1, ...")
-        if self.max_cav < 1:
-            raise ValueError(f"max_cav must be >= 1, got {self.max_cav}")
+        compressed = (self.backbone.out_channels, *([self.shrink_channels] if self.shrink_channels else []))
+        if self.compression_ratio and any(c % self.compression_ratio for c in compressed):
+            raise ValueError(f"compression_ratio {self.compression_ratio} must divide the channels it compresses "
+                             f"(the backbone's {self.backbone.out_channels}, shrink_channels "
+                             f"{self.shrink_channels}), or be 0")
+
+    def _check_types(self) -> None:
+        """Check every field's type and range, naming the key, and store lists as tuples and numbers as floats."""
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name must be a non-empty string, got {self.name!r}")
+        _set(self, "point_range", real_numbers(self.point_range, "point_range", 6))
+        _set(self, "pillar_size", _positive_numbers(self.pillar_size, "pillar_size", 2))
+        if not isinstance(self.anchors, tuple | list) or not all(isinstance(a, AnchorClass) for a in self.anchors):
+            raise ValueError(f"anchors must be a list of AnchorClass, got {self.anchors!r}")
+        _set(self, "anchors", tuple(self.anchors))
+        if not isinstance(self.backbone, BackboneConfig):
+            raise ValueError(f"backbone must be a BackboneConfig, got {self.backbone!r}")
+        if self.own_vehicle is not None:
+            _set(self, "own_vehicle", real_numbers(self.own_vehicle, "own_vehicle", 4))
+        for key, minimum in (("max_points_per_pillar", 1), ("max_pillars_train", 1), ("max_pillars_test", 1),
+                             ("pfn_channels", 1), ("shrink_channels", 0), ("compression_ratio", 0), ("max_cav", 1),
+                             ("nms_top_k", 1), ("max_detections", 1)):
+            _set(self, key, integer(getattr(self, key), key, minimum))
+        _set(self, "align_to_world", flag(self.align_to_world, "align_to_world"))
+        _set(self, "communication_range", positive_number(self.communication_range, "communication_range"))
+        for key in ("score_threshold", "nms_threshold"):
+            _set(self, key, real_number(getattr(self, key), key, 0.0, 1.0))
 
     @property
     def grid_size(self) -> tuple[int, int]:
@@ -163,11 +207,15 @@ class DetectorConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown detector config keys: {sorted(unknown)}")
+        anchors, backbone = data.pop("anchors", None), data.pop("backbone", {})
+        if not isinstance(anchors, list | tuple) or not all(isinstance(a, dict) for a in anchors):
+            raise ValueError(f"anchors must be a list of mappings, one per class, got {anchors!r}")
+        if not isinstance(backbone, dict):
+            raise ValueError(f"backbone must be a mapping, got {backbone!r}")
         try:
-            anchors = tuple(AnchorClass(**_tuples(a)) for a in data.pop("anchors"))
-            backbone = BackboneConfig(**_tuples(data.pop("backbone", {})))
-            return cls(anchors=anchors, backbone=backbone, **_tuples(data))
-        except (TypeError, KeyError) as error:
+            anchors = tuple(AnchorClass(**_tuples(a)) for a in anchors)
+            return cls(anchors=anchors, backbone=BackboneConfig(**_tuples(backbone)), **_tuples(data))
+        except TypeError as error:
             raise ValueError(f"bad detector config: {error}") from error
 
 
@@ -175,30 +223,38 @@ def _tuples(mapping: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in mapping.items()}
 
 
+def _set(config, key: str, value) -> None:
+    """Store a checked field of a frozen dataclass."""
+    object.__setattr__(config, key, value)
+
+
+def _integers(value, name: str, minimum: int) -> tuple[int, ...]:
+    """``value``, a non-empty list or tuple of integers >= ``minimum``, as a tuple of ints."""
+    if not isinstance(value, list | tuple) or not value:
+        raise ValueError(f"{name} must be a list of one or more integers, got {value!r}")
+    return tuple(integer(v, f"{name}[{k}]", minimum) for k, v in enumerate(value))
+
+
+def _positive_numbers(value, name: str, length: int) -> tuple[float, ...]:
+    """``value``, a list or tuple of ``length`` finite numbers > 0, as a tuple of floats."""
+    return tuple(positive_number(v, f"{name}[{k}]") for k, v in enumerate(real_numbers(value, name, length)))
+
+
 def preset_names() -> list[str]:
     """Names of the shipped presets."""
-    return sorted(p.name.removesuffix(".yaml") for p in resources.files("perception.configs").iterdir()
-                  if p.name.endswith(".yaml"))
+    return sorted(p.name.removesuffix(".yaml") for p in PRESETS_DIR.iterdir() if p.name.endswith(".yaml"))
 
 
 def load_preset(name_or_path: str | Path) -> DetectorConfig:
-    """A shipped preset by name (``paper-opv2v``, ``paper-codd``, ``lite``) or a YAML file of the same form."""
+    """A shipped preset by name (``paper-opv2v``, ``paper-codd``, ``lite``) or a YAML file of the same form,
+    read within :func:`perception.io.read_yaml`'s bounds; ``ValueError`` naming the file and the bad key."""
     path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") and path.exists():
-        text = path.read_text()
-        where = str(path)
-    else:
+    if not (path.suffix in (".yaml", ".yml") and path.exists()):
         if str(name_or_path) not in preset_names():
             raise ValueError(f"unknown preset {name_or_path!r}; shipped presets: {', '.join(preset_names())}")
-        text = resources.files("perception.configs").joinpath(f"{name_or_path}.yaml").read_text()
-        where = f"preset {name_or_path}"
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise ValueError(f"{where}: not valid YAML: {error}") from error
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping of config keys")
+        path = PRESETS_DIR / f"{name_or_path}.yaml"
+    data = read_yaml(path)  # its errors name the file
     try:
         return DetectorConfig.from_dict(data)
     except ValueError as error:
-        raise ValueError(f"{where}: {error}") from error
+        raise ValueError(f"{path}: {error}") from error

@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -5,10 +6,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_cooperative_detection_example_runs():
+def test_cooperative_detection_example_finds_the_objects():
+    """The shipped detector finds most of the objects of both frames: AP well above an untrained model's 0."""
     result = subprocess.run([sys.executable, str(ROOT / "examples" / "cooperative_detection.py"), "--frames", "2"],
                             capture_output=True, text=True, timeout=300, check=True, cwd=ROOT)
-    assert "frame 1:" in result.stdout and "| vehicle | 0.5 |" in result.stdout
+    found = [int(n) for n in re.findall(r"^frame \d+: (\d+) detections", result.stdout, re.MULTILINE)]
+    assert len(found) == 2 and min(found) > 0, result.stdout
+    ap = {(name, iou): float(value) for name, iou, value in
+          re.findall(r"^\| (\w+) \| ([\d.]+) \| ([\d.]+) \|$", result.stdout, re.MULTILINE)}
+    assert ap[("vehicle", "0.5")] >= 50 and ap[("pedestrian", "0.1")] >= 50, result.stdout
 
 
 def run(script, *args):

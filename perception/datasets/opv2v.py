@@ -67,7 +67,7 @@ from perception.geometry import (
     pose_to_carla,
     transform_boxes,
 )
-from perception.io import atomic_write
+from perception.io import MAX_YAML_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES, atomic_write, read_yaml
 from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 
 __all__ = ["OPV2V", "write_frame", "frame_written", "read_pcd", "write_pcd", "TICK", "TICKS_PER_SECOND", "ENCODINGS",
@@ -80,13 +80,8 @@ ENCODINGS = ("binary_compressed", "binary", "ascii")
 SECTIONS = {"vehicles": VEHICLE, "pedestrians": PEDESTRIAN}
 _STAMP_FILE = re.compile(r"(\d+)\.yaml")
 _INTEGER = re.compile(r"-?\d+")
-# The C build of PyYAML's SafeLoader / SafeDumper when present (same safe subset of YAML, ~10x faster).
-_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+# The C build of PyYAML's SafeDumper when present (same safe subset of YAML, ~10x faster).
 _SAFE_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
-# An OPV2V yaml is a few kB with a few thousand nodes and a nesting depth of 4.
-MAX_YAML_BYTES = 16 << 20
-MAX_YAML_NODES = 1_000_000
-MAX_YAML_DEPTH = 32
 MAX_POINT_COUNT = 2**31 - 1  # a stored lidar_points count
 _INT64 = np.iinfo(np.int64)
 MAX_PCD_POINTS = 1 << 24  # an OPV2V cloud holds ~100k points; a 128-channel LiDAR sweep a few million
@@ -200,62 +195,6 @@ def write_pcd(path: str | os.PathLike, points, encoding: str = "binary_compresse
     columns = [np.ascontiguousarray(points[:, i]) for i in range(4)] + [red]
     cloud = PointCloud.from_points(columns, _PCD_FIELDS, _PCD_TYPES)
     return atomic_write(path, lambda handle: cloud.save(handle, encoding=Encoding(encoding)))
-
-
-def read_yaml(path: str | os.PathLike) -> dict:
-    """A yaml file that must hold a mapping, parsed with the safe loader; its size and its node graph (aliases
-    expanded) are checked before any Python object is built."""
-    try:
-        with open(path, "rb") as handle:
-            size = os.fstat(handle.fileno()).st_size
-            if size > MAX_YAML_BYTES:
-                raise DatasetError(f"{path}: a yaml file of {size} bytes, more than the {MAX_YAML_BYTES} allowed")
-            loader = _SAFE_LOADER(handle)
-            try:
-                node = loader.get_single_node()
-                if node is not None:
-                    _check_yaml_size(node, path)
-                content = None if node is None else loader.construct_document(node)
-            finally:
-                loader.dispose()
-    except FileNotFoundError:
-        raise DatasetError(f"missing yaml file {path}") from None
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as error:
-        raise DatasetError(f"{path}: unreadable yaml ({type(error).__name__}: {error})") from error
-    if not isinstance(content, dict):
-        raise DatasetError(f"{path}: expected a mapping at the top level, got {type(content).__name__}")
-    return content
-
-
-def _check_yaml_size(root: yaml.Node, path) -> None:
-    """Refuse a composed yaml graph that expands (every alias as a copy of its anchor) to more than
-    :data:`MAX_YAML_NODES` nodes, nests deeper than :data:`MAX_YAML_DEPTH` or refers to itself; each shared
-    node is counted once, so the check takes time in the size of the file, not of the expansion."""
-    expanded: dict[int, int] = {}
-    active: set[int] = set()
-
-    def size(node: yaml.Node, depth: int) -> int:
-        if isinstance(node, yaml.ScalarNode):
-            return 1
-        if id(node) in expanded:
-            return expanded[id(node)]
-        if id(node) in active:
-            raise DatasetError(f"{path}: a yaml alias refers to a node that contains it")
-        if depth > MAX_YAML_DEPTH:
-            raise DatasetError(f"{path}: yaml nested deeper than {MAX_YAML_DEPTH} levels")
-        active.add(id(node))
-        children = node.value if isinstance(node, yaml.SequenceNode) else [n for pair in node.value for n in pair]
-        total = 1
-        for child in children:
-            total += size(child, depth + 1)
-            if total > MAX_YAML_NODES:
-                raise DatasetError(f"{path}: the yaml expands (aliases included) to more than {MAX_YAML_NODES} "
-                                   "nodes")
-        active.discard(id(node))
-        expanded[id(node)] = total
-        return total
-
-    size(root, 0)
 
 
 def write_yaml(path: str | os.PathLike, content: dict) -> Path:
@@ -539,7 +478,7 @@ class OPV2V(EpisodeSequence):
     def _read_cav(self, folder_path: Path, folder: str, stamp: str) -> _CAVRecord:
         yaml_path = folder_path / f"{stamp}.yaml"
         pcd_path = folder_path / f"{stamp}.pcd"
-        content = read_yaml(inside_root(yaml_path, self.root))
+        content = read_yaml(inside_root(yaml_path, self.root), DatasetError)
         if not pcd_path.exists():
             raise DatasetError(f"missing point cloud {pcd_path} (its yaml {yaml_path.name} exists)")
         points = points_from_left_handed(read_pcd(inside_root(pcd_path, self.root)))

@@ -5,6 +5,9 @@ from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parall
 import coopenv
 from coopenv.export import export
 from coopenv.lidar import LidarSimulator
+from coopenv.observation import OWN, SLOT, slot_features
+from coopenv.render import _VEHICLE_COLOURS as VEHICLE_COLOURS
+from coopenv.render import LINK_COLOURS
 from coopenv.sources.highway import HighwaySource
 
 SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 12}  # a small LiDAR and short episodes
@@ -62,6 +65,31 @@ def test_max_cycles():
 
 def test_render(config):
     render_test(lambda render_mode=None: coopenv.env(render_mode=render_mode, **config))
+
+
+def pixels_of(image: np.ndarray, colour: str) -> int:
+    """How many pixels of ``image`` have exactly the colour ``#rrggbb``."""
+    rgb = [int(colour[k:k + 2], 16) for k in (1, 3, 5)]
+    return int((image == rgb).all(axis=-1).sum())
+
+
+def test_the_render_shows_every_vehicle_and_the_links_served():
+    env = coopenv.parallel_env(render_mode="rgb_array", **FAST)
+    env.reset(seed=1)
+    start = env.render()
+    assert start.shape == (640, 640, 3) and start.dtype == np.uint8
+    assert 0.02 < (start != 255).any(axis=-1).mean() < 0.5  # points, boxes and markers on a white ground
+    for k in range(len(env.agents)):
+        assert pixels_of(start, VEHICLE_COLOURS[k]) > 0, f"no pixel of vehicle {k}'s colour"
+    assert not any(pixels_of(start, colour) for colour in LINK_COLOURS.values())  # nothing served yet
+    _, _, _, _, infos = env.step({a: np.ones(env.partners, dtype=np.int64) for a in env.agents})  # boxes
+    assert all(set(i["served"].values()) == {"boxes"} for i in infos.values())
+    boxes = env.render()
+    assert pixels_of(boxes, LINK_COLOURS["boxes"]) > 0 and not pixels_of(boxes, LINK_COLOURS["sparse"])
+    env.step({a: np.full(env.partners, 2) for a in env.agents})  # the smallest sparse maps
+    sparse = env.render()
+    assert pixels_of(sparse, LINK_COLOURS["sparse"]) > 0 and not pixels_of(sparse, LINK_COLOURS["boxes"])
+    assert (start != boxes).any(axis=-1).mean() > 0.01  # the traffic moved
 
 
 def test_metadata_and_spaces():
@@ -181,13 +209,48 @@ def test_infos_carry_detections_and_ground_truth():
     assert set(info) >= {"quality", "quality_alone", "bytes", "budget", "requested", "served", "dropped", "frame"}
 
 
-def test_dict_observations_and_whom_mode():
-    env = coopenv.parallel_env(observation="dict", action_mode="whom", **FAST)
-    observations, _ = env.reset(seed=0)
-    assert env.observation_space("cav0").contains(observations["cav0"])
-    assert observations["cav0"]["bev"].shape == (3, 32, 32)
-    observations, _, _, _, infos = env.step({a: np.array([1, 0, 0], dtype=np.int8) for a in env.agents})
-    assert all(set(i["requested"].values()) <= {"full"} for i in infos.values())
+def test_the_bev_raster_shows_own_detections_and_the_partners():
+    """Channel 0 holds the agent's own detection scores, 1 its partners' box centres, 2 the partners' positions
+    (the slots' dx, dy of the vector observation), each in the cell of its x, y and nowhere else."""
+    env = coopenv.parallel_env(observation="dict", **FAST)
+    observations, _ = env.reset(seed=3)
+    x0, y0, x1, y1 = env.backend.extent
+    reach = env.config.scene.communication_range
+    filled = np.zeros(3, dtype=int)
+    for agent, observation in observations.items():
+        assert env.observation_space(agent).contains(observation)
+        own, bev = observation["vector"][:len(OWN)], observation["bev"]
+        assert bev.shape == (3, 32, 32)
+        boxes = round(float(own[OWN.index("boxes")]) * 50)
+        if boxes:
+            assert 0 < np.count_nonzero(bev[0]) <= boxes
+            assert bev[0].max() == pytest.approx(own[OWN.index("max_score")], abs=1e-6)
+        else:
+            assert not bev[0].any()
+        slots = slot_features(observation)
+        valid = slots[:, SLOT.index("valid")] == 1
+        xy = slots[valid][:, [SLOT.index("dx"), SLOT.index("dy")]] * reach
+        inside = xy[(xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)]
+        cells = np.floor((inside - [x0, y0]) / [x1 - x0, y1 - y0] * 32).astype(int)
+        expected = np.zeros((32, 32), dtype=np.float32)
+        expected[cells[:, 1], cells[:, 0]] = 1.0
+        np.testing.assert_array_equal(bev[2], expected)
+        assert set(np.unique(bev[1])) <= {0.0, 1.0} and (valid.any() or not bev[1].any())
+        filled += [np.count_nonzero(c) for c in bev]
+    assert (filled > 0).all(), f"seed 3 no longer puts content in every channel: {filled}"
+
+
+def test_whom_mode_asks_the_chosen_partner_for_its_full_map():
+    env = coopenv.parallel_env(action_mode="whom", budget="dsrc-27", **FAST)  # room for one full map each
+    observations, _ = env.reset(seed=3)
+    _, _, _, _, infos = env.step({a: np.array([1, 0, 0], dtype=np.int8) for a in env.agents})
+    asked = 0
+    for agent, info in infos.items():
+        nearest = slot_features(observations[agent])[0, SLOT.index("valid")] == 1
+        assert list(info["requested"].values()) == (["full"] if nearest else [])
+        assert info["served"] == info["requested"]
+        asked += nearest
+    assert asked >= 2
 
 
 def test_bad_actions_and_stepping_after_the_end():

@@ -6,11 +6,13 @@ import torch
 
 from perception.config import BackboneConfig, load_preset
 from perception.detector import CooperativeDetector
+from perception.evaluate import RECALL_IOU, RECALL_MIN_SCORE
 from perception.fusion import fusion_names
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
 from perception.head import Detections, decode_detections
 from perception.merging import in_view, merged_cloud
-from perception.metrics import APEvaluator
+from perception.metrics import APEvaluator, matched_ground_truth
+from perception.pretrained import pretrained_info, pretrained_names
 from perception.structures import Request, Sample
 from perception.synthetic import synthetic_cloud
 
@@ -75,19 +77,70 @@ def frame():
     return [synthetic_cloud(rng, world, invert_pose(p), per_box=100, ground=800, radius=14) for p in POSES]
 
 
-@pytest.mark.parametrize("fusion", ["none", "late", "early", "max", "avg", "sada", "c3d", "cada", "att", "v2vnet",
-                                    "v2xvit"])
-def test_every_model_detects(fusion, frame):
+# Live intersection traffic with coop-synth's settings, the kind of frame the shipped detectors were trained on.
+TRAFFIC_SEED, TRAFFIC_FRAME, TRAFFIC_CAVS = 20000, 16, 5
+# The registered fusion models without shipped weights, with the options of a small build of each.
+UNSHIPPED = {"v2xvit": {"depth": 1, "agent_heads": 2, "window_heads": (2, 1), "windows": (2, 4)}}
+
+
+@pytest.fixture(scope="module")
+def traffic():
+    """The clouds and poses of one live frame, and the ego's ground truth (boxes, labels) in the lite range."""
+    from coopenv.sources.highway import HighwaySource
+
+    source = HighwaySource("intersection", n_cavs=TRAFFIC_CAVS, seed=TRAFFIC_SEED, frame_rate=2, substeps=5,
+                           episode_frames=30, env_config={"initial_vehicle_count": 25, "spawn_probability": 0.9})
+    frame = source.reset(TRAFFIC_SEED)
+    for _ in range(TRAFFIC_FRAME):
+        frame = source.step()
+    x0, y0, _, x1, y1, _ = load_preset("lite").point_range
+    ids = frame.cav_ids
+    gt_boxes, gt_labels, _ = frame.ground_truth(ids[0], (x0, x1), (y0, y1))
+    assert {0, 1} <= set(gt_labels.tolist()), f"no car or no pedestrian near the ego: seed {TRAFFIC_SEED} changed"
+    return [frame.cavs[i].points for i in ids], [frame.cavs[i].pose for i in ids], gt_boxes, gt_labels
+
+
+def test_every_fusion_family_but_the_unshipped_has_trained_weights():
+    shipped = {pretrained_info(name)["fusion"] for name in pretrained_names()}
+    assert shipped == {"none", "late", "early", *fusion_names()} - set(UNSHIPPED)
+
+
+@pytest.mark.parametrize("name", pretrained_names())
+def test_every_shipped_model_detects(name, traffic):
+    """Asking every partner for what it fuses, a shipped detector finds at least one car and one pedestrian of
+    the live frame (the evaluation's recall IoU and score); an intermediate model finds objects from a mix of
+    sparse maps and boxes too."""
+    clouds, poses, gt_boxes, gt_labels = traffic
+    detector = CooperativeDetector.from_pretrained(name)
+    with torch.no_grad():
+        encoding = detector.encode(clouds, poses)
+        assert len(encoding.solo) == len(clouds)
+        found = found_objects(detector.detect(encoding, 0), gt_boxes, gt_labels)
+        assert found[gt_labels == 0].any() and found[gt_labels == 1].any(), found
+        if detector.intermediate:
+            mixed = detector.detect(encoding, 0, {1: "sparse", 2: "boxes"}, sparse_fraction=0.2)
+            assert found_objects(mixed, gt_boxes, gt_labels).any()
+
+
+def found_objects(detections: Detections, gt_boxes: np.ndarray, gt_labels: np.ndarray) -> np.ndarray:
+    """Which ground-truth objects ``detections`` find, as the evaluation's recall counts them."""
+    return matched_ground_truth(detections.boxes, detections.scores, gt_boxes, detections.labels, gt_labels,
+                                RECALL_IOU, RECALL_MIN_SCORE)
+
+
+@pytest.mark.parametrize("fusion", sorted(UNSHIPPED))
+def test_an_unshipped_model_runs_every_request_kind(fusion, frame):
+    """Without trained weights (its head biased to report boxes), the model still turns every kind of request
+    into boxes in the receiver's range."""
     torch.manual_seed(0)
-    detector = CooperativeDetector(TINY, fusion).eval()
-    encoding = detector.encode(frame, POSES)
-    assert len(encoding.solo) == 3
-    detections = detector.detect(encoding, 0)
-    assert isinstance(detections, Detections)
-    assert detections.boxes.shape == (len(detections), 7)
-    if fusion not in ("none", "late", "early"):
-        mixed = detector.detect(encoding, 0, {1: "sparse", 2: "boxes"}, sparse_fraction=0.2)
-        assert mixed.boxes.shape[1] == 7
+    detector = CooperativeDetector(TINY, fusion, **UNSHIPPED[fusion]).eval()
+    with torch.no_grad():
+        detector.head.cls.bias.fill_(0.0)
+        encoding = detector.encode(frame, POSES)
+        for partners in ({1: "full", 2: "full"}, {1: "sparse", 2: "boxes"}):
+            detections = detector.detect(encoding, 0, partners, sparse_fraction=0.2)
+            assert len(detections) > 0 and np.isfinite(detections.boxes).all()
+            assert TINY.in_range(detections.boxes).all()
 
 
 def test_batched_receivers_equal_one_at_a_time(frame):
