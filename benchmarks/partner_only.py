@@ -375,8 +375,8 @@ def _max_share(detector, encoding, partners, box) -> float:
     """Share of (cell, channel) pairs inside ``box`` (ego frame) where some partner's map is above the ego's."""
     plan = plan_slots(detector.config, encoding, [Request(0, {j: "full" for j in partners})])
     stack, mask = fusion_stack(plan, encoding.local, encoding.received)
-    if encoding.headings is not None:  # the ego's grid is in its map frame
-        box = to_map_frame(np.asarray(box, np.float64).reshape(1, 7), float(encoding.headings[0]))[0]
+    if encoding.map_frames is not None:  # the ego's grid is in its map frame
+        box = to_map_frame(np.asarray(box, np.float64).reshape(1, 7), encoding.map_frames[0])[0]
     x_min, y_min, _, x_max, y_max, _ = detector.config.point_range
     h, w = stack.shape[-2:]
     col = int((box[0] - x_min) / (x_max - x_min) * w)

@@ -127,7 +127,7 @@ class LearnedBackend(Backend):
             poses=encoding.poses, local=None if encoding.local is None else encoding.local.half(),
             stages=None if encoding.stages is None else [s.half() for s in encoding.stages],
             confidence=encoding.confidence.half(), speeds=np.array([c.speed for c in cavs]),
-            headings=encoding.headings)
+            map_frames=encoding.map_frames)
         state.solo = list(encoding.solo)
         return state, state.solo
 
@@ -159,7 +159,7 @@ class LearnedBackend(Backend):
         """The detector's encoding back from the stored state; the transmitted and received maps (the channel
         compressor's output, decoded) are recomputed only for the vehicles whose maps a request asks for (zero
         for the others, which no request reads; ``sent`` is then left out, as fusion reads only what arrives)."""
-        encoding = Encoding(state.clouds, state.poses, solo=state.solo, headings=state.headings)
+        encoding = Encoding(state.clouds, state.poses, solo=state.solo, map_frames=state.map_frames)
         encoding.confidence = state.confidence.float()
         senders = sorted({p for r in requests for p, kind in r.partners.items() if kind in ("full", "sparse")})
         if senders:
@@ -178,7 +178,7 @@ class LearnedBackend(Backend):
 @dataclass
 class _Stored:
     """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion;
-    ``headings`` the angles its maps were turned by (None: sensor frames)."""
+    ``map_frames`` its maps' frames (:mod:`perception.orientation`; None: sensor frames)."""
 
     clouds: list
     poses: np.ndarray
@@ -187,7 +187,7 @@ class _Stored:
     confidence: torch.Tensor
     speeds: np.ndarray
     solo: list[Detections] = field(default_factory=list)
-    headings: np.ndarray | None = None
+    map_frames: np.ndarray | None = None
 
     @staticmethod
     def combine(parts: Sequence[tuple[_Stored, list[int], np.ndarray]]) -> _Stored:
@@ -204,8 +204,8 @@ class _Stored:
             confidence=torch.cat([state.confidence[indices] for state, indices, _ in parts]),
             speeds=np.concatenate([state.speeds[indices] for state, indices, _ in parts]),
             solo=[state.solo[k] for state, indices, _ in parts for k in indices],
-            headings=None if first.headings is None else np.concatenate(
-                [state.headings[indices] for state, indices, _ in parts]))
+            map_frames=None if first.map_frames is None else np.concatenate(
+                [state.map_frames[indices] for state, indices, _ in parts]))
 
 
 def _values_per_cell(detector: CooperativeDetector) -> float:

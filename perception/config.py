@@ -104,6 +104,10 @@ class DetectorConfig:
     # Each vehicle turns its cloud to world axes before encoding, so every map of a frame shares one
     # orientation and a partner's map moves into a receiver's grid by a translation (perception.orientation).
     align_to_world: bool = False
+    # With align_to_world, each map is centred on the nearest point of a world lattice of this many metres
+    # (the fused map's cell), so maps at exact poses move by whole cells and are copied exactly; 0: centred on
+    # the sensor.
+    map_lattice: float = 0.0
     communication_range: float = 70.0
     score_threshold: float = 0.2
     nms_threshold: float = 0.15
@@ -159,6 +163,9 @@ class DetectorConfig:
                              ("nms_top_k", 1), ("max_detections", 1)):
             _set(self, key, integer(getattr(self, key), key, minimum))
         _set(self, "align_to_world", flag(self.align_to_world, "align_to_world"))
+        _set(self, "map_lattice", real_number(self.map_lattice, "map_lattice", 0.0, math.inf))
+        if self.map_lattice and not self.align_to_world:
+            raise ValueError("map_lattice needs align_to_world: only maps in world axes share a lattice")
         _set(self, "communication_range", positive_number(self.communication_range, "communication_range"))
         for key in ("score_threshold", "nms_threshold"):
             _set(self, key, real_number(getattr(self, key), key, 0.0, 1.0))

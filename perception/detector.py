@@ -44,7 +44,7 @@ from perception.geometry import as_pose, relative
 from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
 from perception.loss import detection_loss
 from perception.merging import in_view, merge_boxes, merged_cloud
-from perception.orientation import from_map_frame, headings, into_map_frames, to_map_frame
+from perception.orientation import from_map_frame, into_map_frames, map_frames, to_map_frame
 from perception.pillars import PillarEncoder
 from perception.pretrained import pretrained_path
 from perception.stacking import fusion_stack, plan_slots
@@ -117,10 +117,10 @@ class CooperativeDetector(nn.Module):
         tensors = self._clouds(clouds)
         if len(tensors) != len(poses):
             raise ValueError(f"got {len(tensors)} clouds but {len(poses)} poses")
-        encoding = Encoding(tensors, poses, headings=headings(poses) if self.config.align_to_world else None)
+        encoding = Encoding(tensors, poses, map_frames=map_frames(self.config, poses))
         if not tensors:
             return encoding
-        encoding.local, encoding.stages = self._local_maps(into_map_frames(self.config, tensors, encoding.headings))
+        encoding.local, encoding.stages = self._local_maps(into_map_frames(self.config, tensors, encoding.map_frames))
         encoding.sent, encoding.received = self.transmit(encoding.local)
         if solo:
             logits, residuals = self.head_outputs(self._solo_maps(encoding))
@@ -129,15 +129,15 @@ class CooperativeDetector(nn.Module):
                              for k, d in enumerate(self._decode(logits, residuals))]
         return encoding
 
-    def encode_stages(self, stages: Sequence[torch.Tensor], poses, map_headings: np.ndarray | None = None
+    def encode_stages(self, stages: Sequence[torch.Tensor], poses, frames: np.ndarray | None = None
                       ) -> Encoding:
         """The encoding of vehicles whose backbone stage maps (per stage, (n, C, H, W)) are given, as a stage
         cache stores them: the stages themselves for stage-fusing models, else the decoded (and shrunk) maps
-        and what they transmit. ``map_headings`` (n,): the angles the maps were turned by when encoded (None:
-        sensor frames); ``poses`` may differ from the poses they were encoded at (localisation error). No
-        clouds, no solo detections."""
+        and what they transmit. ``frames`` (n, 4, 4): the map frames they were encoded in
+        (:mod:`perception.orientation`; None: sensor frames); ``poses`` may differ from the poses they were
+        encoded at (localisation error). No clouds, no solo detections."""
         encoding = Encoding([], as_pose(poses, "poses").reshape(-1, 4, 4),
-                            headings=None if map_headings is None else np.asarray(map_headings, np.float64))
+                            map_frames=None if frames is None else np.asarray(frames, np.float64).reshape(-1, 4, 4))
         if self.fuses_stages:
             encoding.stages = list(stages)
         else:
@@ -214,9 +214,9 @@ class CooperativeDetector(nn.Module):
     @staticmethod
     def _in_sensor_frame(detections: Detections, encoding: Encoding, vehicle: int) -> Detections:
         """Detections decoded on ``vehicle``'s map, moved from its map frame into its sensor frame."""
-        if encoding.headings is None:
+        if encoding.map_frames is None:
             return detections
-        boxes = from_map_frame(detections.boxes, float(encoding.headings[vehicle])).astype(detections.boxes.dtype)
+        boxes = from_map_frame(detections.boxes, encoding.map_frames[vehicle]).astype(detections.boxes.dtype)
         return Detections(boxes, detections.scores, detections.labels)
 
     # ------------------------------------------------------------------ detection
@@ -256,8 +256,8 @@ class CooperativeDetector(nn.Module):
         if all(len(m) == len(encoding.clouds[r.receiver]) for m, r in zip(merged, requests, strict=True)):
             return [encoding.solo[r.receiver] for r in requests]
         receivers = [r.receiver for r in requests]
-        maps, _ = self._local_maps(into_map_frames(self.config, merged, None if encoding.headings is None
-                                                   else encoding.headings[receivers]))
+        maps, _ = self._local_maps(into_map_frames(self.config, merged, None if encoding.map_frames is None
+                                                   else encoding.map_frames[receivers]))
         return [self._in_sensor_frame(d, encoding, r)
                 for d, r in zip(self._decode(*self.head_outputs(maps)), receivers, strict=True)]
 
@@ -309,12 +309,12 @@ class CooperativeDetector(nn.Module):
         else:
             maps = encoding.local[[r.receiver for r in requests]]
         logits, residuals = self.head_outputs(maps)
-        angles = [None if encoding.headings is None else float(encoding.headings[r.receiver]) for r in requests]
+        frames = [None if encoding.map_frames is None else encoding.map_frames[r.receiver] for r in requests]
         labels, deltas = zip(*(assign_targets(self.anchors, torch.as_tensor(
-            to_map_frame(np.asarray(s.gt_boxes, np.float64).reshape(-1, 7), angle), dtype=torch.float32,
+            to_map_frame(np.asarray(s.gt_boxes, np.float64).reshape(-1, 7), frame), dtype=torch.float32,
             device=self.device), torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
                                                  device=self.device).reshape(-1))
-                               for s, angle in zip(samples, angles, strict=True)), strict=True)
+                               for s, frame in zip(samples, frames, strict=True)), strict=True)
         losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas))
         if reconstruction_weight > 0:
             losses["reconstruction"] = self.reconstruction_loss(encoding.local)

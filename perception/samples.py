@@ -38,7 +38,7 @@ from torch.utils.data import Dataset
 from perception.config import DetectorConfig
 from perception.datasets.common import DatasetError, EpisodeSequence
 from perception.geometry import as_pose, invert_pose, transform_boxes, wrap_angle
-from perception.orientation import headings, into_map_frames
+from perception.orientation import into_map_frames, map_frames
 from perception.scene import Frame
 from perception.structures import Sample
 
@@ -216,12 +216,17 @@ def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig)
     return boxes[keep], labels[keep]
 
 
-def group_poses(world_from_sensor: np.ndarray) -> np.ndarray:
+def group_poses(world_from_sensor: np.ndarray, lattice: float = 0.0) -> np.ndarray:
     """A group's poses (ego first) in the world's axes moved to the ego's sensor: the relative poses are the
     world's, and each pose keeps its heading in the world, which a preset with ``align_to_world`` turns its
-    maps by (:mod:`perception.orientation`)."""
+    maps by (:mod:`perception.orientation`). With a ``lattice`` (the preset's ``map_lattice``) the move in x, y
+    is the whole number of lattice cells nearest the ego's position, so every sensor keeps its offset from the
+    world lattice its maps are centred on, and the ego sits within half a cell of the origin."""
     poses = np.array(world_from_sensor, dtype=np.float64, copy=True).reshape(-1, 4, 4)
-    poses[:, :3, 3] -= poses[0, :3, 3]
+    shift = poses[0, :3, 3].copy()
+    if lattice:
+        shift[:2] = lattice * np.round(shift[:2] / lattice)
+    poses[:, :3, 3] -= shift
     return poses
 
 
@@ -324,7 +329,7 @@ def build_sample(frame: Frame, group: Sequence[int], config: DetectorConfig, vis
         raise ValueError(f"group {list(group)} must list distinct CAVs of the frame's {len(layout)}")
     cavs = list(frame.cavs.values())
     clouds = [_without_own_vehicle(cavs[k].points, config) for k in group]
-    poses = group_poses(layout.poses[list(group)])
+    poses = group_poses(layout.poses[list(group)], config.map_lattice)
     boxes, labels = group_ground_truth(layout, group, visibility)
     if augmentation is not None:
         if rng is None:
@@ -413,13 +418,14 @@ class CooperativeDataset(_GroupSampler, Dataset):
 class CachedSample:
     """A group's cached backbone stage maps (per stage, (n, C, H, W) float16, ego first), its poses centred
     on the ego (:func:`group_poses`, with the partners' localisation error if asked), the ego's cropped ground
-    truth, and the angles the maps were turned by when cached (``map_headings``, None: sensor frames)."""
+    truth, and the frames the maps were cached in (``map_frames``, :mod:`perception.orientation`; None: sensor
+    frames)."""
 
     stages: list[np.ndarray]
     poses: np.ndarray
     gt_boxes: np.ndarray
     gt_labels: np.ndarray
-    map_headings: np.ndarray | None = None
+    map_frames: np.ndarray | None = None
 
 
 class StageCache:
@@ -491,9 +497,8 @@ class StageCache:
                         continue
                     clouds = [torch.from_numpy(np.array(c.points, np.float32)).to(detector.device)
                               for c in frame.cavs.values()]
-                    if detector.config.align_to_world:
-                        clouds = into_map_frames(detector.config, clouds,
-                                                 headings(np.stack([c.pose for c in frame.cavs.values()])))
+                    clouds = into_map_frames(detector.config, clouds, map_frames(
+                        detector.config, np.stack([c.pose for c in frame.cavs.values()])))
                     with torch.no_grad():
                         stages = detector.backbone.stages(detector.encoder(clouds))
                     if handles is None:
@@ -546,6 +551,6 @@ class CachedStageDataset(_GroupSampler, Dataset):
         rng = self._rng(index)
         group = self._group(layout, rng)
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
-        poses = group_poses(layout.poses[list(group)])
-        angles = headings(poses) if self.config.align_to_world else None
-        return CachedSample(self.cache.maps(int(index), group), self._noisy(poses, index), boxes, labels, angles)
+        poses = group_poses(layout.poses[list(group)], self.config.map_lattice)
+        return CachedSample(self.cache.maps(int(index), group), self._noisy(poses, index), boxes, labels,
+                            map_frames(self.config, poses))

@@ -49,7 +49,7 @@ def plan_slots(config: DetectorConfig, encoding: Encoding, requests: Sequence[Re
                        [k for _, k, _, _ in senders], [s for _, _, s, _ in senders])
     if senders:
         x_min, y_min, _, x_max, y_max, _ = config.point_range
-        transforms = maps_relative(encoding.poses, encoding.headings, [requests[b].receiver for b, *_ in senders],
+        transforms = maps_relative(encoding.poses, encoding.map_frames, [requests[b].receiver for b, *_ in senders],
                                    [sender for _, _, sender, _ in senders])
         plan.theta = bev_affine(transforms, (x_min, y_min, x_max, y_max))
     sparse = [(i, requests[b].receiver, sender, requests[b].fraction(sender))
@@ -58,7 +58,7 @@ def plan_slots(config: DetectorConfig, encoding: Encoding, requests: Sequence[Re
         if encoding.confidence is None:
             raise ValueError("sparse requests need an encoding made with solo=True (the partners' confidence)")
         requested = request_maps(encoding.confidence[[r for _, r, _, _ in sparse]],
-                                 maps_relative(encoding.poses, encoding.headings, [k for *_, k, _ in sparse],
+                                 maps_relative(encoding.poses, encoding.map_frames, [k for *_, k, _ in sparse],
                                                [r for _, r, _, _ in sparse]),
                                  config)
         plan.cells = [(i, sparse_mask(encoding.confidence[k], fraction, request))

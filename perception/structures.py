@@ -78,8 +78,8 @@ class Encoding:
     compressor's encoder; the same as ``local`` without one); ``received``: ``sent`` decoded as a receiver
     sees it; ``stages``: per backbone stage (models that fuse every stage); ``confidence`` (n, H, W): the
     best anchor score per cell of the vehicle's own head; ``solo``: its own detections, in its frame;
-    ``headings`` (n,): the angle (radians) each vehicle's maps were turned by about its sensor into world axes
-    (:mod:`perception.orientation`), None when they are in the sensor frames.
+    ``map_frames`` (n, 4, 4): each vehicle's ``map_from_sensor``, how its maps were turned into world axes and
+    moved onto the lattice (:mod:`perception.orientation`), None when they are in the sensor frames.
     """
 
     clouds: list[torch.Tensor]
@@ -90,7 +90,7 @@ class Encoding:
     stages: list[torch.Tensor] | None = None
     confidence: torch.Tensor | None = None
     solo: list[Detections] = field(default_factory=list)
-    headings: np.ndarray | None = None
+    map_frames: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.poses)

@@ -224,11 +224,11 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
     stages = [torch.from_numpy(np.concatenate([s.stages[k][:m] for s, m in zip(samples, members, strict=True)]))
               .to(device, torch.float32) for k in range(len(samples[0].stages))]
     poses = np.concatenate([s.poses[:m] for s, m in zip(samples, members, strict=True)])
-    angles = None if samples[0].map_headings is None else np.concatenate(
-        [s.map_headings[:m] for s, m in zip(samples, members, strict=True)])
+    frames = None if samples[0].map_frames is None else np.concatenate(
+        [s.map_frames[:m] for s, m in zip(samples, members, strict=True)])
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
-    return detector.loss_from_encoding(detector.encode_stages(stages, poses, angles), requests, samples,
+    return detector.loss_from_encoding(detector.encode_stages(stages, poses, frames), requests, samples,
                                        reconstruction_weight)
 
 

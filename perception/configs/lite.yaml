@@ -18,6 +18,7 @@ shrink_channels: 64
 compression_ratio: 4
 max_cav: 5
 align_to_world: true  # every map in world axes: partners' maps fuse by translation (docs/detector.md)
+map_lattice: 0.8  # ... centred on a world lattice of output cells: exact poses move maps by whole cells
 anchors:
   - {name: vehicle, label: 0, size: [3.9, 1.6, 1.56], z: -1.0, positive: 0.6, negative: 0.45}
   - {name: pedestrian, label: 1, size: [0.6, 0.6, 1.7], z: -0.95, positive: 0.3, negative: 0.15}

@@ -9,7 +9,7 @@ from perception.pillars import PillarEncoder, PillarGrid, pillarize
 
 CONFIG = dataclasses.replace(load_preset("lite"), point_range=(-8.0, -6.4, -3.0, 8.0, 6.4, 1.0),
                              max_pillars_test=5, max_pillars_train=5, max_points_per_pillar=3,
-                             align_to_world=False)  # clouds in the sensor frame: the encoder drops the footprint
+                             align_to_world=False, map_lattice=0.0)  # sensor frames: the encoder drops the footprint
 GRID = PillarGrid.from_config(CONFIG)  # 32 rows x 40 columns of 0.4 m
 
 

@@ -11,7 +11,7 @@ from perception.datasets.common import DatasetError, count_points_in_boxes
 from perception.datasets.opv2v import write_frame
 from perception.detector import CooperativeDetector
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
-from perception.orientation import headings, into_map_frames
+from perception.orientation import headings, into_map_frames, lattice_offsets, map_frames
 from perception.samples import (
     Augmentation,
     CachedStageDataset,
@@ -74,7 +74,7 @@ def test_augmentation_keeps_the_group_consistent():
             before = transform_points(sample.clouds[k][:, :3].astype(np.float64), sample.poses[k]) @ transform[:3, :3].T
             after = transform_points(clouds[k][:, :3].astype(np.float64), poses[k])
             np.testing.assert_allclose(after, before, atol=1e-3)
-        np.testing.assert_allclose(poses[0][:3, 3], 0.0, atol=1e-12)
+        np.testing.assert_allclose(poses[0][:3, 3], transform[:3, :3] @ sample.poses[0][:3, 3], atol=1e-12)
         moved_corners = box_corners(sample.gt_boxes) @ transform[:3, :3].T
         corners = box_corners(boxes)
         # A mirror reverses the corner order (left and right swap); compare as sets of points per box.
@@ -149,7 +149,7 @@ def test_dataset_samples_repeat_per_seed_epoch_and_index(tmp_path):
     dataset.set_epoch(1)
     assert any(not np.array_equal(a.clouds[0], dataset[i].clouds[0]) for i, a in enumerate(first))
     fixed = CooperativeDataset(frames, TINY, train=False)[0]
-    np.testing.assert_allclose(fixed.poses[0][:3, 3], 0.0, atol=1e-9)
+    assert np.all(np.abs(fixed.poses[0][:3, 3]) <= TINY.map_lattice / 2 + 1e-9)  # centred on the ego's cell
     assert len(fixed.clouds) == len(fixed_group(SceneLayout.from_frame(frames[0]), 3, 30.0))
 
 
@@ -178,9 +178,10 @@ def test_stage_cache_holds_the_backbone_maps_and_the_same_groups(tmp_path):
     cache = StageCache.build(tmp_path / "cache", frames, detector, tag={"test": 1}, progress=False)
     assert len(cache) == 2 and not list(tmp_path.glob(".cache*"))
     frame = frames[1]
-    assert TINY.align_to_world  # the cache holds each map turned to world axes, as the detector encodes it
+    assert TINY.align_to_world and TINY.map_lattice  # each map cached in its map frame, as the detector encodes it
+    world = np.stack([c.pose for c in frame.cavs.values()])
     clouds = into_map_frames(TINY, [torch.from_numpy(np.array(c.points)) for c in frame.cavs.values()],
-                             headings(np.stack([c.pose for c in frame.cavs.values()])))
+                             map_frames(TINY, world))
     with torch.no_grad():
         expected = detector.backbone.stages(detector.encoder(clouds))
     for stored, exact in zip(cache.maps(1, [0, 1, 2]), expected, strict=True):
@@ -188,7 +189,10 @@ def test_stage_cache_holds_the_backbone_maps_and_the_same_groups(tmp_path):
     cached = CachedStageDataset(cache, TINY, train=False)[1]
     raw = CooperativeDataset(frames, TINY, train=False)[1]
     np.testing.assert_allclose(cached.poses, raw.poses, atol=1e-9)
-    np.testing.assert_allclose(cached.map_headings, headings(raw.poses), atol=1e-12)
+    np.testing.assert_allclose(cached.map_frames, map_frames(TINY, raw.poses), atol=1e-9)
+    group = fixed_group(SceneLayout.from_frame(frame), TINY.max_cav, TINY.communication_range)
+    np.testing.assert_allclose(lattice_offsets(raw.poses, TINY.map_lattice),  # the offsets the cache encoded at
+                               lattice_offsets(world[group], TINY.map_lattice), atol=1e-9)
     np.testing.assert_allclose(cached.gt_boxes, raw.gt_boxes, atol=1e-9)
     np.testing.assert_array_equal(cached.gt_labels, raw.gt_labels)
     assert StageCache.build(tmp_path / "cache", frames, detector, tag={"test": 1}).manifest["frames"] == 2
@@ -212,5 +216,6 @@ def test_sample_poses_are_centred_on_the_ego_in_world_axes():
     sample = build_sample(frame, [1, 0], TINY)
     poses = [cav.pose for cav in frame.cavs.values()]
     np.testing.assert_allclose(relative(sample.poses[0], sample.poses[1]), relative(poses[1], poses[0]), atol=1e-12)
-    np.testing.assert_allclose(sample.poses[0][:3, 3], 0.0, atol=1e-12)
+    assert np.all(np.abs(sample.poses[0][:2, 3]) <= TINY.map_lattice / 2 + 1e-12)  # a whole number of cells off
+    assert abs(sample.poses[0][2, 3]) < 1e-12
     np.testing.assert_allclose(headings(sample.poses), headings(np.stack([poses[1], poses[0]])), atol=1e-12)
