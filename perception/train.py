@@ -60,7 +60,7 @@ from perception.samples import (
     StageCache,
     open_frames,
 )
-from perception.structures import SINGLE_VEHICLE_MODES, Request
+from perception.structures import SINGLE_VEHICLE_MODES, Request, Sample
 
 __all__ = ["TrainSettings", "Trainer", "PARTS", "model_parts", "loss_from_stages", "load_matching_weights",
            "backbone_fingerprint", "validation_score", "main"]
@@ -105,6 +105,8 @@ class TrainSettings:
     seed: int = 0
     reconstruction_weight: float = 0.0
     train_only: list[str] | None = None
+    reconstruction_only: bool = False
+    init_parts: list[str] | None = None
     min_cav: int = 1
     pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
     checkpoint_every: int = 200
@@ -127,6 +129,15 @@ class TrainSettings:
             raise ValueError("early fusion merges clouds before the backbone, so it cannot train on cached maps")
         if not self.reconstruction_weight >= 0:
             raise ValueError(f"reconstruction_weight must be >= 0, got {self.reconstruction_weight}")
+        if self.reconstruction_only:
+            if self.train_only not in (None, ["compressor"]) or self.reconstruction_weight:
+                raise ValueError("reconstruction_only trains the compressor alone on its own loss: it takes neither "
+                                 "train_only nor reconstruction_weight")
+            self.train_only = ["compressor"]
+        if self.init_parts is not None:
+            self.init_parts = list(self.init_parts)
+            if self.init is None or not self.init_parts or not set(self.init_parts) <= set(PARTS):
+                raise ValueError(f"init_parts must list parts of {PARTS} to load from init, got {self.init_parts}")
         if self.train_only is not None:
             self.train_only = list(self.train_only)
             unknown = [p for p in self.train_only if p not in PARTS]
@@ -186,12 +197,16 @@ def backbone_fingerprint(detector: CooperativeDetector) -> str:
     return digest.hexdigest()
 
 
-def load_matching_weights(detector: CooperativeDetector, path: str | os.PathLike) -> tuple[list[str], list[str]]:
+def load_matching_weights(detector: CooperativeDetector, path: str | os.PathLike,
+                          parts: Sequence[str] | None = None) -> tuple[list[str], list[str]]:
     """Copy every tensor of a checkpoint whose name and shape match into ``detector`` (a fusion model
-    starting from a no-fusion backbone, say). Returns the names loaded and the names left as they were."""
+    starting from a no-fusion backbone, say), only those of the :data:`PARTS` ``parts`` if given (the others
+    keep their fresh initialisation). Returns the names loaded and the names left as they were."""
     source = CooperativeDetector.load(path).state_dict()
     target = detector.state_dict()
-    loaded = [k for k, v in target.items() if k in source and source[k].shape == v.shape]
+    prefixes = None if parts is None else tuple(part_prefixes(detector)[p] for p in parts)
+    loaded = [k for k, v in target.items() if k in source and source[k].shape == v.shape
+              and (prefixes is None or k.startswith(prefixes))]
     detector.load_state_dict({**target, **{k: source[k] for k in loaded}})
     return loaded, [k for k in target if k not in loaded]
 
@@ -209,6 +224,30 @@ def model_parts(detector: CooperativeDetector) -> dict[str, nn.Module | None]:
     fusion = detector.fusion if detector.fusion is not None else detector.stage_fusions
     return {"encoder": detector.encoder, "backbone": detector.backbone.blocks, "deblocks": detector.backbone.deblocks,
             "shrink": detector.shrink, "compressor": detector.compressor, "fusion": fusion, "head": detector.head}
+
+
+def part_prefixes(detector: CooperativeDetector) -> dict[str, str]:
+    """The state-dict prefix of each :data:`PARTS` name the detector has (``"backbone.deblocks."``, say)."""
+    names = {id(module): name for name, module in detector.named_modules()}
+    return {part: names[id(module)] + "." for part, module in model_parts(detector).items() if module is not None}
+
+
+def reconstruction_only_loss(detector: CooperativeDetector, samples: Sequence[Sample | CachedSample]
+                             ) -> dict[str, torch.Tensor]:
+    """The channel compressor's reconstruction error alone (:meth:`CooperativeDetector.reconstruction_loss`)
+    on every map of the samples, each vehicle of each group: what ``--reconstruction-only`` trains, with no
+    fusion, head or targets computed (the compressor is all it moves). Returns {"loss", "reconstruction"}."""
+    if not samples:
+        raise ValueError("reconstruction_only_loss needs at least one sample")
+    if isinstance(samples[0], CachedSample):
+        stages = [torch.from_numpy(np.concatenate([s.stages[k] for s in samples])).to(detector.device, torch.float32)
+                  for k in range(len(samples[0].stages))]
+        local = detector.encode_stages(stages, np.concatenate([s.poses for s in samples])).local
+    else:
+        local = detector.encode([c for s in samples for c in s.clouds], np.concatenate([s.poses for s in samples]),
+                                solo=False).local
+    loss = detector.reconstruction_loss(local)
+    return {"loss": loss, "reconstruction": loss}
 
 
 def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample],
@@ -268,7 +307,7 @@ class Trainer:
                 module.momentum = s.bn_momentum
         self.init_report = None
         if s.init is not None:
-            loaded, kept = load_matching_weights(self.detector, s.init)
+            loaded, kept = load_matching_weights(self.detector, s.init, s.init_parts)
             self.init_report = {"loaded": len(loaded), "new": kept}
         if s.reconstruction_weight > 0 and self.detector.compressor is None:
             raise ValueError(f"reconstruction_weight needs a channel compressor, which a {s.fusion!r} detector of "
@@ -312,6 +351,8 @@ class Trainer:
                                   pose_noise=s.pose_noise)
 
     def _loss(self, batch) -> dict[str, torch.Tensor]:
+        if self.settings.reconstruction_only:
+            return reconstruction_only_loss(self.detector, batch)
         weight = self.settings.reconstruction_weight
         if isinstance(self.dataset, CachedStageDataset):
             return loss_from_stages(self.detector, batch, weight)
@@ -517,6 +558,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--train-only", type=_parts, metavar="PARTS",
                    help=f"comma-separated parts to train, the rest frozen ({','.join(PARTS)}; default: all but "
                    "what --freeze-backbone keeps)")
+    p.add_argument("--reconstruction-only", action="store_true",
+                   help="train the channel compressor alone on reconstructing every vehicle's map (no detection "
+                   "loss, no fusion or head computed)")
+    p.add_argument("--init-parts", type=_parts, metavar="PARTS",
+                   help="load only these parts from --init, the others freshly initialised (default: all)")
     p.add_argument("--min-cav", type=int, default=defaults.min_cav, metavar="K",
                    help="training groups of at least K CAVs where the frame has them (default 1)")
     p.add_argument("--pose-noise", type=float, nargs=2, default=defaults.pose_noise, metavar=("METRES", "DEGREES"),
@@ -540,7 +586,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         weight_decay=args.weight_decay, milestones=list(args.milestones), gamma=args.gamma, clip_grad=args.clip_grad,
         patience=args.patience, val_frames=args.val_frames, val_stride=args.val_stride,
         bn_momentum=args.bn_momentum, seed=args.seed, reconstruction_weight=args.reconstruction_weight,
-        train_only=args.train_only, min_cav=args.min_cav, pose_noise=list(args.pose_noise),
+        train_only=args.train_only, reconstruction_only=args.reconstruction_only, init_parts=args.init_parts,
+        min_cav=args.min_cav, pose_noise=list(args.pose_noise),
         checkpoint_every=args.checkpoint_every, workers=args.workers, device=args.device, threads=args.threads,
         progress=not args.quiet)
     summary = Trainer(settings).fit()

@@ -26,12 +26,21 @@ def pad_slots(features: torch.Tensor, mask: torch.Tensor, max_cav: int) -> torch
 
 @register("c3d")
 class Channel3DFusion(FusionModel):
-    """Conv3d(max_cav -> 1, kernel k, padding k // 2) + ReLU; ``kernel_size`` 3 (paper) or 1 (ablation)."""
+    """Conv3d(max_cav -> 1, kernel k, padding k // 2) + ReLU; ``kernel_size`` 3 (paper) or 1 (ablation).
+
+    It starts as the sum of the slots (each slot's centre tap 1, every other weight and the bias 0): the ego
+    alone passes unchanged and a partner's map reaches the head from the first step. From a random start the
+    training settled on negative partner weights, which subtract what a partner sees and so erase the objects
+    only it sees (issue 12)."""
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()
         self.max_cav = max_cav
         self.conv = SingleOutputConv3d(max_cav, kernel_size)
+        with torch.no_grad():
+            self.conv.weight.zero_()
+            self.conv.weight[0, :, kernel_size // 2, kernel_size // 2, kernel_size // 2] = 1.0
+            self.conv.bias.zero_()
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return torch.relu(self.conv(pad_slots(features, mask, self.max_cav)))[:, 0]

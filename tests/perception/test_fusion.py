@@ -184,3 +184,15 @@ def test_cada_identity_init_draws_the_same_random_numbers():
     torch.manual_seed(0)
     nn.Linear(10, 5, bias=False), nn.Linear(5, 5, bias=False), nn.Conv3d(5, 1, 1)
     torch.testing.assert_close(after, torch.rand(3), rtol=0, atol=0)
+
+
+def test_untrained_c3d_starts_as_the_sum_of_the_slots():
+    """Issue 12: a fresh C-3DFusion passes the receiver's map alone unchanged and adds every partner's sent
+    cells to it, so an object only a partner sees reaches the head; every present slot gets a gradient."""
+    features, mask = inputs(n=3)
+    fusion = model("c3d")
+    torch.testing.assert_close(fusion(features[:, :1], mask[:, :1]), features[:, 0])
+    torch.testing.assert_close(fusion(features, mask), (features * mask[:, :, None]).sum(1))
+    fusion.train()
+    (fusion(features, mask) * torch.rand(2, C, 5, 6)).sum().backward()
+    assert (fusion.conv.weight.grad[0, :3].abs().flatten(1).sum(1) > 0).all()  # slots 3, 4: padding

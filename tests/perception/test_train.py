@@ -374,3 +374,56 @@ def test_validation_logs_partner_only_recall(recording, preset, tmp_path, capsys
     assert set(record["partner_only"]) == {"vehicle", "pedestrian"}
     assert record["score"] == validation_score(record["ap"]) or np.isnan(record["score"])
     assert "partner-only vehicle recall" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("cached", [False, True])
+def test_reconstruction_only_trains_the_compressor_on_every_map(recording, compressed_preset, tmp_path, cached):
+    """``--reconstruction-only``: the loss is the compressor's reconstruction error over every vehicle's map
+    of each group (no detection term), and nothing but the compressor moves."""
+    torch.manual_seed(2)
+    init = CooperativeDetector(COMPRESSED, "max")
+    init.save(tmp_path / "init.pt")
+    cache = {"cache": str(tmp_path / "cache")} if cached else {}
+    run = settings(recording, compressed_preset, tmp_path / "run", fusion="max", epochs=1,
+                   init=str(tmp_path / "init.pt"), freeze_backbone=True, reconstruction_only=True, **cache)
+    assert run.train_only == ["compressor"]
+    trainer = Trainer(run)
+    trainer.detector.eval()  # no batch-norm statistics move before the run
+    batch = [trainer.dataset[0], trainer.dataset[1]]
+    losses = trainer._loss(batch)
+    assert set(losses) == {"loss", "reconstruction"}
+    if cached:
+        stages = [torch.from_numpy(np.concatenate([s.stages[k] for s in batch])).float() for k in range(3)]
+        local = trainer.detector.encode_stages(stages, np.concatenate([s.poses for s in batch])).local
+    else:
+        local = trainer.detector.encode([c for s in batch for c in s.clouds],
+                                        np.concatenate([s.poses for s in batch]), solo=False).local
+    assert len(local) == sum(len(s.poses) for s in batch) > 2  # the partners' maps too
+    torch.testing.assert_close(losses["loss"], trainer.detector.reconstruction_loss(local))
+    trainer.fit()
+    after, before = trainer.detector.state_dict(), init.state_dict()
+    for key in before:
+        if key.startswith("compressor.") and key.endswith("weight"):
+            assert not torch.equal(after[key], before[key]), key
+        elif not key.startswith("compressor."):
+            torch.testing.assert_close(after[key], before[key], rtol=0, atol=0, msg=key)
+    for bad in ({"train_only": ["head"]}, {"train_only": None, "reconstruction_weight": 1.0}):
+        with pytest.raises(ValueError, match="reconstruction_only"):
+            dataclasses.replace(run, **bad)
+
+
+def test_init_parts_load_only_those_parts(recording, compressed_preset, tmp_path):
+    torch.manual_seed(3)
+    CooperativeDetector(COMPRESSED, "c3d").save(tmp_path / "init.pt")
+    source = CooperativeDetector.load(tmp_path / "init.pt").state_dict()
+    run = settings(recording, compressed_preset, tmp_path / "run", fusion="c3d", init=str(tmp_path / "init.pt"),
+                   init_parts=["encoder", "backbone", "deblocks", "shrink", "compressor", "head"])
+    fresh = CooperativeDetector(COMPRESSED, "c3d").state_dict()
+    trainer = Trainer(run)
+    assert trainer.init_report["new"] == ["fusion.conv.weight", "fusion.conv.bias"]
+    for key, value in trainer.detector.state_dict().items():
+        torch.testing.assert_close(value, fresh[key] if key.startswith("fusion.") else source[key], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="init_parts"):
+        dataclasses.replace(run, init_parts=["wheels"])
+    with pytest.raises(ValueError, match="init_parts"):
+        dataclasses.replace(run, init=None, init_parts=["head"])
