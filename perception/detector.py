@@ -22,7 +22,7 @@ which also holds early fusion's merged cloud). Training (:meth:`~CooperativeDete
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -268,10 +268,11 @@ class CooperativeDetector(nn.Module):
                                               for p, k in request.partners.items() if k == "boxes"])
 
     # ------------------------------------------------------------------ training
-    def loss(self, samples: Sequence[Sample], reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
+    def loss(self, samples: Sequence[Sample], reconstruction_weight: float = 0.0,
+             total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Training loss of a batch: each sample's ego fused with all its partners' full maps (intermediate),
-        its merged cloud (early) or its own cloud alone (none, late); ``reconstruction_weight`` as in
-        :meth:`loss_from_encoding`."""
+        its merged cloud (early) or its own cloud alone (none, late); ``reconstruction_weight`` and ``total``
+        as in :meth:`loss_from_encoding`."""
         if not samples:
             raise ValueError("loss needs at least one sample")
         clouds: list[torch.Tensor] = []
@@ -293,15 +294,19 @@ class CooperativeDetector(nn.Module):
             clouds += sample_clouds
             poses.append(sample_poses)
         return self.loss_from_encoding(self.encode(clouds, np.concatenate(poses), solo=False), requests, samples,
-                                       reconstruction_weight)
+                                       reconstruction_weight, total)
 
     def loss_from_encoding(self, encoding: Encoding, requests: Sequence[Request], samples: Sequence[Sample],
-                           reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
+                           reconstruction_weight: float = 0.0,
+                           total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Training loss of ``encoding``'s receivers, one per request and sample, against each sample's ground
         truth: the receiver's map fused with its partners' full maps (intermediate) or its own map alone.
         Returns {"loss", "cls", "reg"}; with ``reconstruction_weight`` W > 0 also "reconstruction"
         (:meth:`reconstruction_loss` over every vehicle's map of the encoding, receivers included), and "loss"
-        gains W times it. W = 0 computes nothing more: the loss is exactly the detection loss."""
+        gains W times it. W = 0 computes nothing more: the loss is exactly the detection loss. ``total`` maps a
+        count this batch's loss terms divide by (positive anchors, reconstructed elements) to the count to divide
+        by instead: in data-parallel training, the count over every process's batch
+        (:meth:`perception.distributed.Ranks.total`), so the processes' losses add up to the whole batch's."""
         if reconstruction_weight < 0:
             raise ValueError(f"reconstruction_weight must be >= 0, got {reconstruction_weight}")
         if self.intermediate:
@@ -315,13 +320,14 @@ class CooperativeDetector(nn.Module):
             device=self.device), torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
                                                  device=self.device).reshape(-1))
                                for s, frame in zip(samples, frames, strict=True)), strict=True)
-        losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas))
+        losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas), total=total)
         if reconstruction_weight > 0:
-            losses["reconstruction"] = self.reconstruction_loss(encoding.local)
+            losses["reconstruction"] = self.reconstruction_loss(encoding.local, total)
             losses["loss"] = losses["loss"] + reconstruction_weight * losses["reconstruction"]
         return losses
 
-    def reconstruction_loss(self, local: torch.Tensor) -> torch.Tensor:
+    def reconstruction_loss(self, local: torch.Tensor,
+                            total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
         """Mean squared error between ``compressor.decoder(compressor.encoder(x))`` and ``x`` over maps ``local``
         (n, C, H, W), every element weighted alike (issue 12: the compressor was never asked to reconstruct).
 
@@ -329,12 +335,16 @@ class CooperativeDetector(nn.Module):
         into ``x``, the cheapest way to lower it is to make the maps themselves smaller or simpler (the MSE
         scales with them), trading detection features for compressibility; the detection loss alone shapes
         the maps, and the compressor learns to reproduce them. (In training mode this second pass moves the
-        compressor's batch-norm statistics once more per step, on the same maps.)"""
+        compressor's batch-norm statistics once more per step, on the same maps.) With ``total``, the summed
+        error divided by ``total`` of the number of elements (:meth:`loss_from_encoding`)."""
         if self.compressor is None:
             raise ValueError(f"a {self.fusion_name!r} detector of preset {self.config.name!r} has no channel "
                              "compressor to reconstruct with")
         target = local.detach()
-        return torch.nn.functional.mse_loss(self.compressor(target), target)
+        if total is None:
+            return torch.nn.functional.mse_loss(self.compressor(target), target)
+        return torch.nn.functional.mse_loss(self.compressor(target), target, reduction="sum") / total(
+            torch.tensor(target.numel(), device=target.device))
 
     @torch.no_grad()
     def calibrate_batchnorm(self, batches: Sequence[Sequence[Sample]]) -> None:

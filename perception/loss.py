@@ -3,6 +3,8 @@ the sin-difference trick on yaw, both normalised by the number of positive ancho
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 
@@ -30,11 +32,14 @@ def box_regression_loss(residuals: torch.Tensor, targets: torch.Tensor, beta: fl
 
 
 def detection_loss(logits: torch.Tensor, residuals: torch.Tensor, labels: torch.Tensor, deltas: torch.Tensor,
-                   cls_weight: float = 1.0, reg_weight: float = 2.0) -> dict[str, torch.Tensor]:
+                   cls_weight: float = 1.0, reg_weight: float = 2.0,
+                   total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """Loss of a batch: ``logits`` (B, A), ``residuals`` (B, A, 7), target ``labels`` (B, A) in {-1, 0, 1}
-    and ``deltas`` (B, A, 7). Returns {"loss", "cls", "reg"}, each divided by the number of positives."""
+    and ``deltas`` (B, A, 7). Returns {"loss", "cls", "reg"}, each divided by the number of positives, or by
+    ``total`` of it where given (data-parallel training: the count over every process's batch)."""
     positives = labels == 1
-    normaliser = positives.sum().clamp_min(1).to(logits.dtype)
+    count = positives.sum()
+    normaliser = (count if total is None else total(count)).clamp_min(1).to(logits.dtype)
     cls = focal_loss(logits.reshape(-1), labels.reshape(-1)) / normaliser
     reg = box_regression_loss(residuals[positives], deltas[positives]) / normaliser
     return {"loss": cls_weight * cls + reg_weight * reg, "cls": cls, "reg": reg}

@@ -30,6 +30,14 @@ with ``--max-cav 1``; ``--min-cav K`` draws training groups of at least K CAVs w
 ``--pose-noise METRES DEGREES`` perturbs the partners' relative poses, which only the warp (and early
 fusion's merge) sees, the ground truth staying exact. Validation also logs the recall on the objects only
 partners see (``partner_only``, :func:`perception.evaluate.evaluate`), outside the early-stopping score.
+
+Under ``torchrun --nproc-per-node N -m perception.train ...`` (issue 16; :mod:`perception.distributed`) the N
+processes train one detector: every step takes N x ``--batch-size`` samples of the epoch's order, each process
+its slice, and computes the step one process computes on the whole batch (global loss normalisation, summed
+gradients, synchronised batch norms). Rank 0 alone validates and writes (checkpoints, logs, TensorBoard,
+``summary.json``, which records ``world_size``); the others follow its early-stopping decisions. A run
+resumes only with the world size it started with (the global batch would change); ``--out`` and ``--cache``
+need to be on storage rank 0 sees, ``--cache`` on storage every rank sees.
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +59,7 @@ from torch import nn
 
 from perception.config import load_preset
 from perception.detector import CooperativeDetector
+from perception.distributed import Ranks, backward_anchor, norm_outputs, process_group, synchronise_batchnorm
 from perception.io import atomic_write
 from perception.samples import (
     Augmentation,
@@ -232,11 +241,13 @@ def part_prefixes(detector: CooperativeDetector) -> dict[str, str]:
     return {part: names[id(module)] + "." for part, module in model_parts(detector).items() if module is not None}
 
 
-def reconstruction_only_loss(detector: CooperativeDetector, samples: Sequence[Sample | CachedSample]
+def reconstruction_only_loss(detector: CooperativeDetector, samples: Sequence[Sample | CachedSample],
+                             total: Callable[[torch.Tensor], torch.Tensor] | None = None
                              ) -> dict[str, torch.Tensor]:
     """The channel compressor's reconstruction error alone (:meth:`CooperativeDetector.reconstruction_loss`)
     on every map of the samples, each vehicle of each group: what ``--reconstruction-only`` trains, with no
-    fusion, head or targets computed (the compressor is all it moves). Returns {"loss", "reconstruction"}."""
+    fusion, head or targets computed (the compressor is all it moves); ``total`` as in
+    :meth:`CooperativeDetector.loss_from_encoding`. Returns {"loss", "reconstruction"}."""
     if not samples:
         raise ValueError("reconstruction_only_loss needs at least one sample")
     if isinstance(samples[0], CachedSample):
@@ -246,16 +257,17 @@ def reconstruction_only_loss(detector: CooperativeDetector, samples: Sequence[Sa
     else:
         local = detector.encode([c for s in samples for c in s.clouds], np.concatenate([s.poses for s in samples]),
                                 solo=False).local
-    loss = detector.reconstruction_loss(local)
+    loss = detector.reconstruction_loss(local, total)
     return {"loss": loss, "reconstruction": loss}
 
 
 def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample],
-                     reconstruction_weight: float = 0.0) -> dict[str, torch.Tensor]:
+                     reconstruction_weight: float = 0.0,
+                     total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """:meth:`CooperativeDetector.loss` for samples whose backbone stage maps are cached: the same decoding,
     shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps
     (:meth:`CooperativeDetector.encode_stages`, then :meth:`CooperativeDetector.loss_from_encoding`, with
-    ``reconstruction_weight``)."""
+    ``reconstruction_weight`` and ``total``)."""
     if not samples:
         raise ValueError("loss_from_stages needs at least one sample")
     device = detector.device
@@ -268,7 +280,7 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
     return detector.loss_from_encoding(detector.encode_stages(stages, poses, frames), requests, samples,
-                                       reconstruction_weight)
+                                       reconstruction_weight, total)
 
 
 def _atomic_torch_save(payload: dict, path: Path) -> None:
@@ -295,13 +307,17 @@ class Trainer:
 
     def __init__(self, settings: TrainSettings):
         self.settings = s = settings
+        self.ranks = Ranks.current()
         self.out = Path(s.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._claim_folder()
+        if self.ranks.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self._claim_folder()
         torch.set_num_threads(s.threads)
         torch.manual_seed(s.seed)
         self.config = load_preset(s.preset)
         self.detector = CooperativeDetector(self.config, s.fusion, device=s.device, **s.fusion_options)
+        if self.ranks.distributed:
+            synchronise_batchnorm(self.detector)
         for module in self.detector.modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 module.momentum = s.bn_momentum
@@ -332,6 +348,7 @@ class Trainer:
         self.parameters = [p for p in self.detector.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(self.parameters, lr=s.lr, weight_decay=s.weight_decay)
         self.dataset = self._training_set()
+        self._check_shards()
         self.val_frames = open_frames(s.val) if s.val is not None else None
 
     # ------------------------------------------------------------------------------------------ data
@@ -342,7 +359,8 @@ class Trainer:
         if s.cache is not None:
             tag = {"backbone_sha256": backbone_fingerprint(self.detector), "data": str(Path(s.data).resolve()),
                    "frames": s.frames, "preset": self.config.to_dict()}
-            cache = StageCache.build(s.cache, frames, self.detector, tag, progress=s.progress)
+            with self.ranks.main_first():  # rank 0 builds the cache, the others open it
+                cache = StageCache.build(s.cache, frames, self.detector, tag, progress=s.progress and self.ranks.main)
             return CachedStageDataset(cache, self.config, train=True, visibility=s.sample_visibility,
                                       max_cav=max_cav, seed=s.seed, min_cav=s.min_cav, pose_noise=s.pose_noise)
         augmentation = Augmentation() if s.augment else None
@@ -350,13 +368,35 @@ class Trainer:
                                   augmentation=augmentation, max_cav=max_cav, seed=s.seed, min_cav=s.min_cav,
                                   pose_noise=s.pose_noise)
 
+    def _check_shards(self) -> None:
+        """Refuse an epoch whose last global batch leaves a process without samples (its batch norms and
+        gradients must take part in every step)."""
+        size = len(self.dataset) if self.settings.epoch_size is None else self.settings.epoch_size
+        last = size % (self.ranks.world_size * self.settings.batch_size)
+        if 0 < last < self.ranks.world_size:
+            raise ValueError(f"an epoch of {size} samples ends in a batch of {last}, too few for "
+                             f"{self.ranks.world_size} processes; choose another epoch_size or batch_size")
+
     def _loss(self, batch) -> dict[str, torch.Tensor]:
+        total = self.ranks.total if self.ranks.distributed else None
         if self.settings.reconstruction_only:
-            return reconstruction_only_loss(self.detector, batch)
+            return reconstruction_only_loss(self.detector, batch, total)
         weight = self.settings.reconstruction_weight
         if isinstance(self.dataset, CachedStageDataset):
-            return loss_from_stages(self.detector, batch, weight)
-        return self.detector.loss(batch, weight)
+            return loss_from_stages(self.detector, batch, weight, total)
+        return self.detector.loss(batch, weight, total)
+
+    def _backward(self, loss: torch.Tensor, outputs: list[torch.Tensor]) -> None:
+        """The whole (global) batch's gradients on every rank: of this rank's share of the loss, summed."""
+        anchor = backward_anchor(loss, outputs)
+        objective = loss if anchor is None else loss + anchor
+        self.optimizer.zero_grad(set_to_none=True)
+        if objective.requires_grad:
+            objective.backward()
+        self.ranks.sync_gradients(self.parameters)
+        if all(p.grad is None for p in self.parameters):
+            raise ValueError("nothing in this run's loss trains: the trainable parts (--train-only) get no "
+                             "gradient (a compressor alone with --max-cav 1 needs --reconstruction-weight)")
 
     def _train_mode(self) -> None:
         self.detector.train()
@@ -369,9 +409,13 @@ class Trainer:
                 "history": [], "epoch_loss": 0.0}
 
     def _save_state(self, state: dict) -> None:
+        """Write ``<out>/state.pt`` (rank 0; every rank calls this, with its torch RNG state to keep)."""
+        rngs = self.ranks.gather(torch.get_rng_state())
+        if not self.ranks.main:
+            return
         payload = {"format": STATE_FORMAT, "settings": dataclasses.asdict(self.settings),
                    "model": self.detector.state_dict(), "optimizer": self.optimizer.state_dict(),
-                   "torch_rng": torch.get_rng_state(), **state}
+                   "torch_rng": rngs[0], "rank_torch_rng": rngs, "world_size": self.ranks.world_size, **state}
         _atomic_torch_save(payload, self.out / "state.pt")
 
     def _claim_folder(self) -> None:
@@ -392,19 +436,30 @@ class Trainer:
         text = (json.dumps(current, indent=2) + "\n").encode()
         atomic_write(settings_path, lambda handle: handle.write(text))
 
-    def _load_state(self) -> dict:
+    def _read_state(self) -> dict | None:
+        """The checkpoint in ``<out>/state.pt``, or None if there is none yet."""
         path = self.out / "state.pt"
         if not path.is_file():
-            return self._fresh_state()
+            return None
         try:
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:  # torch raises many kinds for a corrupt file
             raise ValueError(f"{path}: unreadable training state ({error})") from error
         if not isinstance(checkpoint, dict) or checkpoint.get("format") != STATE_FORMAT:
             raise ValueError(f"{path}: not a training state (format {STATE_FORMAT!r} expected)")
+        return checkpoint
+
+    def _load_state(self) -> dict:
+        """Rank 0's ``state.pt`` loaded on every rank (a fresh state without one)."""
+        checkpoint = self.ranks.broadcast(self._read_state() if self.ranks.main else None)
+        if checkpoint is None:
+            return self._fresh_state()
+        if checkpoint.get("world_size", 1) != self.ranks.world_size:
+            raise ValueError(f"{self.out} holds a run of {checkpoint.get('world_size', 1)} processes, not "
+                             f"{self.ranks.world_size}; resume it with as many")
         self.detector.load_state_dict(checkpoint["model"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
-        torch.set_rng_state(checkpoint["torch_rng"])
+        torch.set_rng_state(checkpoint.get("rank_torch_rng", [checkpoint["torch_rng"]])[self.ranks.rank])
         return {key: checkpoint.get(key, default) for key, default in self._fresh_state().items()}
 
     # ----------------------------------------------------------------------------------------- loop
@@ -423,10 +478,11 @@ class Trainer:
 
         s = self.settings
         state = self._load_state()
-        if state["step"] or state["epoch"]:
+        if (state["step"] or state["epoch"]) and self.ranks.main:
             print(f"resuming {self.out} at epoch {state['epoch']}, batch {state['position']} (step {state['step']})",
                   file=sys.stderr)
-        writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=state["step"])
+        writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=state["step"]) if self.ranks.main \
+            else _NoWriter()
         try:
             while not state["finished"] and state["epoch"] < s.epochs:
                 self._run_epoch(state, writer, DataLoader, tqdm)
@@ -436,8 +492,9 @@ class Trainer:
                    "epochs_run": state["epoch"], "steps": state["step"], "best_score": state["best"],
                    "stopped_early": state["finished"], "history": state["history"],
                    "trainable_parameters": sum(p.numel() for p in self.parameters),
-                   "init": self.init_report}
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+                   "init": self.init_report, "world_size": self.ranks.world_size}
+        if self.ranks.main:
+            (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         return summary
 
     def _run_epoch(self, state: dict, writer, loader_class, tqdm) -> None:
@@ -447,31 +504,29 @@ class Trainer:
             group["lr"] = lr
         self.dataset.set_epoch(epoch)
         order = epoch_order(len(self.dataset), s.epoch_size, s.seed, epoch)
-        batches = [order[i:i + s.batch_size].tolist() for i in range(0, len(order), s.batch_size)]
-        loader = loader_class(self.dataset, batch_sampler=batches[state["position"]:], collate_fn=list,
-                              num_workers=s.workers)
+        step = s.batch_size * self.ranks.world_size  # the global batch, of which each rank takes its shard
+        batches = [order[i:i + step] for i in range(0, len(order), step)]
+        loader = loader_class(self.dataset, batch_sampler=[self.ranks.shard(b) for b in batches[state["position"]:]],
+                              collate_fn=list, num_workers=s.workers)
         with tqdm(total=len(batches), initial=state["position"], desc=f"{s.fusion} epoch {epoch + 1}/{s.epochs}",
-                  disable=not s.progress, file=sys.stderr) as bar:
+                  disable=not (s.progress and self.ranks.main), file=sys.stderr) as bar:
             for batch in loader:
                 self._train_mode()
-                losses = self._loss(batch)
-                if not losses["loss"].requires_grad:
-                    raise ValueError("nothing in this run's loss trains: the trainable parts (--train-only) get no "
-                                     "gradient (a compressor alone with --max-cav 1 needs --reconstruction-weight)")
-                if not torch.isfinite(losses["loss"]):
-                    raise FloatingPointError(f"non-finite loss at epoch {epoch}, step {state['step']}: "
-                                             f"{ {k: float(v) for k, v in losses.items()} }")
-                self.optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
+                with norm_outputs(self.detector) as outputs:
+                    losses = self._loss(batch)
+                values = self.ranks.summed(losses)  # the whole batch's losses
+                if not math.isfinite(values["loss"]):
+                    raise FloatingPointError(f"non-finite loss at epoch {epoch}, step {state['step']}: {values}")
+                self._backward(losses["loss"], outputs)
                 if s.clip_grad:
                     nn.utils.clip_grad_norm_(self.parameters, s.clip_grad)
                 self.optimizer.step()
                 state["step"] += 1
                 state["position"] += 1
-                for key, value in losses.items():
-                    writer.add_scalar(f"train/{key}", value.item(), state["step"])
-                state["epoch_loss"] += losses["loss"].item()
-                bar.set_postfix(loss=f"{losses['loss'].item():.3f}")
+                for key, value in values.items():
+                    writer.add_scalar(f"train/{key}", value, state["step"])
+                state["epoch_loss"] += values["loss"]
+                bar.set_postfix(loss=f"{values['loss']:.3f}")
                 bar.update(1)
                 if s.checkpoint_every and state["position"] % s.checkpoint_every == 0 \
                         and state["position"] < len(batches):
@@ -480,26 +535,18 @@ class Trainer:
         record = {"epoch": epoch + 1, "lr": lr, "steps": state["step"],
                   "loss": state["epoch_loss"] / len(batches)}
         if self.val_frames is not None:
-            result = self.validate()
-            score = validation_score(result["ap"])
-            record.update(score=score, ap=result["ap"])
-            writer.add_scalar("val/score", score, state["step"])
-            for name, per in result["ap"].items():
-                for threshold, ap in per.items():
-                    if ap is not None:
-                        writer.add_scalar(f"val/{name}_AP@{threshold}", ap, state["step"])
-            for subset in ("partner_only", "ego_seen"):  # recall on what only partners see (issue 12), not scored
-                if subset in result:
-                    record[subset] = result[subset]
-                    for name, per in result[subset].items():
-                        if per["recall"] is not None:
-                            writer.add_scalar(f"val/{name}_{subset}_recall", per["recall"], state["step"])
+            if self.ranks.main:
+                self._validate_into(record, writer, state["step"])
+            record = self.ranks.broadcast(record)  # rank 0's score decides for all
+            score = record["score"]
         else:
             score = -record["loss"]  # no validation: keep the last epoch
         improved = score > state["best"] or self.val_frames is None
         if improved:
             state["best"], state["stale"] = score, 0
-            self.detector.save(self.out / "best.pt", epoch=epoch + 1, validation=record, settings=dataclasses.asdict(s))
+            if self.ranks.main:
+                self.detector.save(self.out / "best.pt", epoch=epoch + 1, validation=record,
+                                   settings=dataclasses.asdict(s))
         else:
             state["stale"] += 1
         state["history"].append(record)
@@ -507,9 +554,37 @@ class Trainer:
         state["finished"] = state["stale"] >= s.patience
         self._save_state(state)
         shown = "n/a" if self.val_frames is None else f"{score:.4f}"
-        print(f"{s.fusion} epoch {epoch + 1}: lr {lr:.2e}, validation score {shown}"
-              f"{' (best)' if improved else ''}{_partner_only_text(record)}"
-              f"{', early stop' if state['finished'] else ''}", file=sys.stderr)
+        if self.ranks.main:
+            print(f"{s.fusion} epoch {epoch + 1}: lr {lr:.2e}, validation score {shown}"
+                  f"{' (best)' if improved else ''}{_partner_only_text(record)}"
+                  f"{', early stop' if state['finished'] else ''}", file=sys.stderr)
+
+    def _validate_into(self, record: dict, writer, step: int) -> None:
+        """Validate, adding the score, the AP and the partner-only recall to the epoch's ``record`` and logs."""
+        result = self.validate()
+        score = validation_score(result["ap"])
+        record.update(score=score, ap=result["ap"])
+        writer.add_scalar("val/score", score, step)
+        for name, per in result["ap"].items():
+            for threshold, ap in per.items():
+                if ap is not None:
+                    writer.add_scalar(f"val/{name}_AP@{threshold}", ap, step)
+        for subset in ("partner_only", "ego_seen"):  # recall on what only partners see (issue 12), not scored
+            if subset in result:
+                record[subset] = result[subset]
+                for name, per in result[subset].items():
+                    if per["recall"] is not None:
+                        writer.add_scalar(f"val/{name}_{subset}_recall", per["recall"], step)
+
+
+class _NoWriter:
+    """The TensorBoard writer of ranks other than 0, which write nothing."""
+
+    def add_scalar(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _partner_only_text(record: dict) -> str:
@@ -590,8 +665,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         min_cav=args.min_cav, pose_noise=list(args.pose_noise),
         checkpoint_every=args.checkpoint_every, workers=args.workers, device=args.device, threads=args.threads,
         progress=not args.quiet)
-    summary = Trainer(settings).fit()
-    print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
+    with process_group(settings.device) as ranks:  # under torchrun (WORLD_SIZE > 1): one of its processes
+        summary = Trainer(settings).fit()
+    if ranks.main:
+        print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
     return 0
 
 
