@@ -33,10 +33,18 @@ def add_commands(commands) -> None:
     synth_parser = commands.add_parser("coop-synth", help="generate the coop-synth benchmark (resumable)")
     synth_parser.add_argument("--out", required=True, help="benchmark folder; re-run the same command to resume")
     synth_parser.add_argument("--splits", nargs="*", help="splits to generate (default all)")
+    for command in (export_parser, synth_parser):
+        command.add_argument("--ray", action="store_true",
+                             help="episodes as Ray tasks, in parallel (needs coopenv[ray]); the same files")
+        command.add_argument("--address", default=None,
+                             help="with --ray: a running Ray cluster (HOST:PORT of `ray start --head`; default: "
+                                  "Ray on this machine); --out must then be on a file system every node sees")
 
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """Run ``export`` or ``coop-synth`` from parsed arguments."""
+    if args.address is not None and not args.ray:
+        parser.error("--address is the Ray cluster to run on: it needs --ray")
     if args.command == "export":
         if args.episodes < 1 or args.frames < 1 or args.cavs < 1 or args.frame_rate < 1 or args.substeps < 1:
             parser.error("--episodes, --frames, --cavs, --frame-rate and --substeps must be at least 1")
@@ -49,7 +57,7 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         unknown = sorted(set(args.splits or ()) - set(SPLITS))
         if unknown:
             parser.error(f"unknown splits {unknown}; coop-synth has {', '.join(SPLITS)}")
-        generate(args.out, args.splits)
+        generate(args.out, args.splits, ray=args.ray, address=args.address)
         return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
@@ -72,13 +80,14 @@ def export_arguments(args: argparse.Namespace) -> dict:
 
 def run_export(args: argparse.Namespace) -> int:
     """``coopenv export``: highway-env traffic with simulated LiDARs, written as OPV2V folders."""
+    from coopenv.cluster import RayMissing
     from coopenv.export import ExportError, export_scenes
     from coopenv.sources.scenarios import SCENARIOS
 
     if args.scenario not in SCENARIOS:
         raise SystemExit(f"coopenv export: --scenario must be one of {', '.join(sorted(SCENARIOS))}")
     try:
-        export_scenes(**export_arguments(args))
-    except ExportError as error:
+        export_scenes(**export_arguments(args), ray=args.ray, address=args.address)
+    except (ExportError, RayMissing) as error:
         raise SystemExit(f"coopenv export: {error}") from error
     return 0

@@ -22,6 +22,7 @@ import os
 import shlex
 import time
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,16 +72,26 @@ SPLITS: dict[str, tuple[Part, ...]] = {
 }
 
 
-def generate(out: str | os.PathLike, splits: Sequence[str] | None = None) -> None:
-    """Write (or resume) the given splits (default all) of coop-synth under ``out``."""
-    from coopenv.export import ExportError, export_scenes
+def generate(out: str | os.PathLike, splits: Sequence[str] | None = None, ray: bool = False,
+             address: str | None = None) -> None:
+    """Write (or resume) the given splits (default all) of coop-synth under ``out``; with ``ray``, each part's
+    episodes as Ray tasks in one Ray session (on the cluster at ``address``, None: this machine)."""
+    from coopenv.cluster import RayMissing, ray_session, require_ray
+    from coopenv.export import RAY_TASKS, ExportError, export_scenes
 
     start = time.perf_counter()
-    for split in splits or SPLITS:
-        for part in SPLITS[split]:
-            print(f"coop-synth {split}: coopenv {shlex.join(part.argv(Path(out) / split))}", flush=True)
-            try:
-                export_scenes(**part.export_arguments(Path(out) / split))
-            except ExportError as error:
-                raise SystemExit(f"coopenv export: {error}") from error
+    on_ray = {"ray": True} if ray else {}  # the session below holds the address; serial parts as their argv says
+    if ray:
+        try:
+            require_ray(RAY_TASKS)
+        except RayMissing as error:
+            raise SystemExit(f"coopenv coop-synth: {error}") from None
+    with ray_session(address, RAY_TASKS) if ray else nullcontext():
+        for split in splits or SPLITS:
+            for part in SPLITS[split]:
+                print(f"coop-synth {split}: coopenv {shlex.join(part.argv(Path(out) / split))}", flush=True)
+                try:
+                    export_scenes(**part.export_arguments(Path(out) / split), **on_ray)
+                except ExportError as error:
+                    raise SystemExit(f"coopenv export: {error}") from error
     print(f"coop-synth in {out} ({time.perf_counter() - start:.0f} s)")

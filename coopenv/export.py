@@ -14,6 +14,11 @@ frame is complete when every CAV of it has its yaml. A re-run with the same sett
 episodes, replays the unfinished one from its seed (traffic is deterministic for a seed), skips its
 complete frames and redoes a half-written one; leftover temp files are removed. A re-run with other
 settings into the same folder is refused.
+
+With ``ray=True`` every unfinished episode is a Ray task (:mod:`coopenv.cluster`: this machine, or the cluster at
+``address``) that writes its own folder as above, while this process alone writes the manifest, recording each
+episode as its task completes: the files are those of a serial run, and an interrupted or failed run resumes
+the same way. On a cluster, ``out`` must be a folder every node sees (a shared file system).
 """
 
 from __future__ import annotations
@@ -32,19 +37,22 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from coopenv.cluster import ray_session, require_ray
 from coopenv.sources.base import FrameSource
 from perception.datasets.common import DatasetError, inside_root
 from perception.datasets.opv2v import ENCODINGS, TICKS_PER_SECOND, frame_written, write_frame
 from perception.io import atomic_write, remove_temporaries
 from perception.scene import Frame
 
-__all__ = ["MANIFEST", "ExportError", "export", "export_scenes", "read_manifest", "object_speeds", "episode_name"]
+__all__ = ["MANIFEST", "RAY_TASKS", "ExportError", "export", "export_scenes", "read_manifest", "object_speeds",
+           "episode_name"]
 
 MANIFEST = "manifest.json"
 FORMAT = "opv2v"
 _PACKAGES = ("coopenv", "numpy", "torch", "gymnasium", "highway-env", "embreex", "pypcd4", "h5py", "pyyaml", "tqdm")
 _SETTINGS = ("format", "scenario", "frames_per_episode", "seed", "encoding", "preset")
 _EPISODE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+RAY_TASKS = "exporting episodes as Ray tasks (--ray)"  # what needs Ray, as its error names it
 
 
 class ExportError(ValueError):
@@ -120,9 +128,11 @@ def _write_manifest(out: Path, manifest: dict) -> None:
 
 def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, scenario: str, episodes: int,
            frames: int, seed: int = 0, preset: Mapping | None = None, encoding: str = "binary_compressed",
-           progress: bool = True) -> dict:
+           progress: bool = True, ray: bool = False, address: str | None = None) -> dict:
     """Write ``episodes`` episodes of ``frames`` frames from fresh sources (``make_source()``, one per
-    episode) under ``out``; returns the manifest. ``preset`` (JSON-able) records how the source was built."""
+    episode) under ``out``; returns the manifest. ``preset`` (JSON-able) records how the source was built.
+    ``ray``: the episodes as Ray tasks, on the cluster at ``address`` (None: this machine); ``make_source``
+    must then pickle (cloudpickle takes closures)."""
     if episodes < 1 or frames < 1:
         raise ExportError(f"episodes and frames must be at least 1, got {episodes} and {frames}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -131,6 +141,10 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
         raise ExportError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
     if not _EPISODE_NAME.fullmatch(scenario):
         raise ExportError(f"scenario {scenario!r} must be a plain name (letters, digits, _ . -)")
+    if address is not None and not ray:
+        raise ExportError(f"address {address!r} is the Ray cluster of ray=True; set ray=True or leave it out")
+    if ray:
+        require_ray(RAY_TASKS)
     out = Path(out)
     settings = {"format": FORMAT, "scenario": scenario, "frames_per_episode": frames, "seed": seed,
                 "encoding": encoding, "preset": json.loads(json.dumps(dict(preset or {})))}
@@ -147,31 +161,68 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
     _write_manifest(out, manifest)
 
     with tqdm(total=episodes * frames, unit="frame", desc=f"export {scenario}", disable=not progress) as bar:
-        for episode in wanted:
-            if episode["complete"]:
-                bar.update(frames)
-                continue
-            source, first = started or _start(make_source, episode)
-            started = None
-            folder = out / episode["name"]
-            if folder.exists():
-                remove_temporaries(folder)
-            written = _export_episode(source, folder, episode["seed"], frames, encoding, bar, first)
-            episode.update(frames=written, complete=True)
-            _write_manifest(out, manifest)
+        bar.update(frames * (len(wanted) - len(pending)))
+        if not ray:
+            for episode in pending:
+                written = _record_episode(make_source, out / episode["name"], episode, frames, encoding, bar, started)
+                started = None
+                episode.update(frames=written, complete=True)
+                _write_manifest(out, manifest)
+        elif pending:
+            _record_on_ray(make_source, out, manifest, pending, frames, encoding, bar, address)
     return manifest
+
+
+def _record_episode(make_source: Callable[[], FrameSource], folder: Path, episode: dict, frames: int, encoding: str,
+                    bar=None, started: tuple[FrameSource, Frame] | None = None) -> int:
+    """Write one episode into ``folder`` from a fresh source (or the one ``started``), after removing the temp
+    files a killed run left there; returns the number of frames it has."""
+    source, first = started or _start(make_source, episode)
+    if folder.exists():
+        remove_temporaries(folder)
+    return _export_episode(source, folder, episode["seed"], frames, encoding, bar or tqdm(disable=True), first)
+
+
+def _record_on_ray(make_source: Callable[[], FrameSource], out: Path, manifest: dict, pending: list[dict], frames: int,
+                   encoding: str, bar, address: str | None) -> None:
+    """Record the ``pending`` episodes as Ray tasks, marking each complete in the manifest as its task returns.
+    A failed task does not stop the others: once they are done (their episodes recorded), its error is raised."""
+    with ray_session(address, RAY_TASKS) as ray:
+        record = ray.remote(num_cpus=1)(_record_episode)
+        tasks = {record.remote(make_source, out.resolve() / episode["name"], episode, frames, encoding): episode
+                 for episode in pending}
+        error: BaseException | None = None
+        try:
+            while tasks:
+                [done], _ = ray.wait(list(tasks))
+                episode = tasks.pop(done)
+                try:
+                    written = ray.get(done)
+                except ray.exceptions.RayError as failure:
+                    error = error or getattr(failure, "cause", None) or failure
+                    continue
+                episode.update(frames=written, complete=True)
+                _write_manifest(out, manifest)
+                bar.update(frames)
+        finally:
+            for task in tasks:  # interrupted: stop the rest (a write cut short leaves only a temp file)
+                ray.cancel(task)
+    if error is not None:
+        raise error
 
 
 def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", episodes: int = 1, frames: int = 100,
                   seed: int = 0, cavs: int = 4, lidar: int | str = 32, encoding: str = "binary_compressed",
                   frame_rate: int = 10, substeps: int = 1, pedestrians: int | None = None,
-                  env_config: dict | None = None, progress: bool = True) -> dict:
+                  env_config: dict | None = None, progress: bool = True, ray: bool = False,
+                  address: str | None = None) -> dict:
     """``coopenv export``: ``episodes`` live episodes of ``scenario`` (a
     :class:`~coopenv.sources.highway.HighwaySource` with ``cavs`` LiDAR vehicles, the ``lidar`` channels
     preset 16 / 32 / 64, ``frame_rate`` frames a second of ``substeps`` simulation steps each, ``pedestrians``
     (None: the scenario's), ``env_config`` merged into highway-env's) written under ``out``, resumably (see
     :func:`export`); episode ``k`` is reset with ``seed + k``. With ``progress``, a progress bar and a closing
-    line of what was written. Returns the manifest; ``ExportError`` on invalid settings."""
+    line of what was written; ``ray``, ``address``: episodes as Ray tasks (see :func:`export`). Returns the
+    manifest; ``ExportError`` on invalid settings."""
     from coopenv.lidar import PRESETS, LidarSimulator
     from coopenv.sources.highway import HighwaySource
     from coopenv.sources.scenarios import SCENARIOS
@@ -208,7 +259,7 @@ def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", epi
         if value is not None and not (key == "substeps" and value == 1):
             preset[key] = value
     manifest = export(make_source, out, scenario=scenario, episodes=episodes, frames=frames, seed=seed,
-                      preset=preset, encoding=encoding, progress=progress)
+                      preset=preset, encoding=encoding, progress=progress, ray=ray, address=address)
     if progress:
         names = {episode_name(scenario, seed + k) for k in range(episodes)}
         written = sum(episode["frames"] for episode in manifest["episodes"] if episode["name"] in names)

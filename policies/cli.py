@@ -2,7 +2,7 @@
 
     coopenv demo                    the main job: baselines and the shipped PPO policy at three link rates
     coopenv evaluate --policy P     one policy (or --all baselines) over fixed-seed episodes
-    coopenv train-policy --out DIR  PPO with parameter sharing; saves DIR/policy.pt
+    coopenv train-policy --out DIR  PPO with parameter sharing (SB3, or RLlib on Ray); saves DIR/policy.pt
     coopenv export ...              record live scenes as OPV2V folders (coopenv.cli)
     coopenv coop-synth ...          regenerate the coop-synth benchmark (coopenv.cli)
 
@@ -48,8 +48,16 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--csv", default=None, help="also write the table as CSV here")
     evaluate.add_argument("--plot", default=None, help="also write a Pareto plot (PNG) here")
 
-    train = commands.add_parser("train-policy", help="train a PPO policy shared by every CAV (SB3 + SuperSuit)")
-    train.add_argument("--out", required=True, help="folder for policy.pt, TensorBoard logs and checkpoints")
+    train = commands.add_parser("train-policy", help="train a PPO policy shared by every CAV (SB3 or RLlib)")
+    train.add_argument("--out", required=True, help="folder for policy.pt, TensorBoard logs and (SB3) checkpoints")
+    train.add_argument("--engine", default="sb3", choices=("sb3", "rllib"),
+                       help="sb3 (default): SB3 + SuperSuit in this process; rllib: RLlib's PPO on Ray's env runners, "
+                            "here or on a cluster (needs coopenv[rllib]); both save the same policy format")
+    train.add_argument("--num-env-runners", type=int, default=None,
+                       help="rllib: env runners, one CPU each (default 1; 0 samples in this process)")
+    train.add_argument("--address", default=None,
+                       help="rllib: a running Ray cluster (HOST:PORT of `ray start --head`; default: Ray on this "
+                            "machine)")
     train.add_argument("--timesteps", type=int, default=100_000)
     train.add_argument("--detector", default=DEFAULT_DETECTOR)
     train.add_argument("--budget", nargs="+", default=["cv2x-7.2"],
@@ -58,7 +66,9 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
     train.add_argument("--frames", type=int, default=60, help="frames per training episode")
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
-    train.add_argument("--envs", type=int, default=None, help="environment copies (default: one per budget, >= 2)")
+    train.add_argument("--envs", type=int, default=None,
+                       help="environment copies (default: one per budget, >= 2); rllib: per env runner (default: "
+                            "enough for one per budget)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--n-steps", type=int, default=128,
                        help="PPO rollout length per agent slot (default 128; SB3's 2048 times every slot is huge)")
@@ -113,20 +123,53 @@ def _run_evaluate(args) -> int:
 def _run_train(args) -> int:
     from pathlib import Path
 
-    from policies.sb3 import save_policy, train
-
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     config = {"detector": args.detector, "scenario": args.scenario, "max_cycles": args.frames, "cache": args.scenes,
               "episode_seeds": args.scenes, "conditions": args.conditions}
-    model = train("ppo", total_timesteps=args.timesteps, env_config=config, n_envs=args.envs or max(len(budgets), 2),
-                  env_configs=[{"budget": b} for b in budgets], seed=args.seed, log_dir=args.out,
-                  checkpoint_every=max(args.timesteps // 10, 1000),
-                  algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
-                               "learning_rate": args.learning_rate, "ent_coef": args.ent_coef})
+    variants = [{"budget": b} for b in budgets]
     path = Path(args.out) / "policy.pt"
-    save_policy(model, path, config, name="ppo", command=" ".join(["coopenv", *args.argv]))
+    command = " ".join(["coopenv", *args.argv])
+    if args.engine == "rllib":
+        _train_rllib(args, config, variants, path, command)
+    else:
+        from policies.sb3 import save_policy, train
+
+        model = train("ppo", total_timesteps=args.timesteps, env_config=config,
+                      n_envs=args.envs or max(len(budgets), 2), env_configs=variants, seed=args.seed,
+                      log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000),
+                      algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
+                                   "learning_rate": args.learning_rate, "ent_coef": args.ent_coef})
+        save_policy(model, path, config, name="ppo", command=command)
     print(f"saved {path}")
     return 0
+
+
+def _train_rllib(args, config: dict, variants: list[dict], path, command: str) -> None:
+    """``train-policy --engine rllib``: RLlib's PPO on Ray, saved as the SB3 engine saves its policy."""
+    from coopenv.cluster import RayMissing
+    from policies import rllib
+    from policies.sb3 import save_weights
+
+    runners = 1 if args.num_env_runners is None else args.num_env_runners
+    copies = args.envs or -(-len(variants) // max(runners, 1))  # enough copies for one per budget
+    try:
+        state_dict = rllib.train(args.timesteps, config, variants, num_env_runners=runners, copies=copies,
+                                 seed=args.seed, address=args.address, log_dir=args.out, n_steps=args.n_steps,
+                                 batch_size=256, gamma=args.gamma, learning_rate=args.learning_rate,
+                                 ent_coef=args.ent_coef)
+    except (RayMissing, ValueError) as error:
+        raise SystemExit(f"coopenv train-policy: {error}") from error
+    save_weights(path, config, state_dict, rllib.NET_ARCH, name="ppo", engine="rllib", command=command)
+
+
+def _check_engine(args, parser: argparse.ArgumentParser) -> None:
+    """Options of one engine are refused with the other, rather than silently ignored."""
+    if args.engine != "rllib":
+        for option, value in (("--num-env-runners", args.num_env_runners), ("--address", args.address)):
+            if value is not None:
+                parser.error(f"{option} is for --engine rllib (RLlib on Ray); the sb3 engine trains in this process")
+    elif args.num_env_runners is not None and args.num_env_runners < 0:
+        parser.error("--num-env-runners must be at least 0")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -141,6 +184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name} must be at least 1")
+    if args.command == "train-policy":
+        _check_engine(args, parser)
     handlers = {"demo": _run_demo, "evaluate": _run_evaluate, "train-policy": _run_train}
     if args.command in handlers:
         return handlers[args.command](args)

@@ -39,8 +39,8 @@ from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
 from perception.io import atomic_write
 
-__all__ = ["PaddedAgents", "SB3VecEnv", "make_vec_env", "train", "save_policy", "load_policy", "SB3Policy",
-           "ALGORITHMS"]
+__all__ = ["PaddedAgents", "SB3VecEnv", "shared_env_config", "make_vec_env", "train", "save_policy", "save_weights",
+           "load_policy", "SB3Policy", "ALGORITHMS"]
 
 
 class PaddedAgents(ParallelEnv):
@@ -153,6 +153,16 @@ class SB3VecEnv(VecEnv):
         return self.venv.render()
 
 
+def shared_env_config(env_config: Mapping) -> dict:
+    """``env_config`` with what copies of the environment in one process share built once: the detector (a name or
+    path loaded) and the episode cache (``cache=N`` episodes in all)."""
+    shared = dict(env_config)
+    shared["detector"] = make_backend(shared.pop("detector", DEFAULT_DETECTOR), device=shared.get("device"))
+    if isinstance(shared.get("cache"), int) and shared["cache"]:
+        shared["cache"] = EpisodeCache(shared["cache"])
+    return shared
+
+
 def make_vec_env(n_envs: int = 1, env_configs: Sequence[Mapping] | None = None, **env_config) -> SB3VecEnv:
     """``n_envs`` copies of the environment, every agent a slot of one SB3 vector env (parameter sharing).
     With ``env_configs``, copy k uses ``{**env_config, **env_configs[k % len(env_configs)]}`` (e.g. one
@@ -161,11 +171,7 @@ def make_vec_env(n_envs: int = 1, env_configs: Sequence[Mapping] | None = None, 
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     variants = [dict(c) for c in (env_configs or [{}])]
-    shared = dict(env_config)
-    detector = shared.pop("detector", DEFAULT_DETECTOR)
-    shared["detector"] = make_backend(detector, device=shared.get("device"))
-    if isinstance(shared.get("cache"), int) and shared["cache"]:
-        shared["cache"] = EpisodeCache(shared["cache"])
+    shared = shared_env_config(env_config)
 
     def one(k: int):
         return PaddedAgents(CoopPerceptionEnv(**{**shared, **variants[k % len(variants)]}))
@@ -251,11 +257,17 @@ def save_policy(model, path: str | os.PathLike, env: CoopPerceptionEnv | Mapping
     """The model's policy network as plain tensors plus a description of its spaces (no pickled objects), so
     that :func:`load_policy` reads it with ``torch.load(weights_only=True)``. ``env``: the environment (or
     its config) it acts in. Written atomically."""
-    import torch
-
     config = env if isinstance(env, Mapping) else {"partners": env.partners, "action_mode": env.action_mode,
                                                     "observation": env.observation_mode, "bev_size": env.bev_size,
                                                     "levels": env.levels.sparse}
+    save_weights(path, config, model.policy.state_dict(), _net_arch(model.policy), **extra)
+
+
+def save_weights(path: str | os.PathLike, config: Mapping, state_dict: Mapping, net_arch: Mapping, **extra) -> None:
+    """Write an SB3 ``ActorCriticPolicy``'s ``state_dict`` of ``net_arch`` as a policy file for the environment of
+    ``config`` (the body of :func:`save_policy`, and the format other engines convert their weights to)."""
+    import torch
+
     partners = config.get("partners")
     if partners is None:
         partners = CoopPerceptionEnv(**config).partners
@@ -263,9 +275,8 @@ def save_policy(model, path: str | os.PathLike, env: CoopPerceptionEnv | Mapping
     meta = {"format": POLICY_FORMAT, "partners": int(partners), "levels": levels,
             "action_mode": config.get("action_mode", "levels"),
             "observation": config.get("observation", "flat"), "bev_size": int(config.get("bev_size", 32)),
-            "net_arch": _net_arch(model.policy), "extra": extra}
-    path = Path(path)
-    atomic_write(path, lambda handle: torch.save({**meta, "state_dict": model.policy.state_dict()}, handle))
+            "net_arch": {key: list(widths) for key, widths in net_arch.items()}, "extra": extra}
+    atomic_write(Path(path), lambda handle: torch.save({**meta, "state_dict": state_dict}, handle))
 
 
 def _net_arch(policy) -> dict:
