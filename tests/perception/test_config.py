@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from perception.config import AnchorClass, BackboneConfig, DetectorConfig, load_preset, preset_names
+from tests.perception.test_opv2v import alias_bomb
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -100,15 +101,8 @@ def test_parts_built_by_keyword_check_their_values():
         BackboneConfig(layer_nums=(-1, 5, 8))
 
 
-def alias_bomb(levels: int = 8) -> str:
-    """A few hundred bytes of yaml whose anchors and aliases expand to 10 ** levels numbers."""
-    lines = ["a0: &a0 [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]"]
-    lines += [f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 10) + "]" for k in range(1, levels)]
-    return "\n".join(lines) + f"\npillar_size: *a{levels - 1}\n"
-
-
 @pytest.mark.parametrize("text, message", [
-    (alias_bomb(), "the yaml expands .* to more than 1000000 nodes"),
+    (alias_bomb(key="pillar_size"), "the yaml expands .* to more than 1000000 nodes"),
     ("pillar_size: &a [0.4, *a]", "a yaml alias refers to a node that contains it"),
     ("pillar_size: " + "[" * 40 + "]" * 40, "yaml nested deeper than 32 levels"),
     ("pillar_size: [0.4, 0.4\nmax_cav: 5", "unreadable yaml"),

@@ -284,11 +284,11 @@ def test_yaml_values_of_the_wrong_kind_or_range_are_named(scene, text, message):
         OPV2V(scene)[0]
 
 
-def alias_bomb(levels: int = 8) -> str:
-    """A few hundred bytes of yaml whose anchors and aliases expand to 10 ** levels numbers."""
+def alias_bomb(levels: int = 8, key: str = "lidar_pose") -> str:
+    """A few hundred bytes of yaml whose anchors and aliases expand to 10 ** levels numbers, under ``key``."""
     lines = ["a0: &a0 [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]"]
     lines += [f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 10) + "]" for k in range(1, levels)]
-    return "\n".join(lines) + f"\nlidar_pose: *a{levels - 1}\n"
+    return "\n".join(lines) + f"\n{key}: *a{levels - 1}\n"
 
 
 @pytest.mark.parametrize("text, message", [

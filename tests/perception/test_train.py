@@ -226,6 +226,15 @@ def test_loss_from_cached_stages_carries_the_reconstruction_term(recording, tmp_
         torch.testing.assert_close(got[key], expected[key], rtol=2e-2, atol=1e-3)
 
 
+def assert_only_the_compressor_moved(trained: CooperativeDetector, init: CooperativeDetector) -> None:
+    after, before = trained.state_dict(), init.state_dict()
+    for key in before:
+        if key.startswith("compressor.") and key.endswith("weight"):
+            assert not torch.equal(after[key], before[key]), key
+        elif not key.startswith("compressor."):
+            torch.testing.assert_close(after[key], before[key], rtol=0, atol=0, msg=key)
+
+
 def test_train_only_the_compressor_on_cached_maps(recording, compressed_preset, tmp_path):
     """Phase 1c: frozen backbone, cached maps, the ego alone; only the compressor moves."""
     torch.manual_seed(1)
@@ -237,12 +246,7 @@ def test_train_only_the_compressor_on_cached_maps(recording, compressed_preset, 
     trainer = Trainer(run)
     assert {id(p) for p in trainer.parameters} == {id(p) for p in trainer.detector.compressor.parameters()}
     trainer.fit()
-    after, before = trainer.detector.state_dict(), init.state_dict()
-    for key in before:
-        if key.startswith("compressor.") and key.endswith("weight"):
-            assert not torch.equal(after[key], before[key]), key
-        elif not key.startswith("compressor."):
-            torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
+    assert_only_the_compressor_moved(trainer.detector, init)
     with pytest.raises(ValueError, match="nothing in this run's loss trains"):
         Trainer(dataclasses.replace(run, out=str(tmp_path / "idle"), reconstruction_weight=0.0)).fit()
 
@@ -401,12 +405,7 @@ def test_reconstruction_only_trains_the_compressor_on_every_map(recording, compr
     assert len(local) == sum(len(s.poses) for s in batch) > 2  # the partners' maps too
     torch.testing.assert_close(losses["loss"], trainer.detector.reconstruction_loss(local))
     trainer.fit()
-    after, before = trainer.detector.state_dict(), init.state_dict()
-    for key in before:
-        if key.startswith("compressor.") and key.endswith("weight"):
-            assert not torch.equal(after[key], before[key]), key
-        elif not key.startswith("compressor."):
-            torch.testing.assert_close(after[key], before[key], rtol=0, atol=0, msg=key)
+    assert_only_the_compressor_moved(trainer.detector, init)
     for bad in ({"train_only": ["head"]}, {"train_only": None, "reconstruction_weight": 1.0}):
         with pytest.raises(ValueError, match="reconstruction_only"):
             dataclasses.replace(run, **bad)
