@@ -179,9 +179,10 @@ def test_policy_files_with_objects_are_refused_without_the_unsafe_hint(tmp_path)
 
     from policies.sb3 import load_policy
 
-    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/2", "hook": print}, protocol=2))
+    # len, not print: Ray (imported by other tests of the session) replaces builtins.print with its own
+    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/2", "hook": len}, protocol=2))
     with pytest.raises(ValueError, match="p.pt: not a valid policy file for this project") as error:
         load_policy(tmp_path / "p.pt")
-    assert "GLOBAL print" in str(error.value)
+    assert "GLOBAL len" in str(error.value)
     for hint in ("weights_only", "will likely succeed", "add_safe_globals", "trust"):
         assert hint not in str(error.value)
