@@ -40,6 +40,7 @@ from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build
 from coopenv.rewards import Outcome, Reward, qualities, step_qualities
 from coopenv.sources.registry import open_source
 from perception.head import Detections
+from perception.latency import delayed_frame
 from perception.structures import Request
 
 __all__ = ["CoopPerceptionEnv", "parallel_env", "env", "DEFAULT_FUSION_MEMO"]
@@ -477,17 +478,11 @@ class CoopPerceptionEnv(ParallelEnv):
         least that long before this one (within the history kept), at the pose it reported then; with the
         index of that frame."""
         cav_id = view.ids[sender]
-        deadline = view.frame.timestamp - latency_ms / 1000.0 + 1e-9
-        chosen = (self._t, view)
-        for t in range(self._t, max(self._t - self.config.channel.conditions.history, 0) - 1, -1):
-            past = self._past(t)
-            if past is None:
-                break
-            if cav_id in past.index:
-                chosen = (t, past)
-                if past.frame.timestamp <= deadline:
-                    break
-        t, past = chosen
+        oldest = 0 if self._episode is not None else self._t - len(self._history) + 1  # the oldest frame held
+        first = max(self._t - self.config.channel.conditions.history, oldest, 0)
+        t = delayed_frame(lambda f: self._past(f).frame.timestamp, first, self._t, latency_ms / 1000.0,
+                          lambda f: cav_id in self._past(f).index)
+        past = self._past(t)
         index = past.index[cav_id]
         pose = past.reported.get(index)  # one report per sender and frame, whoever receives it
         if pose is None:

@@ -23,7 +23,10 @@ threshold). The Markdown table shows the vehicles' partner-only recall.
 those standard deviations in x, y and yaw (V2X-ViT's robustness setting is 0.2 m and 0.2 degrees), drawn per
 frame from ``(seed, frame index)``, so every model sees the same errors. The ground truth stays exact; what the
 receiver moves with the pose (partners' boxes, clouds or maps) moves wrongly, and a partner encodes its map
-in the orientation it believes it has.
+in the orientation it believes it has. ``delay_ms = (low, high)`` adds the environment's latency: each partner's
+cloud and pose are those of the earlier frame of its episode that a message of a latency uniform in that range
+carries (``--delay-ms 10 130`` on frames recorded at 10 Hz: one frame stale, sometimes two, as the default
+``v2x-vit`` channel delivers them), against the ego's current ground truth.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ import torch
 
 from perception.datasets.common import EpisodeSequence
 from perception.detector import CooperativeDetector
+from perception.latency import delay_pair, delayed_frame
 from perception.metrics import APEvaluator, matched_ground_truth
 from perception.pretrained import pretrained_names
 from perception.resolve import resolve_detector
@@ -108,12 +112,15 @@ def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: int | None = None,
              by_cavs: bool = True, max_frames: int | None = None, stride: int = 1, progress: bool = True,
-             pose_noise: Sequence[float] = (0.0, 0.0), seed: int = 0) -> dict:
+             pose_noise: Sequence[float] = (0.0, 0.0), seed: int = 0,
+             delay_ms: Sequence[float] = (0.0, 0.0)) -> dict:
     """AP of ``detector`` over ``frames`` (every ``stride``-th of the first ``max_frames``), overall (the whole
     fixed group) and, with ``by_cavs``, for 1 to ``max_cav`` cooperating CAVs; the median time of one frame
     (every member encoded with its own detections, then the ego's fused detection) in ms; with the partners'
-    poses off by ``pose_noise`` (metres, degrees) drawn from ``(seed, frame index)``. Returns a JSON-able
-    dict."""
+    poses off by ``pose_noise`` (metres, degrees) drawn from ``(seed, frame index)``; with ``delay_ms = (low,
+    high)``, each partner's cloud and pose those of the earlier frame a message of a latency uniform in that
+    range carries (:func:`perception.latency.delayed_frame`; drawn from ``(seed, frame index, 2)``; the
+    ground truth stays the ego's current one). Returns a JSON-able dict."""
     from tqdm import tqdm
 
     config = detector.config
@@ -125,6 +132,7 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     pose_noise = tuple(float(v) for v in pose_noise)
     if len(pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in pose_noise):
         raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {pose_noise}")
+    delay_ms = delay_pair(delay_ms)
     indices = range(0, len(frames) if max_frames is None else min(len(frames), int(max_frames)), stride)
     kind = detector.default_request
     overall = APEvaluator(IOU_THRESHOLDS)
@@ -144,6 +152,8 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         cavs = list(frame.cavs.values())
         clouds = [cavs[k].points for k in members]
         poses = layout.poses[members]
+        if any(delay_ms) and len(members) > 1:
+            clouds, poses = _delayed_members(frames, index, members, delay_ms, seed)
         if any(pose_noise):
             poses = perturb_poses(poses, *pose_noise, np.random.default_rng((seed, index)))
         with torch.no_grad():
@@ -172,6 +182,7 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         "parameters": detector.num_parameters(),
         "frames": len(indices),
         "pose_noise": list(pose_noise),
+        "delay_ms": list(delay_ms),
         "ground_truth": ground_truth,
         "mean_group_size": float(sizes.mean()) if len(sizes) else None,
         "ap": _ap_dict(overall.result()),
@@ -185,6 +196,28 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         "recall_iou": {CLASS_NAMES[k]: v for k, v in RECALL_IOU.items()},
         "recall_min_score": RECALL_MIN_SCORE,
     }
+
+
+def _delayed_members(frames: EpisodeSequence, index: int, members: Sequence[int], delay_ms: tuple[float, float],
+                     seed: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """The clouds and world poses of frame ``index``'s ``members`` (ego first), each partner's from the frame
+    its message carries after a latency drawn uniform in ``delay_ms``."""
+    loaded = {index: frames[index]}
+
+    def frame(j: int):
+        if j not in loaded:
+            loaded[j] = frames[j]
+        return loaded[j]
+
+    ids = list(loaded[index].cavs)
+    first = frames.episode_start(index)
+    delays = np.random.default_rng((seed, index, 2)).uniform(*delay_ms, len(members) - 1) / 1000.0
+    chosen = [loaded[index].cavs[ids[members[0]]]]
+    for k, delay in zip(members[1:], delays, strict=True):
+        j = delayed_frame(lambda f: frame(f).timestamp, first, index, float(delay),
+                          lambda f, cav=ids[k]: cav in frame(f).cavs)
+        chosen.append(frame(j).cavs[ids[k]])
+    return [c.points for c in chosen], np.stack([c.pose for c in chosen])
 
 
 # A checkpoint file, or a shipped detector by name: the one resolution the package has.
@@ -227,9 +260,12 @@ def format_table(runs: Sequence[dict]) -> str:
 
 
 def _split(run: dict) -> str:
-    """A table column group: the recording's folder name, and the pose noise when there was some."""
+    """A table column group: the recording's folder name, and the pose noise and latency when there were."""
     metres, degrees = run.get("pose_noise", (0.0, 0.0))
-    return Path(run["data"]).name + (f" ({metres:g} m / {degrees:g} deg noise)" if metres or degrees else "")
+    low, high = run.get("delay_ms", (0.0, 0.0))
+    conditions = ([f"{metres:g} m / {degrees:g} deg noise"] if metres or degrees else []) \
+        + ([f"{low:g}-{high:g} ms latency"] if low or high else [])
+    return Path(run["data"]).name + (f" ({', '.join(conditions)})" if conditions else "")
 
 
 def format_by_cavs(run: dict) -> str:
@@ -264,7 +300,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--pose-noise", nargs=2, type=float, metavar=("METRES", "DEGREES"),
                         help="also score every recording with the partners' poses off by Gaussian errors of these "
                              "stds in x, y and yaw (V2X-ViT's: 0.2 0.2), drawn per frame from --seed")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the pose errors (default 0)")
+    parser.add_argument("--delay-ms", nargs=2, type=float, metavar=("LOW", "HIGH"),
+                        help="also score every recording with each partner's data as late as a message of a latency "
+                             "uniform in LOW..HIGH ms delivers them (with --pose-noise's errors too, if given); "
+                             "frames recorded at the environment's 10 Hz give its staleness")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pose errors and latencies (default 0)")
     parser.add_argument("--json", help="write every result to this JSON file")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -281,10 +321,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in names:
         detector = load_detector(name, device=args.device)
         for path, frames in recordings.items():
-            for noise in [(0.0, 0.0)] + ([tuple(args.pose_noise)] if args.pose_noise else []):
+            noise = tuple(args.pose_noise) if args.pose_noise else (0.0, 0.0)
+            conditions = [((0.0, 0.0), (0.0, 0.0))] + ([(noise, (0.0, 0.0))] if args.pose_noise else []) \
+                + ([(noise, tuple(args.delay_ms))] if args.delay_ms else [])
+            for pose_noise, delay_ms in conditions:
                 result = evaluate(detector, frames, max_cav=args.max_cav, by_cavs=not args.no_by_cavs,
                                   max_frames=args.max_frames, stride=args.stride, progress=not args.quiet,
-                                  pose_noise=noise, seed=args.seed)
+                                  pose_noise=pose_noise, seed=args.seed, delay_ms=delay_ms)
                 runs.append({"checkpoint": name, "data": path, **result})
                 if not args.no_by_cavs:
                     print(f"\n{name} on {_split(runs[-1])}: AP (%) by number of CAVs\n\n"

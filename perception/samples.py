@@ -9,7 +9,9 @@ nearest CAVs in range join it, so every model sees the same groups. Ground truth
 ego's range with a LiDAR point from some member of the group (``visibility="group"``), or from the ego
 itself (``"ego"``, for single-vehicle training). Training groups can be held to at least ``min_cav`` CAVs
 where the frame has them, and the partners' poses perturbed by a localisation error (``pose_noise``), which
-moves only what the fusion warps with, never the ground truth (:func:`perturb_poses`).
+moves only what the fusion warps with, never the ground truth (:func:`perturb_poses`). With ``delay_ms`` a
+partner's data are those of an earlier frame of its episode, as the environment's latency delivers them
+(:func:`perception.latency.delayed_frame`): its map and its pose of then, against the ego's ground truth of now.
 
 Augmentation (rotation about z, the mirror y -> -y, a uniform scale) acts on every member's cloud in its
 own frame and conjugates the relative poses, so the group's views stay consistent with each other; see
@@ -38,6 +40,7 @@ from torch.utils.data import Dataset
 from perception.config import DetectorConfig
 from perception.datasets.common import DatasetError, EpisodeSequence
 from perception.geometry import as_pose, invert_pose, transform_boxes, wrap_angle
+from perception.latency import delay_pair, delayed_frame
 from perception.orientation import into_map_frames, map_frames
 from perception.scene import Frame
 from perception.structures import Sample
@@ -350,7 +353,8 @@ class _GroupSampler:
     epoch: int = 0
 
     def _set_group_options(self, config: DetectorConfig, train: bool, visibility: str, max_cav: int | None,
-                           seed: int, min_cav: int = 1, pose_noise: Sequence[float] = (0.0, 0.0)) -> None:
+                           seed: int, min_cav: int = 1, pose_noise: Sequence[float] = (0.0, 0.0),
+                           delay_ms: Sequence[float] = (0.0, 0.0)) -> None:
         if visibility not in VISIBILITY:
             raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
         self.config, self.train, self.visibility = config, train, visibility
@@ -363,6 +367,7 @@ class _GroupSampler:
         self.pose_noise = tuple(float(v) for v in pose_noise)
         if len(self.pose_noise) != 2 or not all(np.isfinite(v) and v >= 0 for v in self.pose_noise):
             raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {pose_noise}")
+        self.delay_ms = delay_pair(delay_ms)
         self.seed = int(seed)
 
     def set_epoch(self, epoch: int) -> None:
@@ -382,6 +387,12 @@ class _GroupSampler:
             return poses
         rng = np.random.default_rng((self.seed, self.epoch, int(index), 1))
         return perturb_poses(poses, *self.pose_noise, rng)
+
+    def _delays(self, index: int, partners: int) -> np.ndarray:
+        """Each partner's latency in seconds for sample ``index``, uniform in ``delay_ms`` (its own stream,
+        (seed, epoch, index, 2), so turning it on changes nothing else drawn)."""
+        rng = np.random.default_rng((self.seed, self.epoch, int(index), 2))
+        return rng.uniform(*self.delay_ms, partners) / 1000.0
 
 
 class CooperativeDataset(_GroupSampler, Dataset):
@@ -465,8 +476,36 @@ class StageCache:
 
     def maps(self, index: int, members: Sequence[int]) -> list[np.ndarray]:
         """Per stage, the (len(members), C, H, W) maps of frame ``index``'s CAVs ``members``."""
-        rows = self._layout["map_offsets"][index] + np.asarray(members, dtype=np.int64)
+        return self.maps_at(self.row_offset(index) + np.asarray(members, dtype=np.int64))
+
+    def row_offset(self, index: int) -> int:
+        """The map row of frame ``index``'s first CAV."""
+        return int(self._layout["map_offsets"][index])
+
+    def maps_at(self, rows: Sequence[int]) -> list[np.ndarray]:
+        """Per stage, the maps of the given rows (a frame's first row, :meth:`row`, plus the CAV's column)."""
+        rows = np.asarray(rows, dtype=np.int64)
         return [np.asarray(stage[rows]) for stage in self.stages]
+
+    @property
+    def has_timing(self) -> bool:
+        """Whether the cache knows its frames' timestamps and episodes (caches built before latency did not)."""
+        return "timestamps" in self._layout and "episode_starts" in self._layout
+
+    def timestamp(self, index: int) -> float:
+        return float(self._layout["timestamps"][index])
+
+    def episode_start(self, index: int) -> int:
+        return int(self._layout["episode_starts"][index])
+
+    def row(self, index: int, object_id: int) -> int | None:
+        """The map row of the CAV whose own object is ``object_id`` in frame ``index`` (None: not there)."""
+        m0, m1 = self._layout["map_offsets"][index:index + 2]
+        hits = np.flatnonzero(self._layout["cav_object_ids"][m0:m1] == object_id)
+        return int(m0 + hits[0]) if object_id >= 0 and len(hits) else None
+
+    def pose_at(self, row: int) -> np.ndarray:
+        return self._layout["poses"][row]
 
     @classmethod
     def build(cls, folder: str | os.PathLike, frames: EpisodeSequence, detector, tag: dict,
@@ -484,7 +523,7 @@ class StageCache:
                 raise DatasetError(f"{folder} caches other frames or another backbone ({cache.manifest.get('tag')}"
                                    f" vs {tag}); remove it or choose another folder")
             return cache
-        layouts, shapes = [], None
+        layouts, timestamps, shapes = [], [], None
         temp = folder.with_name(f".{folder.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
         temp.mkdir(parents=True)
         try:
@@ -493,6 +532,7 @@ class StageCache:
                 handles = None
                 for frame in tqdm(frames, total=len(frames), desc="cache backbone stages", disable=not progress):
                     layouts.append(SceneLayout.from_frame(frame))
+                    timestamps.append(frame.timestamp)
                     if not frame.cavs:
                         continue
                     clouds = [torch.from_numpy(np.array(c.points, np.float32)).to(detector.device)
@@ -506,7 +546,9 @@ class StageCache:
                         handles = [files.enter_context(open(temp / f"stage{k}.bin", "wb")) for k in range(len(stages))]
                     for handle, stage in zip(handles, stages, strict=True):
                         handle.write(np.ascontiguousarray(stage.cpu().numpy(), dtype=np.float16).tobytes())
-            _save_layouts(temp / "layout.npz", layouts)
+            starts = ([frames.episode_start(i) for i in range(len(layouts))] if isinstance(frames, EpisodeSequence)
+                      else list(range(len(layouts))))  # frames without episodes: no frame has a past
+            _save_layouts(temp / "layout.npz", layouts, timestamps, starts)
             manifest = {"format": CACHE_FORMAT, "tag": tag, "frames": len(layouts),
                         "maps": sum(len(lay) for lay in layouts), "shapes": shapes or []}
             (temp / _MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
@@ -517,7 +559,8 @@ class StageCache:
         return cls(folder)
 
 
-def _save_layouts(path: Path, layouts: Sequence[SceneLayout]) -> None:
+def _save_layouts(path: Path, layouts: Sequence[SceneLayout], timestamps: Sequence[float],
+                  episode_starts: Sequence[int]) -> None:
     widest = max((len(layout) for layout in layouts), default=0)
     padded = [np.pad(lay.num_points, ((0, 0), (0, widest - lay.num_points.shape[1]))) for lay in layouts]
     np.savez(path,
@@ -528,29 +571,48 @@ def _save_layouts(path: Path, layouts: Sequence[SceneLayout]) -> None:
              boxes=np.concatenate([lay.boxes for lay in layouts]).reshape(-1, 7),
              classes=np.concatenate([lay.classes for lay in layouts]).astype(np.int64),
              ids=np.concatenate([lay.ids for lay in layouts]).astype(np.int64),
-             num_points=np.concatenate(padded).reshape(-1, widest).astype(np.int64))
+             num_points=np.concatenate(padded).reshape(-1, widest).astype(np.int64),
+             timestamps=np.asarray(timestamps, np.float64), episode_starts=np.asarray(episode_starts, np.int64))
 
 
 class CachedStageDataset(_GroupSampler, Dataset):
     """:class:`CooperativeDataset`'s groups drawn from a :class:`StageCache` (no augmentation: the maps are
     fixed). ``train``: random groups; else the fixed evaluation group. ``min_cav`` and ``pose_noise`` as in
     :class:`CooperativeDataset` (the same groups and the same pose errors for the same seed, epoch and index;
-    cheap here, since poses enter only at the warp)."""
+    cheap here, since poses enter only at the warp). ``delay_ms = (low, high)``: each partner's map and pose
+    are those of the frame a message of a latency uniform in that range carries
+    (:func:`perception.latency.delayed_frame`)."""
 
     def __init__(self, cache: StageCache, config: DetectorConfig, train: bool = True, visibility: str = "group",
                  max_cav: int | None = None, seed: int = 0, min_cav: int = 1,
-                 pose_noise: Sequence[float] = (0.0, 0.0)):
-        self._set_group_options(config, train, visibility, max_cav, seed, min_cav, pose_noise)
+                 pose_noise: Sequence[float] = (0.0, 0.0), delay_ms: Sequence[float] = (0.0, 0.0)):
+        self._set_group_options(config, train, visibility, max_cav, seed, min_cav, pose_noise, delay_ms)
+        if any(self.delay_ms) and not cache.has_timing:
+            raise DatasetError(f"{cache.folder}: this stage cache has no timestamps (built by an older version); "
+                               "delay_ms needs them: remove it and let training rebuild it")
         self.cache = cache
 
     def __len__(self) -> int:
         return len(self.cache)
 
     def __getitem__(self, index: int) -> CachedSample:
-        layout = self.cache.layout(int(index))
+        index = int(index)
+        layout = self.cache.layout(index)
         rng = self._rng(index)
         group = self._group(layout, rng)
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
-        poses = group_poses(layout.poses[list(group)], self.config.map_lattice)
-        return CachedSample(self.cache.maps(int(index), group), self._noisy(poses, index), boxes, labels,
+        rows = self.cache.row_offset(index) + np.asarray(group, dtype=np.int64)
+        world = layout.poses[list(group)]
+        if any(self.delay_ms) and len(group) > 1:
+            rows, world = rows.copy(), world.copy()
+            first = self.cache.episode_start(index)
+            for p, delay in enumerate(self._delays(index, len(group) - 1), start=1):
+                sender = int(layout.cav_object_ids[group[p]])
+                j = delayed_frame(self.cache.timestamp, first, index, delay,
+                                  lambda f, sender=sender: self.cache.row(f, sender) is not None)
+                if j != index:
+                    rows[p] = self.cache.row(j, sender)
+                    world[p] = self.cache.pose_at(rows[p])
+        poses = group_poses(world, self.config.map_lattice)
+        return CachedSample(self.cache.maps_at(rows), self._noisy(poses, index), boxes, labels,
                             map_frames(self.config, poses))

@@ -28,8 +28,11 @@ Issue 12's additions, each off by default (the defaults compute exactly what the
 map, the ego's included (:meth:`CooperativeDetector.reconstruction_loss`), so the compressor trains even
 with ``--max-cav 1``; ``--min-cav K`` draws training groups of at least K CAVs where the frame has them;
 ``--pose-noise METRES DEGREES`` perturbs the partners' relative poses, which only the warp (and early
-fusion's merge) sees, the ground truth staying exact. Validation also logs the recall on the objects only
-partners see (``partner_only``, :func:`perception.evaluate.evaluate`), outside the early-stopping score.
+fusion's merge) sees, the ground truth staying exact; ``--delay-ms LOW HIGH`` (on a stage cache of frames
+recorded at the environment's rate) gives each partner's map and pose of the earlier frame that the
+environment's latency would deliver, against the ego's current ground truth, in training and validation.
+Validation also logs the recall on the objects only partners see (``partner_only``,
+:func:`perception.evaluate.evaluate`), outside the early-stopping score.
 
 Under ``torchrun --nproc-per-node N -m perception.train ...`` (issue 16; :mod:`perception.distributed`) the N
 processes train one detector: every step takes N x ``--batch-size`` samples of the epoch's order, each process
@@ -61,6 +64,7 @@ from perception.config import load_preset
 from perception.detector import CooperativeDetector
 from perception.distributed import Ranks, backward_anchor, norm_outputs, process_group, synchronise_batchnorm
 from perception.io import atomic_write
+from perception.latency import delay_pair
 from perception.samples import (
     Augmentation,
     CachedSample,
@@ -118,6 +122,7 @@ class TrainSettings:
     init_parts: list[str] | None = None
     min_cav: int = 1
     pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    delay_ms: list[float] = field(default_factory=lambda: [0.0, 0.0])
     checkpoint_every: int = 200
     workers: int = 0
     device: str = "cpu"
@@ -157,6 +162,10 @@ class TrainSettings:
         self.pose_noise = [float(v) for v in self.pose_noise]
         if len(self.pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in self.pose_noise):
             raise ValueError(f"pose_noise must be two non-negative numbers (metres, degrees), got {self.pose_noise}")
+        self.delay_ms = list(delay_pair(self.delay_ms))
+        if any(self.delay_ms) and self.cache is None:
+            raise ValueError("delay_ms draws partners' maps from earlier frames of the stage cache: it needs cache "
+                             "(and freeze_backbone); training on live clouds with latency is not built")
         if self.min_cav < 1 or (self.max_cav is not None and self.min_cav > self.max_cav):
             raise ValueError(f"min_cav must be in [1, max_cav], got {self.min_cav} (max_cav {self.max_cav})")
         if self.min_cav > 1 and self.fusion in ("none", "late"):
@@ -362,7 +371,8 @@ class Trainer:
             with self.ranks.main_first():  # rank 0 builds the cache, the others open it
                 cache = StageCache.build(s.cache, frames, self.detector, tag, progress=s.progress and self.ranks.main)
             return CachedStageDataset(cache, self.config, train=True, visibility=s.sample_visibility,
-                                      max_cav=max_cav, seed=s.seed, min_cav=s.min_cav, pose_noise=s.pose_noise)
+                                      max_cav=max_cav, seed=s.seed, min_cav=s.min_cav, pose_noise=s.pose_noise,
+                                      delay_ms=s.delay_ms)
         augmentation = Augmentation() if s.augment else None
         return CooperativeDataset(frames, self.config, train=True, visibility=s.sample_visibility,
                                   augmentation=augmentation, max_cav=max_cav, seed=s.seed, min_cav=s.min_cav,
@@ -464,11 +474,13 @@ class Trainer:
 
     # ----------------------------------------------------------------------------------------- loop
     def validate(self) -> dict:
-        """AP of the current weights on the validation frames (no sweep over the number of CAVs)."""
+        """AP of the current weights on the validation frames (no sweep over the number of CAVs), with the
+        training's latency (``delay_ms``) if it has one."""
         from perception.evaluate import evaluate
 
         return evaluate(self.detector, self.val_frames, max_cav=self.settings.max_cav, by_cavs=False,
-                        max_frames=self.settings.val_frames, stride=self.settings.val_stride, progress=False)
+                        max_frames=self.settings.val_frames, stride=self.settings.val_stride, progress=False,
+                        delay_ms=self.settings.delay_ms)
 
     def fit(self) -> dict:
         """Train (or resume) to the last epoch or until early stopping; returns the run's summary."""
@@ -642,6 +654,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="training groups of at least K CAVs where the frame has them (default 1)")
     p.add_argument("--pose-noise", type=float, nargs=2, default=defaults.pose_noise, metavar=("METRES", "DEGREES"),
                    help="std of the partners' Gaussian localisation error in x, y and yaw (default 0 0: none)")
+    p.add_argument("--delay-ms", type=float, nargs=2, default=defaults.delay_ms, metavar=("LOW", "HIGH"),
+                   help="each partner's map and pose from the earlier frame a message of a latency uniform in "
+                   "LOW..HIGH ms carries, in training (needs --cache) and validation (default 0 0: none)")
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every,
                    help="steps between mid-epoch checkpoints (0: only at epoch ends)")
     p.add_argument("--workers", type=int, default=defaults.workers, help="data-loading processes")
@@ -662,7 +677,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         patience=args.patience, val_frames=args.val_frames, val_stride=args.val_stride,
         bn_momentum=args.bn_momentum, seed=args.seed, reconstruction_weight=args.reconstruction_weight,
         train_only=args.train_only, reconstruction_only=args.reconstruction_only, init_parts=args.init_parts,
-        min_cav=args.min_cav, pose_noise=list(args.pose_noise),
+        min_cav=args.min_cav, pose_noise=list(args.pose_noise), delay_ms=list(args.delay_ms),
         checkpoint_every=args.checkpoint_every, workers=args.workers, device=args.device, threads=args.threads,
         progress=not args.quiet)
     with process_group(settings.device) as ranks:  # under torchrun (WORLD_SIZE > 1): one of its processes

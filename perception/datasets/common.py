@@ -69,6 +69,12 @@ class EpisodeSequence(Sequence):
         position = bisect.bisect_right(self._starts, index) - 1
         return self.frame(self.episodes[position], int(index - self._starts[position]))
 
+    def episode_start(self, index: int) -> int:
+        """The index of the first frame of the episode that frame ``index`` belongs to."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} out of range for {len(self)} frames")
+        return self._starts[bisect.bisect_right(self._starts, index) - 1]
+
     def __iter__(self) -> Iterator:
         for episode in self.episodes:
             for index in range(self.episode_length(episode)):
