@@ -188,7 +188,12 @@ class CooperativeDetector(nn.Module):
         if self.fuses_stages:
             return self.backbone.decode([fusion(*fusion_stack(plan, s, s), plan.priors)
                                          for s, fusion in zip(encoding.stages, self.stage_fusions, strict=True)])
-        return self.fusion(*fusion_stack(plan, encoding.local, encoding.received), plan.priors)
+        return self._fused(*fusion_stack(plan, encoding.local, encoding.received), plan.priors)
+
+    def _fused(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None) -> torch.Tensor:
+        """The fusion model's map, through its ego gate (slot 0 is the receiver) when it has one."""
+        fused = self.fusion(features, mask, priors)
+        return fused if self.fusion.ego_gate is None else self.fusion.ego_gate(features[:, 0], fused)
 
     def _solo_maps(self, encoding: Encoding) -> torch.Tensor:
         """Each vehicle's map fused with nobody else's: what it detects on its own."""
@@ -200,7 +205,7 @@ class CooperativeDetector(nn.Module):
                      for f, s in zip(self.stage_fusions, encoding.stages, strict=True)]
             return self.backbone.decode(fused)
         ones = torch.ones(n, 1, *encoding.local.shape[2:], dtype=torch.bool, device=self.device)
-        return self.fusion(encoding.local[:, None], ones, None)
+        return self._fused(encoding.local[:, None], ones, None)
 
     # ------------------------------------------------------------------ head and decode
     def head_outputs(self, maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -96,6 +96,7 @@ class TrainSettings:
     preset: str = "lite"
     fusion: str = "sada"
     kernel_size: int | None = None
+    ego_gate: bool = False
     frames: str | None = None
     init: str | None = None
     freeze_backbone: bool = False
@@ -173,7 +174,8 @@ class TrainSettings:
 
     @property
     def fusion_options(self) -> dict:
-        return {} if self.kernel_size is None else {"kernel_size": self.kernel_size}
+        options = {} if self.kernel_size is None else {"kernel_size": self.kernel_size}
+        return {**options, "ego_gate": True} if self.ego_gate else options
 
     @property
     def sample_visibility(self) -> str:
@@ -618,6 +620,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fusion", default=defaults.fusion,
                    help=f"{', '.join(SINGLE_VEHICLE_MODES)} or a fusion model (default sada)")
     p.add_argument("--kernel-size", type=int, choices=(1, 3), help="kernel size of c3d / sada")
+    p.add_argument("--ego-gate", action="store_true",
+                   help="add the ego gate to the fusion model (perception.fusion._ego_gate: the receiver keeps its "
+                   "own map where the fused one disagrees; for late, misplaced partner maps)")
     p.add_argument("--frames", help="window START:STOP of every training episode (CODD: 0:100)")
     p.add_argument("--init", help="checkpoint to start from (every tensor whose name and shape match)")
     p.add_argument("--freeze-backbone", action="store_true", help="keep --init's pillar encoder and stages fixed")
@@ -670,7 +675,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     settings = TrainSettings(
         data=args.data, out=args.out, val=args.val, preset=args.preset, fusion=args.fusion,
-        kernel_size=args.kernel_size, frames=args.frames, init=args.init, freeze_backbone=args.freeze_backbone,
+        kernel_size=args.kernel_size, ego_gate=args.ego_gate, frames=args.frames, init=args.init,
+        freeze_backbone=args.freeze_backbone,
         cache=args.cache, augment=not args.no_augment, visibility=args.visibility, max_cav=args.max_cav,
         epochs=args.epochs, epoch_size=args.epoch_size, batch_size=args.batch_size, lr=args.lr,
         weight_decay=args.weight_decay, milestones=list(args.milestones), gamma=args.gamma, clip_grad=args.clip_grad,

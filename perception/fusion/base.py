@@ -45,6 +45,10 @@ class FusionModel(nn.Module):
     shrink_kernel: ClassVar[int] = 1
     shrink_stride: ClassVar[int] = 1
 
+    def __init__(self):
+        super().__init__()
+        self.ego_gate: nn.Module | None = None  # build_fusion(..., ego_gate=True) sets one; the detector applies it
+
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None
                 ) -> torch.Tensor:
         """(B, n, C, H, W) features, (B, n, H, W) bool mask, (B, n, 3) priors or None -> (B, C, H, W)."""

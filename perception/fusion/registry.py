@@ -47,9 +47,21 @@ def fusion_class(name: str) -> type[FusionModel]:
     return FUSION_MODELS[name]
 
 
-def build_fusion(name: str, channels: int, max_cav: int, **options) -> FusionModel:
-    """Build the fusion model ``name`` for ``channels``-channel maps of up to ``max_cav`` vehicles."""
-    return fusion_class(name)(channels=channels, max_cav=max_cav, **options)
+def build_fusion(name: str, channels: int, max_cav: int, ego_gate: bool = False, **options) -> FusionModel:
+    """Build the fusion model ``name`` for ``channels``-channel maps of up to ``max_cav`` vehicles; with
+    ``ego_gate``, it carries an :class:`~perception.fusion._ego_gate.EgoGate` (``model.ego_gate``) that the
+    detector applies to its output."""
+    cls = fusion_class(name)
+    if not isinstance(ego_gate, bool):
+        raise ValueError(f"ego_gate must be true or false, got {ego_gate!r}")
+    if ego_gate and cls.fuses_stages:
+        raise ValueError(f"ego_gate gates one fused map; {name!r} fuses every backbone stage")
+    model = cls(channels=channels, max_cav=max_cav, **options)
+    if ego_gate:
+        from perception.fusion._ego_gate import EgoGate
+
+        model.ego_gate = EgoGate(channels)
+    return model
 
 
 def _load_all() -> None:
