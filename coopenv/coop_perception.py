@@ -14,8 +14,10 @@ after ``max_cycles`` frames or at the end of a recording.
     observation_space(agent)  Box(len(OWN) + partners * len(SLOT)) (see coopenv.observation), or
                               Dict(vector=Box, bev=Box(0, 1, (3, S, S))) with observation="dict"
 
-One step is a pipeline, one stage per line of :meth:`CoopPerceptionEnv.step`:
+One step is a pipeline, one stage per line of :meth:`CoopPerceptionEnv.step` (the first five of ``_serve``):
 requests -> channel -> fusion -> quality -> reward -> infos -> memory -> advance (docs/architecture.md).
+``preview(actions)`` runs the first five alone and returns the rewards, changing nothing (for evaluation-only
+oracles such as :mod:`coopenv.clairvoyant`).
 Configuration is by keyword (see :class:`CoopPerceptionEnv`; grouped and checked in :mod:`coopenv.config`).
 ``parallel_env(**config)`` builds the parallel API, ``env(**config)`` the AEC one.
 """
@@ -92,6 +94,19 @@ class Fused:
     quality: np.ndarray
     unscored: list[int]
     pending: list[tuple[Hashable, list[int]]]
+
+
+@dataclass
+class Stages:
+    """Stages 1-5's outputs: what :meth:`CoopPerceptionEnv.step` reports and remembers, and
+    :meth:`CoopPerceptionEnv.preview` reads the rewards of."""
+
+    requests: Requests
+    served: Served
+    fused: Fused
+    quality: np.ndarray
+    rewards: np.ndarray
+    terms: dict[str, np.ndarray]
 
 
 class CoopPerceptionEnv(ParallelEnv):
@@ -245,16 +260,41 @@ class CoopPerceptionEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over (no live agents); call reset()")
         view = self._now()
+        s = self._serve(view, actions)  # stages 1-5: requests, channel, fusion, quality, reward
+        infos = self._infos(view, s.requests, s.served, s.fused.detections, s.quality, s.terms)
+        self._remember(view, s.served, s.fused.detections)
+        return self._advance(view, s.rewards, infos)
+
+    def preview(self, actions: dict) -> dict[str, float]:
+        """For evaluation-only oracles (the clairvoyant baseline, :mod:`coopenv.clairvoyant`): the reward of each
+        live agent that ``step(actions)`` would give now, through the step's own stages 1-5 (requests, channel,
+        fusion, quality, reward), with no side effect: nothing advances, is observed or remembered (slot ages,
+        the render's frame), and a later ``step`` gives what it gives without the preview. In pre-rolled episodes
+        the fusion memo keeps (and counts) what a preview fused, so that repeating it, or stepping it, costs a
+        lookup. The reward reads the ground truth: a policy that calls this is a bound, not a vehicle's policy."""
+        if not self.agents:
+            raise RuntimeError("the episode is over (no live agents); call reset()")
+        rewards = self._serve(self._now(), actions).rewards.tolist()
+        return dict(zip(self.agents, rewards, strict=True))
+
+    @property
+    def independent_rewards(self) -> bool:
+        """Whether each agent's reward depends on its own action alone (a budget per receiver, no team reward,
+        fusion per receiver: a batch-invariant backend), so that one :meth:`preview` can try a candidate of every
+        agent at once. A custom :class:`~coopenv.rewards.Reward` whose terms mix agents must set ``team``."""
+        return not self.config.channel.shared_channel and not self.reward.team and self.backend.batch_invariant
+
+    # ------------------------------------------------------------------------------------ the step's stages
+    def _serve(self, view: FrameView, actions: dict) -> Stages:
+        """Stages 1-5 on the current frame, shared by :meth:`step` and :meth:`preview`: nothing here changes
+        what the environment remembers (the fusion memo, which changes no result, aside)."""
         requests = self._requests(view, actions)
         served = self._channel(view, requests)
         fused = self._fuse(view, served)
         quality = self._quality(view, fused)
         rewards, terms = self.reward(self._outcome(view, served, quality))
-        infos = self._infos(view, requests, served, fused.detections, quality, terms)
-        self._remember(view, served, fused.detections)
-        return self._advance(view, rewards, infos)
+        return Stages(requests, served, fused, quality, rewards, terms)
 
-    # ------------------------------------------------------------------------------------ the step's stages
     def _requests(self, view: FrameView, actions: dict) -> Requests:
         """Requests: every live agent's action as levels per slot, and the requests to partners in a slot."""
         levels = {agent: self._levels(agent, actions) for agent in self.agents}

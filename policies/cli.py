@@ -1,7 +1,8 @@
 """The ``coopenv`` command line.
 
     coopenv demo                    the main job: baselines and the shipped PPO policy at three link rates
-    coopenv evaluate --policy P     one policy (or --all baselines) over fixed-seed episodes
+    coopenv evaluate --policy P     one policy (or --all baselines; --clairvoyant adds the evaluation-only bound that
+                                    tries request sets on the environment itself) over fixed-seed episodes
     coopenv train-policy --out DIR  PPO with parameter sharing (SB3, or RLlib on Ray); saves DIR/policy.pt
     coopenv export ...              record live scenes as OPV2V folders (coopenv.cli)
     coopenv coop-synth ...          regenerate the coop-synth benchmark (coopenv.cli)
@@ -34,8 +35,12 @@ def _add_policy_commands(commands) -> None:
     demo.add_argument("--out", default="coopenv-demo", help="folder for results.csv / results.md / pareto.png")
 
     evaluate = commands.add_parser("evaluate", help="AP, bytes and drops of a policy over fixed-seed episodes")
-    evaluate.add_argument("--policy", default="knapsack", help="a baseline name, a shipped policy or a policy file")
+    evaluate.add_argument("--policy", default="knapsack",
+                          help="a baseline name, clairvoyant, a shipped policy or a policy file")
     evaluate.add_argument("--all", action="store_true", help="every baseline instead of --policy")
+    evaluate.add_argument("--clairvoyant", action="store_true",
+                          help="also the clairvoyant bound (coopenv.clairvoyant: per frame it previews tens of request "
+                               "sets on the environment, each a fusion: slow with a learned detector)")
     evaluate.add_argument("--budget", nargs="+", default=["cv2x-7.2"], help="link presets or byte counts")
     evaluate.add_argument("--detector", default=DEFAULT_DETECTOR)
     evaluate.add_argument("--scenario", default="intersection")
@@ -80,8 +85,11 @@ def _add_policy_commands(commands) -> None:
 
 def _policy(name: str):
     from coopenv.baselines import make_policy, policy_names
+    from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.pretrained import load_pretrained_policy
 
+    if name == CLAIRVOYANT:
+        return Clairvoyant()
     return make_policy(name) if name in policy_names() else load_pretrained_policy(name)
 
 
@@ -105,10 +113,13 @@ def _run_demo(args) -> int:
 
 def _run_evaluate(args) -> int:
     from coopenv.baselines import make_policy, policy_names
+    from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}
+    if args.clairvoyant:
+        policies[CLAIRVOYANT] = Clairvoyant()
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
     results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
                     max_cycles=args.frames, conditions=args.conditions, **scene)

@@ -29,6 +29,19 @@ def test_evaluate_and_train_policy(tmp_path, capsys):
                  "--episodes", "1", "--frames", "3"]) == 0
 
 
+def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
+    base = ["evaluate", "--budget", "dsrc-3.6", "--detector", "oracle", "--episodes", "1", "--frames", "2"]
+    assert main([*base, "--all"]) == 0
+    out = capsys.readouterr().out
+    assert "| knapsack | dsrc-3.6 |" in out and "clairvoyant" not in out
+    assert main([*base, "--all", "--clairvoyant"]) == 0
+    out = capsys.readouterr().out
+    assert "| knapsack | dsrc-3.6 |" in out and "| clairvoyant | dsrc-3.6 |" in out
+    assert main([*base, "--policy", "clairvoyant"]) == 0
+    out = capsys.readouterr().out
+    assert "| clairvoyant | dsrc-3.6 |" in out and "knapsack" not in out
+
+
 @pytest.mark.parametrize("arguments, message", [
     (["demo", "--frames", "0"], "--frames"),
     (["evaluate", "--episodes", "0"], "--episodes"),
