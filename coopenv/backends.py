@@ -25,8 +25,9 @@ from perception.structures import Encoding, Request
 
 __all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
 
-# The environment's default detector: the shipped lite S-AdaFusion (perception/weights/).
-DEFAULT_DETECTOR = "lite-sada"
+# The environment's default detector: the shipped lite S-AdaFusion with the ego gate, trained for the default
+# channel's latency and localisation error (perception/weights/; docs/training.md, session 4).
+DEFAULT_DETECTOR = "lite-sada-gate"
 
 
 @dataclass(frozen=True)

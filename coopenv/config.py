@@ -51,7 +51,7 @@ class DetectorChoice:
     """``detector``: "oracle", a shipped name, a checkpoint path, a CooperativeDetector or a ready backend
     (:func:`coopenv.backends.make_backend` resolves it), on ``device`` (None: where it is, or the CPU)."""
 
-    detector: object = "lite-sada"
+    detector: object = "lite-sada-gate"
     device: str | None = None
 
 
