@@ -3,6 +3,7 @@ float16 weights, the manifest entry with its sha256, and its AP on the fixed sli
 
     python -m perception.pack --checkpoint runs/train/sada/best.pt --name lite-sada --slice DIR
     python -m perception.pack --checkpoint runs/train/none/best.pt --name lite-late --fusion late
+    python -m perception.pack --rescore --slice DIR --slice-export "export ..." --slice-frames 4:16
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from perception.pretrained import PRETRAINED_DIR, read_manifest, sha256, write_m
 from perception.samples import open_frames
 from perception.structures import SINGLE_VEHICLE_MODES
 
-__all__ = ["pack", "main"]
+__all__ = ["pack", "slice_ap", "rescore", "main"]
 
 
 def _half(state: dict) -> dict:
@@ -56,13 +57,7 @@ def pack(checkpoint: str | os.PathLike, name: str, fusion: str | None = None, sl
              "preset": restored.config.name, "parameters": restored.num_parameters(), **(notes or {})}
     manifest = read_manifest(directory)
     if slice_dir is not None:
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            result = evaluate(restored, open_frames(slice_dir, slice_frames), by_cavs=False, progress=False)
-        finally:
-            torch.set_num_threads(threads)
-        entry["slice_ap"] = result["ap"]
+        entry["slice_ap"] = slice_ap(restored, slice_dir, slice_frames)
         if slice_export is not None:
             manifest["slice"] = {"export": list(slice_export), "frames": list(slice_frames or (None, None))}
     manifest["models"][name] = entry
@@ -70,10 +65,39 @@ def pack(checkpoint: str | os.PathLike, name: str, fusion: str | None = None, sl
     return entry
 
 
+def slice_ap(detector: CooperativeDetector, slice_dir: str | os.PathLike,
+             slice_frames: tuple[int, int] | None = None) -> dict:
+    """``detector``'s AP on the frames ``slice_frames`` of ``slice_dir``, on one thread (as the test reproduces
+    it)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return evaluate(detector.eval(), open_frames(slice_dir, slice_frames), by_cavs=False, progress=False)["ap"]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def rescore(slice_dir: str | os.PathLike, slice_export: Sequence[str], slice_frames: tuple[int, int] | None,
+            directory: Path = PRETRAINED_DIR) -> dict:
+    """Record every shipped detector's AP on a new fixed slice (its weights untouched) and the slice's export
+    arguments and window; the manifest is written once, after all of them. Returns {name: slice AP}."""
+    manifest = read_manifest(directory)
+    scores = {name: slice_ap(CooperativeDetector.load(directory / entry["file"]), slice_dir, slice_frames)
+              for name, entry in manifest["models"].items()}
+    for name, ap in scores.items():
+        manifest["models"][name]["slice_ap"] = ap
+    manifest["slice"] = {"export": list(slice_export), "frames": list(slice_frames or (None, None))}
+    write_manifest(manifest, directory)
+    return scores
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m perception.pack", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--name", required=True, help="e.g. lite-sada")
+    parser.add_argument("--checkpoint", help="the checkpoint to ship (with --name)")
+    parser.add_argument("--name", help="e.g. lite-sada")
+    parser.add_argument("--rescore", action="store_true",
+                        help="record every shipped detector's AP on a new --slice (with --slice-export and "
+                        "--slice-frames), weights untouched")
     parser.add_argument("--fusion", help="ship a none network as late (same weights)")
     parser.add_argument("--slice", help="folder of the fixed slice to record the AP on")
     parser.add_argument("--slice-export", help="the coopenv export arguments of the slice, as one string")
@@ -84,6 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.slice_frames:
         start, _, stop = args.slice_frames.partition(":")
         window = (int(start), int(stop))
+    if args.rescore:
+        if not (args.slice and args.slice_export) or args.checkpoint or args.name:
+            parser.error("--rescore takes --slice and --slice-export (and --slice-frames), not --checkpoint or --name")
+        print(json.dumps(rescore(args.slice, shlex.split(args.slice_export), window), indent=2))
+        return 0
+    if not (args.checkpoint and args.name):
+        parser.error("give --checkpoint and --name (or --rescore)")
     entry = pack(args.checkpoint, args.name, args.fusion, args.slice,
                  shlex.split(args.slice_export) if args.slice_export else None, window, notes=args.notes)
     print(json.dumps(entry, indent=2))
