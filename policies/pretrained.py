@@ -2,7 +2,7 @@
 see :func:`policies.sb3.save_policy`), listed with their sha256 checksums and the command that trained them
 in ``manifest.json``. Every load verifies the checksum first.
 
-    load_pretrained_policy("ppo-lite-sada")      # or a path to any saved policy file
+    load_pretrained_policy("ppo-lite-sada-gate")    # or a path to any saved policy file
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ __all__ = ["DEFAULT_POLICY", "policy_names", "load_pretrained_policy", "register
 PRETRAINED_DIR = Path(str(resources.files("policies"))) / "weights"
 MANIFEST = "manifest.json"
 FORMAT = "coopenv-policies/1"
-DEFAULT_POLICY = "ppo-lite-sada"
+DEFAULT_POLICY = "ppo-lite-sada-gate"
 
 
 def _manifest() -> dict:

@@ -144,7 +144,7 @@ def test_copies_with_their_own_budgets_share_one_detector_and_cache():
     assert len(inner[0]._cache) <= 2
 
 
-SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-sada.pt"
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-sada-gate.pt"
 
 
 @pytest.mark.parametrize("change, message", [
