@@ -14,12 +14,16 @@ from pathlib import Path
 from perception.io import atomic_write
 from perception.pretrained import sha256, verify_file
 
-__all__ = ["DEFAULT_POLICY", "policy_names", "load_pretrained_policy", "register_policy"]
+__all__ = ["DEFAULT_POLICY", "HELD_OUT_SLICE", "policy_names", "load_pretrained_policy", "held_out_reward",
+           "register_policy"]
 
 PRETRAINED_DIR = Path(str(resources.files("policies"))) / "weights"
 MANIFEST = "manifest.json"
 FORMAT = "coopenv-policies/1"
 DEFAULT_POLICY = "ppo-lite-sada-gate"
+# A small held-out slice (no training scene's seed) on which a shipped policy's mean reward is recorded, so
+# that a test can tell that the file loads and acts as it did when it was shipped.
+HELD_OUT_SLICE = {"seed": 4243, "episodes": 1, "max_cycles": 16, "budget": "cv2x-7.2"}
 
 
 def _manifest() -> dict:
@@ -69,6 +73,13 @@ def load_pretrained_policy(name_or_path: str, device: str = "cpu"):
     policy = load_policy(file, device=device)
     policy.name = entry.get("label", "ppo")
     return policy
+
+
+def held_out_reward(policy, detector: str) -> float:
+    """``policy``'s mean reward on :data:`HELD_OUT_SLICE` with ``detector`` in the default configuration."""
+    from policies.compare import evaluate
+
+    return evaluate(policy, detector=detector, **HELD_OUT_SLICE).mean_reward
 
 
 def register_policy(name: str, file: str | Path, command: str, **details) -> None:

@@ -186,3 +186,17 @@ def test_policy_files_with_objects_are_refused_without_the_unsafe_hint(tmp_path)
     assert "GLOBAL len" in str(error.value)
     for hint in ("weights_only", "will likely succeed", "add_safe_globals", "trust"):
         assert hint not in str(error.value)
+
+
+def test_the_shipped_policy_reproduces_its_recorded_held_out_reward():
+    """Each shipped policy loads, acts in the default configuration with its detector, and gets the mean reward
+    recorded when it was shipped on a held-out slice (a seed no training scene used); the recorded reward is
+    above requesting nothing's (0 on any slice), so a policy that learned nothing could not have been shipped."""
+    from policies.pretrained import HELD_OUT_SLICE, _manifest, held_out_reward, load_pretrained_policy
+
+    for name, entry in _manifest()["policies"].items():
+        recorded = entry["held_out"]
+        assert {k: recorded[k] for k in HELD_OUT_SLICE} == HELD_OUT_SLICE
+        assert recorded["mean_reward"] > 0.01
+        assert held_out_reward(load_pretrained_policy(name), entry["detector"]) == pytest.approx(
+            recorded["mean_reward"], abs=1e-6)
