@@ -57,6 +57,7 @@ from perception.samples import (
     open_frames,
     perturb_poses,
 )
+from perception.scene import Frame
 from perception.structures import Request
 
 __all__ = ["IOU_THRESHOLDS", "RECALL_IOU", "RECALL_MIN_SCORE", "evaluate", "partner_only_mask", "load_detector",
@@ -153,7 +154,7 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         clouds = [cavs[k].points for k in members]
         poses = layout.poses[members]
         if any(delay_ms) and len(members) > 1:
-            clouds, poses = _delayed_members(frames, index, members, delay_ms, seed)
+            clouds, poses = _delayed_members(frames, index, frame, members, delay_ms, seed)
         if any(pose_noise):
             poses = perturb_poses(poses, *pose_noise, np.random.default_rng((seed, index)))
         with torch.no_grad():
@@ -198,11 +199,11 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     }
 
 
-def _delayed_members(frames: EpisodeSequence, index: int, members: Sequence[int], delay_ms: tuple[float, float],
-                     seed: int) -> tuple[list[np.ndarray], np.ndarray]:
-    """The clouds and world poses of frame ``index``'s ``members`` (ego first), each partner's from the frame
-    its message carries after a latency drawn uniform in ``delay_ms``."""
-    loaded = {index: frames[index]}
+def _delayed_members(frames: EpisodeSequence, index: int, current: Frame, members: Sequence[int],
+                     delay_ms: tuple[float, float], seed: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """The clouds and world poses of frame ``index``'s (``current``, already read) ``members`` (ego first), each
+    partner's from the frame its message carries after a latency drawn uniform in ``delay_ms``."""
+    loaded = {index: current}
 
     def frame(j: int):
         if j not in loaded:

@@ -603,8 +603,7 @@ class CachedStageDataset(_GroupSampler, Dataset):
         boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
         rows = self.cache.row_offset(index) + np.asarray(group, dtype=np.int64)
         world = layout.poses[list(group)]
-        if any(self.delay_ms) and len(group) > 1:
-            rows, world = rows.copy(), world.copy()
+        if any(self.delay_ms) and len(group) > 1:  # (rows and world are this sample's own arrays)
             first = self.cache.episode_start(index)
             for p, delay in enumerate(self._delays(index, len(group) - 1), start=1):
                 sender = int(layout.cav_object_ids[group[p]])

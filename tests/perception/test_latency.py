@@ -91,7 +91,7 @@ def test_a_cache_without_timestamps_and_live_training_refuse_a_delay(tmp_path):
 
 def test_evaluation_delays_each_partner_cloud_and_pose_not_the_ego(tmp_path):
     frames = _moving_episode(tmp_path)
-    clouds, poses = _delayed_members(frames, 2, [0, 2, 1], (110, 110), seed=0)
+    clouds, poses = _delayed_members(frames, 2, frames[2], [0, 2, 1], (110, 110), seed=0)
     now, before = frames[2].cavs, frames[0].cavs
     ids = list(now)
     np.testing.assert_array_equal(clouds[0], now[ids[0]].points)
@@ -99,7 +99,7 @@ def test_evaluation_delays_each_partner_cloud_and_pose_not_the_ego(tmp_path):
     for got_cloud, got_pose, k in zip(clouds[1:], poses[1:], (2, 1), strict=True):
         np.testing.assert_array_equal(got_cloud, before[ids[k]].points)
         np.testing.assert_array_equal(got_pose, before[ids[k]].pose)
-    clouds, _ = _delayed_members(frames, 2, [0, 1], (50, 50), seed=0)
+    clouds, _ = _delayed_members(frames, 2, frames[2], [0, 1], (50, 50), seed=0)
     np.testing.assert_array_equal(clouds[1], frames[1].cavs[ids[1]].points)
 
 
@@ -110,7 +110,7 @@ def test_cav_identity_follows_ids_not_columns(tmp_path):
     second = synthetic_frame(np.random.default_rng(3), timestamp=0.1)
     reordered = Frame(0.0, {k: first.cavs[k] for k in reversed(list(first.cavs))}, first.objects)
     frames = open_frames(write_recording(tmp_path / "rec", [reordered, second]))
-    clouds, poses = _delayed_members(frames, 1, [0, 1], (100, 100), seed=0)
+    clouds, poses = _delayed_members(frames, 1, frames[1], [0, 1], (100, 100), seed=0)
     cav = list(frames[1].cavs)[1]
     np.testing.assert_array_equal(clouds[1], frames[0].cavs[cav].points)
     np.testing.assert_array_equal(poses[1], frames[0].cavs[cav].pose)
