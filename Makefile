@@ -29,7 +29,12 @@ test: $(VENV)/.installed-dev
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
-bench: $(VENV)/.installed-dev
+# The bench extra adds spconv, whose voxeliser is the pillarisation row's baseline.
+$(VENV)/.installed-bench: pyproject.toml $(VENV)/.installed-dev
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	touch $@
+
+bench: $(VENV)/.installed-bench
 	$(BIN)/python benchmarks/boxes.py
 	$(BIN)/python benchmarks/perception.py
 	$(BIN)/python benchmarks/scenes.py

@@ -8,12 +8,13 @@ Rows (agent-steps per second: steps times live agents; the whole loop is timed, 
 - the do-nothing environment (fresh zero observations, zero rewards, empty infos, truncated after
   ``--frames`` steps): the baseline of every ratio, the median of its runs at the start and at the end;
 - the oracle backend from pre-rolled episodes (``cache``), random requests;
-- the shipped learned lite S-AdaFusion from a pre-rolled episode, random requests;
+- the learned default detector (``coopenv.backends.DEFAULT_DETECTOR``) from a pre-rolled episode, random requests;
 - the same learned backend replaying a deterministic map-requesting policy (``where2comm``) over the same
   pre-rolled episode twice: the first pass fuses (an empty fusion memo), the second repeats every request,
   which the fusion memo serves;
 - live traffic (highway-env + LiDAR every step) with the oracle, beside highway-env's own ``intersection-v0``
-  step at the same 10 Hz simulation rate with 4 controlled vehicles;
+  step at the same 10 Hz simulation rate with 4 controlled vehicles (which builds Kinematics observations, a
+  reward and infos) and beside that step's simulation alone (what our source does before its LiDAR);
 then the resident memory over many steps. Targets (issue 15): oracle pre-rolled >= 0.1x the do-nothing
 environment, learned pre-rolled with random requests >= 0.0025x, learned replaying where2comm >= 0.02x.
 """
@@ -38,6 +39,7 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import coopenv  # noqa: E402
+from coopenv.backends import DEFAULT_DETECTOR  # noqa: E402
 from coopenv.baselines import make_policy  # noqa: E402
 
 TARGETS = {"oracle": 0.1, "learned": 0.0025, "replay": 0.02}
@@ -47,6 +49,7 @@ class DoNothing(ParallelEnv):
     """The agents and spaces of ``like``, and nothing else: every step returns fresh zero observations."""
 
     metadata = {"name": "do_nothing_v0"}
+    render_mode = None
 
     def __init__(self, like, max_cycles: int):
         self.possible_agents = list(like.possible_agents)
@@ -82,14 +85,14 @@ class DoNothing(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
 
-def highway_env_step_time(frames: int) -> float:
-    """highway-env's own step, as benchmarks/scenes.py measures it."""
+def highway_env_step_time(frames: int, simulation_only: bool = False) -> float:
+    """highway-env's own step (or its simulation alone), as benchmarks/scenes.py measures it."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("scenes_benchmark", Path(__file__).with_name("scenes.py"))
     scenes = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(scenes)
-    return scenes.highway_env_step_time(frames)
+    return scenes.highway_env_step_time(frames, simulation_only)
 
 
 def resident_mb() -> float:
@@ -142,7 +145,7 @@ def timed_rows(args) -> list[str]:
         oracle.reset(seed=s)  # pre-roll (not timed)
     oracle_rate = rate([run(oracle, args.steps, seeds, rng) for _ in range(args.repeats)])
 
-    learned = coopenv.parallel_env(detector="lite-sada", cache=1, max_cycles=args.frames)
+    learned = coopenv.parallel_env(detector=DEFAULT_DETECTOR, cache=1, max_cycles=args.frames)
     learned.reset(seed=0)  # pre-roll (not timed)
     steps = max(args.steps // 20, 20)
     learned_rate = rate([run(learned, steps, [0], rng) for _ in range(args.repeats)])
@@ -165,18 +168,20 @@ def timed_rows(args) -> list[str]:
     rows.append(row("do-nothing PettingZoo env, same agents and spaces", nothing, nothing, note="the baseline"))
     rows.append(row("oracle, pre-rolled, random requests", oracle_rate, nothing, TARGETS["oracle"],
                     f"{len(seeds)} episodes of {args.frames} frames"))
-    rows.append(row("learned lite-sada, pre-rolled, random requests", learned_rate, nothing, TARGETS["learned"]))
+    rows.append(row(f"learned {DEFAULT_DETECTOR}, pre-rolled, random requests", learned_rate, nothing,
+                    TARGETS["learned"]))
     hits = "" if before is None else (f"fusion memo: {after['hits'] - before['hits']:,} hits, "
                                       f"{after['misses'] - before['misses']:,} misses on the second passes")
-    rows.append(row("learned lite-sada, pre-rolled, where2comm, first pass", first[1] / first[0], nothing,
+    rows.append(row(f"learned {DEFAULT_DETECTOR}, pre-rolled, where2comm, first pass", first[1] / first[0], nothing,
                     note="fuses every request"))
-    rows.append(row("learned lite-sada, pre-rolled, where2comm, second pass", rate(second), nothing,
+    rows.append(row(f"learned {DEFAULT_DETECTOR}, pre-rolled, where2comm, second pass", rate(second), nothing,
                     TARGETS["replay"], hits))
     per_step = statistics.median(t / (a / 4) for t, a in live_times)
     base = highway_env_step_time(frames)
+    simulation = highway_env_step_time(frames, simulation_only=True)
     rows.append(row("live traffic + LiDAR, oracle", rate(live_times), nothing,
-                    note=f"{1e3 * per_step:.1f} ms/step; highway-env intersection-v0 step {1e3 * base:.1f} ms: "
-                         f"{per_step / base:.2f}x (target <= 1.5x)"))
+                    note=f"{1e3 * per_step:.1f} ms/step; highway-env intersection-v0 env.step {1e3 * base:.1f} ms: "
+                         f"{per_step / base:.2f}x (target <= 1.5x); its simulation alone {1e3 * simulation:.1f} ms"))
     return rows
 
 

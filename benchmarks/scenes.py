@@ -12,7 +12,9 @@ Rows:
   one call beside one call per sensor.
 - Traffic: ``HighwaySource`` frames (intersection, 4 CAVs, 32-channel preset, 10 Hz) beside
   ``env.step`` of highway-env's intersection-v0 with 4 controlled vehicles at the same simulation rate
-  (10 Hz simulation, one simulation step per step).
+  (10 Hz simulation, one simulation step per step), which also builds Kinematics observations, a reward and
+  infos; and beside the part of that step HighwaySource does too (the simulation and the spawn and clear hooks),
+  so that the difference is what the LiDAR and the pedestrians cost.
 Each row gives the median of several runs and the ratio baseline / ours. Then the read speed of OPV2V and CODD
 frames (benchmarks/readers.py).
 """
@@ -123,8 +125,11 @@ def lidar_rows(repeats: int) -> tuple[list[str], list[str]]:
     return rows, disagreements
 
 
-def highway_env_step_time(frames: int) -> float:
-    """Median ``env.step`` of intersection-v0 with 4 controlled vehicles at 10 Hz simulation and policy."""
+def highway_env_step_time(frames: int, simulation_only: bool = False) -> float:
+    """Median ``env.step`` of intersection-v0 with 4 controlled vehicles at 10 Hz simulation and policy (its
+    simulation, Kinematics observations, reward and info); with ``simulation_only``, the part of it that
+    ``HighwaySource.step`` does before its LiDAR: the simulation (``_simulate``: the controlled vehicles' actions,
+    ``road.act``, ``road.step``) and the scenario's clear and spawn hooks."""
     import gymnasium as gym
 
     config = {"simulation_frequency": 10, "policy_frequency": 10, "controlled_vehicles": 4,
@@ -135,11 +140,18 @@ def highway_env_step_time(frames: int) -> float:
         env = gym.make("intersection-v0", config=config)
         env.reset(seed=0)
         env.action_space.seed(0)
+        core = env.unwrapped
         times = []
         for i in range(frames):
             action = env.action_space.sample()
             start = time.perf_counter()
-            _, _, terminated, truncated, _ = env.step(action)
+            if simulation_only:
+                core._simulate(action)
+                core._clear_vehicles()
+                core._spawn_vehicle(spawn_probability=core.config["spawn_probability"])
+                terminated = truncated = False
+            else:
+                _, _, terminated, truncated, _ = env.step(action)
             times.append(time.perf_counter() - start)
             if terminated or truncated:
                 env.reset(seed=i + 1)
@@ -160,11 +172,17 @@ def traffic_rows(frames: int) -> list[str]:
         points.append(sum(len(cav.points) for cav in frame.cavs.values()))
     ours = statistics.median(times)
     base = highway_env_step_time(frames)
-    return [f"| HighwaySource intersection, 4 CAVs, 32-channel, 10 Hz ({statistics.median(vehicles):.0f} vehicles, "
-            f"12 pedestrians, {len(source.static_boxes)} static boxes, {statistics.median(points) / 1e3:.0f}k points) "
+    simulation = highway_env_step_time(frames, simulation_only=True)
+    scene = (f"({statistics.median(vehicles):.0f} vehicles, 12 pedestrians, {len(source.static_boxes)} static boxes, "
+             f"{statistics.median(points) / 1e3:.0f}k points)")
+    return [f"| HighwaySource intersection, 4 CAVs, 32-channel, 10 Hz {scene}: traffic, pedestrians and 4 LiDAR sweeps "
             f"| {ours * 1e3:.1f} ms ({1 / ours:.1f} frames/s) | highway-env intersection-v0 env.step, 4 controlled, "
-            f"10 Hz: {base * 1e3:.1f} ms ({1 / base:.1f} steps/s) | {base / ours:.2f}x "
-            f"| ours / highway-env = {ours / base:.2f} |"]
+            f"10 Hz (simulation, Kinematics observations, reward, info): {base * 1e3:.1f} ms ({1 / base:.1f} steps/s) "
+            f"| {base / ours:.2f}x | ours / highway-env = {ours / base:.2f} |",
+            f"| the same | {ours * 1e3:.1f} ms | highway-env's simulation alone, the work HighwaySource does before "
+            f"its LiDAR (`_simulate`, clear and spawn hooks; no observation or reward): {simulation * 1e3:.1f} ms "
+            f"| {simulation / ours:.2f}x | ours - simulation = {1e3 * (ours - simulation):.1f} ms (pedestrians, LiDAR, "
+            f"frame) |"]
 
 
 def main() -> None:

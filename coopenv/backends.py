@@ -8,6 +8,7 @@ a checkpoint path or an instance); :class:`OracleBackend` is the visibility dete
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -101,14 +102,20 @@ class OracleBackend(Backend):
 
 
 class LearnedBackend(Backend):
-    """A learned cooperative detector; messages are its transmitted maps (after the channel compressor)."""
+    """A learned cooperative detector; messages are its transmitted maps (after the channel compressor).
 
-    def __init__(self, detector: CooperativeDetector, bytes_per_value: int = 2):
+    A sender's map as receivers decode it depends on nothing but the sender's frame, so the backend keeps the
+    last ``decoded_maps`` of them (least recently used out): a map that reaches several receivers, or again a
+    frame later under latency, is decoded once."""
+
+    def __init__(self, detector: CooperativeDetector, bytes_per_value: int = 2, decoded_maps: int = 64):
         self.detector = detector.eval()
         self.name = f"{detector.config.name}-{detector.fusion_name}"
         rows, cols = detector.feature_size
         self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value)
         self.extent = _extent(detector.config)
+        self._decoded: OrderedDict[tuple[int, int], tuple[_Stored, torch.Tensor]] = OrderedDict()
+        self._decoded_capacity = decoded_maps
 
     @property
     def batch_invariant(self) -> bool:
@@ -140,46 +147,77 @@ class LearnedBackend(Backend):
     @torch.no_grad()
     def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
         """Each delivery becomes one more vehicle (its data from the frame it was captured in, at its reported
-        pose), which its receiver asks for; of the frame's own vehicles only the receivers take part."""
+        pose), which its receiver asks for; of the frame's own vehicles only the receivers take part. A message
+        that reached several receivers is one vehicle of the batch. The vehicles whose maps are asked for come
+        first (after the receivers), so that the maps the batch holds stop where the boxes-only ones begin."""
         receivers = list(receivers)
-        n = len(receivers)
-        parts = [(state, receivers, state.poses[receivers])]
+        maps, boxes = {}, {}  # (frame state, sender, reported pose) -> (state, sender, pose), in arrival order
+        for got in deliveries:
+            for d in got:
+                key = (id(d.state), d.sender, d.pose.tobytes())
+                boxes.setdefault(key, (d.state, d.sender, d.pose))
+                if d.kind != "boxes":
+                    maps.setdefault(key, boxes[key])
+        order = list(maps) + [key for key in boxes if key not in maps]
+        vehicle = {key: len(receivers) + v for v, key in enumerate(order)}
+        parts = [(state, receivers, state.poses[receivers])] + [
+            (boxes[key][0], [boxes[key][1]], boxes[key][2][None]) for key in order]
         requests = []
         for receiver, got in enumerate(deliveries):
             partners, fractions = {}, {}
             for d in got:
-                partners[n] = d.kind
+                v = vehicle[(id(d.state), d.sender, d.pose.tobytes())]
+                partners[v] = d.kind
                 if d.fraction is not None:
-                    fractions[n] = d.fraction
-                parts.append((d.state, [d.sender], d.pose[None]))
-                n += 1
+                    fractions[v] = d.fraction
             requests.append(Request(receiver, partners, fractions=fractions))
-        return self.detect(_Stored.combine(parts), requests)
+        combined = _Stored.combine(parts)
+        return self.detect(combined, requests)
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
-        """The detector's encoding back from the stored state; the transmitted and received maps (the channel
-        compressor's output, decoded) are recomputed only for the vehicles whose maps a request asks for (zero
-        for the others, which no request reads; ``sent`` is then left out, as fusion reads only what arrives)."""
+        """The detector's encoding back from the stored state, with the maps fusion reads: the receivers' own
+        (``local``) and, as a receiver decodes it, the map of every vehicle asked for one (``received``: the
+        channel compressor's output decoded; ``sent`` is left out, as fusion reads only what arrives). Rows of
+        vehicles no request reads a map of are not filled, and rows past the last one read are left out."""
         encoding = Encoding(state.clouds, state.poses, solo=state.solo, map_frames=state.map_frames)
         encoding.confidence = state.confidence.float()
         senders = sorted({p for r in requests for p, kind in r.partners.items() if kind in ("full", "sparse")})
-        if senders:
-            encoding.local = state.local.float()
-            encoding.stages = None if state.stages is None else [s.float() for s in state.stages]
-            if len(senders) == len(encoding.local):
-                encoding.sent, encoding.received = self.detector.transmit(encoding.local)
-            else:
-                index = torch.tensor(senders, device=encoding.local.device)
-                _, received = self.detector.transmit(encoding.local[index])  # fusion reads the received maps
-                encoding.received = received.new_zeros((len(encoding.local), *received.shape[1:])).index_copy_(
-                    0, index, received)
+        if not senders:
+            return encoding
+        if state.stages is not None:  # stage-fusing models send their stage maps uncompressed
+            encoding.stages = [s.float() for s in state.stages]
+            return encoding
+        receivers = sorted({r.receiver for r in requests})
+        rows = max(senders + receivers) + 1
+        own = [k for k in range(rows) if k not in senders]
+        maps = [None] * rows
+        for k, tensor in zip(own, state.local_maps(own).float(), strict=True):
+            maps[k] = tensor
+        for k in senders:
+            maps[k] = self._received(*state.origin(k))
+        encoding.local = encoding.received = torch.stack(maps)
         return encoding
+
+    def _received(self, state: _Stored, vehicle: int) -> torch.Tensor:
+        """(C, H, W) float32: ``vehicle``'s map of ``state``'s frame as a receiver decodes it, each decoded on
+        its own (the same numbers whichever batch asks first) and kept for the next receivers."""
+        key = (id(state), vehicle)
+        held = self._decoded.get(key)
+        if held is not None:
+            self._decoded.move_to_end(key)
+            return held[1]
+        _, received = self.detector.transmit(state.local[vehicle:vehicle + 1].float())
+        self._decoded[key] = (state, received[0])  # the state is held too, so that its id names it alone
+        while len(self._decoded) > self._decoded_capacity:
+            self._decoded.popitem(last=False)
+        return received[0]
 
 
 @dataclass
 class _Stored:
     """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion;
-    ``map_frames`` its maps' frames (:mod:`perception.orientation`; None: sensor frames)."""
+    ``map_frames`` its maps' frames (:mod:`perception.orientation`; None: sensor frames). A batch of vehicles
+    drawn from several frames (:meth:`combine`) keeps where each came from (``origins``) instead of its maps."""
 
     clouds: list
     poses: np.ndarray
@@ -189,10 +227,22 @@ class _Stored:
     speeds: np.ndarray
     solo: list[Detections] = field(default_factory=list)
     map_frames: np.ndarray | None = None
+    origins: list[tuple[_Stored, int]] | None = None
+
+    def origin(self, vehicle: int) -> tuple[_Stored, int]:
+        """The prepared frame's state ``vehicle`` is of, and its index there."""
+        return (self, vehicle) if self.origins is None else self.origins[vehicle]
+
+    def local_maps(self, vehicles: list[int]) -> torch.Tensor:
+        """(len(vehicles), C, H, W) float16: the vehicles' own maps."""
+        if self.origins is None:
+            return self.local[vehicles]
+        return torch.stack([state.local[k] for state, k in (self.origins[v] for v in vehicles)])
 
     @staticmethod
     def combine(parts: Sequence[tuple[_Stored, list[int], np.ndarray]]) -> _Stored:
-        """One state of the vehicles ``indices`` of each part's state, at the given poses, in order."""
+        """One state of the vehicles ``indices`` of each part's state, at the given poses, in order; the maps
+        stay where they are (``origins``), except the stage maps of stage-fusing models."""
         first = parts[0][0]
         stages = None if first.stages is None else [
             torch.cat([state.stages[level][indices] for state, indices, _ in parts])
@@ -200,13 +250,13 @@ class _Stored:
         return _Stored(
             clouds=[state.clouds[k] for state, indices, _ in parts for k in indices] if first.clouds else [],
             poses=np.concatenate([poses for _, _, poses in parts]),
-            local=None if first.local is None else torch.cat([state.local[indices] for state, indices, _ in parts]),
-            stages=stages,
+            local=None, stages=stages,
             confidence=torch.cat([state.confidence[indices] for state, indices, _ in parts]),
             speeds=np.concatenate([state.speeds[indices] for state, indices, _ in parts]),
             solo=[state.solo[k] for state, indices, _ in parts for k in indices],
             map_frames=None if first.map_frames is None else np.concatenate(
-                [state.map_frames[indices] for state, indices, _ in parts]))
+                [state.map_frames[indices] for state, indices, _ in parts]),
+            origins=[state.origin(k) for state, indices, _ in parts for k in indices])
 
 
 def _values_per_cell(detector: CooperativeDetector) -> float:

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from perception.config import DetectorConfig
 from perception.orientation import maps_relative
 from perception.structures import Encoding, Request
-from perception.warp import bev_affine, warp
+from perception.warp import bev_affine, warp, warp_cells
 
 __all__ = ["FusionSlots", "plan_slots", "fusion_stack", "request_maps", "sparse_mask", "resize_mask"]
 
@@ -86,11 +86,10 @@ def fusion_stack(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -
             sent_mask = torch.ones(len(plan.senders), h, w, dtype=torch.bool, device=own.device)
             for i, cell_mask in plan.cells:
                 sent_mask[i] = resize_mask(cell_mask, (h, w))
-            maps = maps * sent_mask[:, None].to(maps.dtype)
-        warped, valid = warp(maps, plan.theta, sent_mask)
+        senders, cells, values, valid = warp_cells(maps, plan.theta, sent_mask)
         rows = torch.tensor(plan.rows, device=own.device)
         cols = torch.tensor(plan.cols, device=own.device)
-        stack[rows, cols] = warped * valid[:, None].to(warped.dtype)
+        stack.view(b, plan.depth, c, h * w)[rows[senders], cols[senders], :, cells] = values
         mask[rows, cols] = valid
     return stack, mask
 

@@ -54,14 +54,56 @@ def warp(features: torch.Tensor, theta, mask: torch.Tensor | None = None) -> tup
     the sender's grid and, if the sender's own ``mask`` ``(B, H, W)`` is given (a sparse map), on a cell the
     sender sent.
     """
+    b, c, h, w = _check(features, mask)
+    taps, inside = _taps(features, theta, mask)
+    flat = features.reshape(b, c, h * w)
+    warped = features.new_zeros(b, c, h * w)
+    for index, weight in taps:
+        warped += weight[:, None, :] * flat.gather(2, index[:, None, :].expand(b, c, -1))
+    return warped.view(b, c, h, w), inside.view(b, h, w)
+
+
+def warp_cells(features: torch.Tensor, theta, mask: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`warp` at the valid cells only (what fusion reads): ``(maps, cells, values, valid)`` with
+    ``maps`` and ``cells`` (K,) the map and flattened receiver cell of each valid cell, ``values`` (K, C) the
+    warped features there (the same numbers :func:`warp` gives, the sparse map's unsent cells adding nothing)
+    and ``valid`` the ``(B, H, W)`` mask. A sparse map's few cells cost a few gathers, not a warp of the map."""
+    b, c, h, w = _check(features, mask)
+    taps, inside = _taps(features, theta, mask, sent_only=True)
+    maps, cells = inside.nonzero(as_tuple=True)
+    flat = features.reshape(b, c, h * w)
+    values = None
+    for index, weight in taps:
+        index, weight = index[maps, cells], weight[maps, cells]
+        used = weight > 0
+        if not bool(used.any()):
+            continue  # a tap no valid cell reads (whole-cell moves): adding its zeros would change nothing
+        term = weight[:, None] * flat[maps, :, index]
+        values = term if values is None else values + term
+    if values is None:
+        values = features.new_zeros(len(maps), c)
+    return maps, cells, values, inside.view(b, h, w)
+
+
+def _check(features: torch.Tensor, mask: torch.Tensor | None) -> tuple[int, int, int, int]:
     if features.ndim != 4:
         raise ValueError(f"features must have shape (B, C, H, W), got {tuple(features.shape)}")
+    b, c, h, w = features.shape
+    if mask is not None and mask.shape != (b, h, w):
+        raise ValueError(f"mask must have shape ({b}, {h}, {w}), got {tuple(mask.shape)}")
+    return b, c, h, w
+
+
+def _taps(features: torch.Tensor, theta, mask: torch.Tensor | None, sent_only: bool = False
+          ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
+    """The bilinear taps of every receiver cell, ``[(index (B, H W), weight (B, H W))]`` in the order their
+    terms add up (a tap outside the sender's grid weighs 0), and ``inside`` (B, H W): the cell is valid. With
+    ``sent_only``, a tap on a cell the sender's ``mask`` did not send weighs 0 too (its value would be zero)."""
     b, c, h, w = features.shape
     theta64 = torch.as_tensor(theta, dtype=torch.float64, device=features.device)
     if theta64.shape != (b, 2, 3):
         raise ValueError(f"theta must have shape ({b}, 2, 3), got {tuple(theta64.shape)}")
-    if mask is not None and mask.shape != (b, h, w):
-        raise ValueError(f"mask must have shape ({b}, {h}, {w}), got {tuple(mask.shape)}")
     # Receiver cell centres in normalised coordinates, mapped into the sender's, then to sender pixels.
     u = (2 * torch.arange(w, dtype=torch.float64, device=features.device) + 1) / w - 1
     v = (2 * torch.arange(h, dtype=torch.float64, device=features.device) + 1) / h - 1
@@ -76,19 +118,21 @@ def warp(features: torch.Tensor, theta, mask: torch.Tensor | None = None) -> tup
     fx, fy = (px - x0).to(features.dtype), (py - y0).to(features.dtype)
     x0, y0 = x0.long(), y0.long()
 
-    flat = features.reshape(b, c, h * w)
-    sent = None if mask is None else mask.reshape(b, 1, h * w).to(features.dtype)
-    warped = features.new_zeros(b, c, h * w)
-    covered = features.new_zeros(b, 1, h * w)
+    sent = None if mask is None else mask.reshape(b, h * w).to(features.dtype)
+    covered = None if sent is None else features.new_zeros(b, h * w)
+    taps = []
     for dx, dy, weight in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy),
                            (1, 1, fx * fy)):
         xi, yi = x0 + dx, y0 + dy
         ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h) & (weight > 0)
-        index = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1))[:, None, :]
-        weight = (weight * ok)[:, None, :]
-        warped += weight * flat.gather(2, index.expand(b, c, -1))
+        index = yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)
+        weight = weight * ok
         if sent is not None:
-            covered += weight * sent.gather(2, index)
-    if sent is not None:
-        inside &= covered[:, 0] > 0.5
-    return warped.view(b, c, h, w), inside.view(b, h, w)
+            on_sent = sent.gather(1, index)
+            covered += weight * on_sent
+            if sent_only:
+                weight = weight * on_sent
+        taps.append((index, weight))
+    if covered is not None:
+        inside &= covered > 0.5
+    return taps, inside

@@ -1,9 +1,11 @@
 """The ``coopenv`` command line.
 
     coopenv demo                    the main job: baselines and the shipped PPO policy at three link rates
-    coopenv evaluate --policy P     one policy (or --all baselines; --clairvoyant adds the evaluation-only bound that
-                                    tries request sets on the environment itself) over fixed-seed episodes
+    coopenv evaluate --policy P     one policy (or --all baselines, and P beside them; --clairvoyant adds the
+                                    evaluation-only bound that tries request sets on the environment itself) over
+                                    fixed-seed episodes
     coopenv train-policy --out DIR  PPO with parameter sharing (SB3, or RLlib on Ray); saves DIR/policy.pt
+                                    (--init P: start from policy P's weights)
     coopenv export ...              record live scenes as OPV2V folders (coopenv.cli)
     coopenv coop-synth ...          regenerate the coop-synth benchmark (coopenv.cli)
 
@@ -35,9 +37,10 @@ def _add_policy_commands(commands) -> None:
     demo.add_argument("--out", default="coopenv-demo", help="folder for results.csv / results.md / pareto.png")
 
     evaluate = commands.add_parser("evaluate", help="AP, bytes and drops of a policy over fixed-seed episodes")
-    evaluate.add_argument("--policy", default="knapsack",
-                          help="a baseline name, clairvoyant, a shipped policy or a policy file")
-    evaluate.add_argument("--all", action="store_true", help="every baseline instead of --policy")
+    evaluate.add_argument("--policy", default=None,
+                          help="a baseline name, clairvoyant, a shipped policy or a policy file (default knapsack)")
+    evaluate.add_argument("--all", action="store_true",
+                          help="every baseline, and --policy beside them if it names another policy")
     evaluate.add_argument("--clairvoyant", action="store_true",
                           help="also the clairvoyant bound (coopenv.clairvoyant: per frame it previews tens of request "
                                "sets on the environment, each a fusion: slow with a learned detector)")
@@ -81,6 +84,9 @@ def _add_policy_commands(commands) -> None:
                        help="discount; requests do not change later rewards, so 0 (a contextual bandit) is exact")
     train.add_argument("--learning-rate", type=float, default=3e-4)
     train.add_argument("--ent-coef", type=float, default=0.0, help="entropy bonus")
+    train.add_argument("--init", default=None,
+                       help="sb3: start from this policy's weights (a shipped name or a policy file for the same "
+                            "spaces): fine-tuning, or going on from an earlier run's policy.pt")
 
 
 def _policy(name: str):
@@ -117,7 +123,13 @@ def _run_evaluate(args) -> int:
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
-    policies = {n: make_policy(n) for n in policy_names()} if args.all else {args.policy: _policy(args.policy)}
+    if args.all:
+        policies = {n: make_policy(n) for n in policy_names()}
+        if args.policy is not None and args.policy not in policies:
+            policies[args.policy] = _policy(args.policy)
+    else:
+        name = args.policy or "knapsack"
+        policies = {name: _policy(name)}
     if args.clairvoyant:
         policies[CLAIRVOYANT] = Clairvoyant()
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
@@ -143,13 +155,20 @@ def _run_train(args) -> int:
     if args.engine == "rllib":
         _train_rllib(args, config, variants, path, command)
     else:
+        from policies.pretrained import load_pretrained_policy
         from policies.sb3 import save_policy, train
 
+        init = None
+        if args.init is not None:
+            try:
+                init = load_pretrained_policy(args.init)
+            except (ValueError, OSError) as error:
+                raise SystemExit(f"coopenv train-policy: --init: {error}") from error
         model = train("ppo", total_timesteps=args.timesteps, env_config=config,
                       n_envs=args.envs or max(len(budgets), 2), env_configs=variants, seed=args.seed,
                       log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000),
                       algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
-                                   "learning_rate": args.learning_rate, "ent_coef": args.ent_coef})
+                                   "learning_rate": args.learning_rate, "ent_coef": args.ent_coef}, init=init)
         save_policy(model, path, config, name="ppo", command=command)
     print(f"saved {path}")
     return 0
@@ -175,6 +194,8 @@ def _train_rllib(args, config: dict, variants: list[dict], path, command: str) -
 
 def _check_engine(args, parser: argparse.ArgumentParser) -> None:
     """Options of one engine are refused with the other, rather than silently ignored."""
+    if args.engine == "rllib" and args.init is not None:
+        parser.error("--init is for the sb3 engine")
     if args.engine != "rllib":
         for option, value in (("--num-env-runners", args.num_env_runners), ("--address", args.address)):
             if value is not None:

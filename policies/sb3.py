@@ -196,11 +196,13 @@ ALGORITHMS = ("ppo", "a2c")
 def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping | None = None, n_envs: int = 1,
           seed: int = 0, log_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
           eval_every: int = 0, eval_episodes: int = 3, progress_bar: bool = True, algo_kwargs: Mapping | None = None,
-          save_path: str | os.PathLike | None = None, env_configs: Sequence[Mapping] | None = None):
+          save_path: str | os.PathLike | None = None, env_configs: Sequence[Mapping] | None = None,
+          init: SB3Policy | None = None):
     """Train one shared policy for every CAV (``env_configs``: per-copy overrides, see :func:`make_vec_env`).
     TensorBoard logs and checkpoints (every ``checkpoint_every`` steps) go to ``log_dir``; ``eval_every``
     steps, an evaluation on separate episodes keeps the best model there. Dict observations get
-    ``MultiInputPolicy``. Returns the model (also saved to ``save_path``)."""
+    ``MultiInputPolicy``. ``init``: a loaded policy (:func:`load_policy`) to start from, whose spaces must be the
+    environment's (fine-tuning; its network's shape is kept). Returns the model (also saved to ``save_path``)."""
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
     algorithms = _algorithms()
@@ -225,7 +227,17 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
                                           eval_freq=max(eval_every // env.num_envs, 1),
                                           best_model_save_path=str(log_dir / "best"), log_path=str(log_dir / "eval"),
                                           deterministic=True, verbose=0))
-    model = algorithms[algo](policy, env, seed=seed, tensorboard_log=tensorboard, verbose=0, **dict(algo_kwargs or {}))
+    algo_kwargs = dict(algo_kwargs or {})
+    if init is not None:
+        start = init.model
+        if start.observation_space != env.observation_space or start.action_space != env.action_space:
+            raise ValueError(f"init: the policy was trained for observations {start.observation_space} and actions "
+                             f"{start.action_space}, this environment has {env.observation_space} and "
+                             f"{env.action_space}")
+        algo_kwargs["policy_kwargs"] = {**algo_kwargs.get("policy_kwargs", {}), "net_arch": _net_arch(start)}
+    model = algorithms[algo](policy, env, seed=seed, tensorboard_log=tensorboard, verbose=0, **algo_kwargs)
+    if init is not None:
+        model.policy.load_state_dict(init.model.state_dict())
     model.learn(total_timesteps=total_timesteps, callback=callbacks or None, progress_bar=progress_bar)
     if save_path is not None:
         model.save(save_path)

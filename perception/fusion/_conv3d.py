@@ -28,7 +28,8 @@ class SingleOutputConv3d(nn.Conv3d):
         """(B, I, D, H, W) -> (B, 1, D, H, W)."""
         b, i, d, h, w = x.shape
         k, p = self.kernel_size[0], self.padding[0]
-        slices = x.transpose(1, 2).reshape(b * d, i, h, w).contiguous(memory_format=torch.channels_last)
+        # (B D, I, H, W) in channels-last memory, in one copy: (B, D, H, W, I) contiguous is that layout.
+        slices = x.permute(0, 2, 3, 4, 1).contiguous().view(b * d, h, w, i).permute(0, 3, 1, 2)
         taps = F.conv2d(slices, self.weight[0].transpose(0, 1), padding=p)  # (B D, k, H, W): tap t of slice d
         taps = taps.view(b, d, k, h, w)
         out = taps[:, :, p].clone()

@@ -112,6 +112,29 @@ def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():
         identical(alone.labels, both.labels)
 
 
+
+def test_decoded_maps_are_kept_bounded_and_change_nothing():
+    """The backend keeps the maps it decoded (a sender's map reaches several receivers, and again under latency):
+    with room for one map or for many, fusing gives what a backend that keeps none gives."""
+    from coopenv.backends import LearnedBackend
+
+    detector = tiny_detector()
+    env = coopenv.parallel_env(detector=detector, cache=1, **{**SCENE, "max_cycles": 2})
+    env.reset(seed=0)
+    view = env._now()
+    pose = lambda k: view.frame.cavs[view.ids[k]].pose  # noqa: E731
+    jobs = [[Delivery("full", view.state, 1, pose(1)), Delivery("sparse", view.state, 2, pose(2), 0.1)],
+            [Delivery("full", view.state, 2, pose(2))]]
+    results = []
+    for room in (0, 1, 64):
+        backend = LearnedBackend(detector, decoded_maps=room)
+        runs = [backend.detect_delivered(view.state, [0, 1], jobs) for _ in range(2)]
+        assert len(backend._decoded) == min(room, 2)
+        results += runs
+    for got in results[1:]:
+        for a, b in zip(results[0], got, strict=True):
+            identical((a.boxes, a.scores, a.labels), (b.boxes, b.scores, b.labels))
+
 def test_the_memo_is_bounded_read_only_and_never_used_for_live_traffic():
     policy = make_policy("where2comm")
     for capacity in (5, 10_000):

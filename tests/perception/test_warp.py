@@ -8,7 +8,7 @@ from perception.backbone import BEVBackbone
 from perception.config import BackboneConfig, load_preset
 from perception.geometry import pose_matrix
 from perception.pillars import PillarEncoder
-from perception.warp import bev_affine, warp
+from perception.warp import bev_affine, warp, warp_cells
 
 EXTENT = (-8.0, -8.0, 8.0, 8.0)  # a 20 x 20 map of 0.8 m cells
 
@@ -117,3 +117,21 @@ def test_matches_grid_sample_for_arbitrary_poses():
         grid = F.affine_grid(torch.as_tensor(theta, dtype=torch.float32), [1, 1, 20, 20], align_corners=False)
         expected = F.grid_sample(features, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         torch.testing.assert_close(warped, expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_warp_cells_gives_the_warp_at_its_valid_cells_bit_for_bit(sparse):
+    """Fusion reads the warp at the valid cells only: there the cell-wise warp gives the same numbers (a sparse
+    map's unsent cells zeroed first, as fusion sends it), and nothing elsewhere."""
+    rng = np.random.default_rng(5)
+    features = torch.cat([random_map(seed=s) for s in range(3)])
+    poses = [pose_matrix(0.37, -1.21, yaw=0.004), pose_matrix(4.0, 0.0), pose_matrix(-2.5, 0.9, yaw=-2.2)]
+    theta = bev_affine(np.stack(poses), EXTENT)
+    mask = torch.from_numpy(rng.random((3, 20, 20)) < 0.1) if sparse else None
+    sent = features if mask is None else features * mask[:, None].float()
+    expected, valid = warp(sent, theta, mask)
+    maps, cells, values, got_valid = warp_cells(features, theta, mask)
+    assert torch.equal(got_valid, valid) and 0 < int(valid.sum()) < valid.numel()
+    where = valid.reshape(3, -1).nonzero()
+    assert torch.equal(maps, where[:, 0]) and torch.equal(cells, where[:, 1])
+    assert torch.equal(values, expected.reshape(3, 3, 400)[maps, :, cells])

@@ -27,6 +27,17 @@ def test_evaluate_and_train_policy(tmp_path, capsys):
     assert (tmp_path / "ppo" / "policy.pt").exists()
     assert main(["evaluate", "--policy", str(tmp_path / "ppo" / "policy.pt"), "--detector", "oracle",
                  "--episodes", "1", "--frames", "3"]) == 0
+    capsys.readouterr()
+    # Every baseline and the trained policy in one table; then training goes on from that policy.
+    assert main(["evaluate", "--all", "--policy", str(tmp_path / "ppo" / "policy.pt"), "--detector", "oracle",
+                 "--episodes", "1", "--frames", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "| knapsack | cv2x-7.2 |" in out and f"| {tmp_path / 'ppo' / 'policy.pt'} | cv2x-7.2 |" in out
+    assert main(["train-policy", "--out", str(tmp_path / "more"), "--timesteps", "64", "--frames", "4",
+                 "--scenes", "1", "--envs", "1", "--detector", "oracle",
+                 "--init", str(tmp_path / "ppo" / "policy.pt")]) == 0
+    with pytest.raises(SystemExit, match="--init"):
+        main(["train-policy", "--out", str(tmp_path / "x"), "--detector", "oracle", "--init", "no-such-policy"])
 
 
 def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
@@ -46,6 +57,7 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["demo", "--frames", "0"], "--frames"),
     (["evaluate", "--episodes", "0"], "--episodes"),
     (["coop-synth", "--out", "x", "--splits", "nope"], "unknown splits"),
+    (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-sada-gate"], "--init"),
 ])
 def test_bad_arguments(arguments, message, capsys):
     with pytest.raises(SystemExit):

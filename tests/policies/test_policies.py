@@ -200,3 +200,24 @@ def test_the_shipped_policy_reproduces_its_recorded_held_out_reward():
         assert recorded["mean_reward"] > 0.01
         assert held_out_reward(load_pretrained_policy(name), entry["detector"]) == pytest.approx(
             recorded["mean_reward"], abs=1e-6)
+
+
+def test_training_starts_from_a_given_policy_and_refuses_other_spaces(tmp_path):
+    """``train(init=...)`` (``coopenv train-policy --init``): with a zero learning rate the weights come out as
+    they went in; a policy for other spaces is refused, naming the argument."""
+    import torch
+
+    from policies.sb3 import load_policy, save_policy
+
+    config = {**FAST, "max_cycles": 6}
+    first = train("ppo", total_timesteps=128, env_config=config, seed=0, progress_bar=False,
+                  algo_kwargs={"n_steps": 32, "batch_size": 32, "policy_kwargs": {"net_arch": [16]}})
+    save_policy(first, tmp_path / "first.pt", coopenv.parallel_env(**config))
+    start = load_policy(tmp_path / "first.pt")
+    again = train("ppo", total_timesteps=128, env_config=config, seed=1, progress_bar=False, init=start,
+                  algo_kwargs={"n_steps": 32, "batch_size": 32, "learning_rate": 0.0})
+    for key, value in first.policy.state_dict().items():
+        assert torch.equal(again.policy.state_dict()[key], value), key
+    with pytest.raises(ValueError, match="init"):
+        train("ppo", total_timesteps=64, env_config={**config, "partners": 2}, progress_bar=False, init=start,
+              algo_kwargs={"n_steps": 32, "batch_size": 32})
