@@ -99,18 +99,20 @@ def test_padded_agents_keep_a_leaving_cav(tmp_path):
     assert all(rewards[a] == 0.0 and terminations[a] and not observations[a].any() for a in gone)
 
 
-def test_ppo_with_parameter_sharing_learns_to_match_the_best_baseline():
-    config = {**FAST, "max_cycles": 20, "cache": 4, "episode_seeds": 4}
+def test_a_short_ppo_run_beats_requesting_nothing_boxes_and_random_on_held_out_seeds():
+    """Issue 14: with the oracle and the default 32-channel LiDAR (where maps pay), 4,096 steps of parameter-shared
+    PPO on 4 pre-rolled scenes beat requesting nothing, boxes from everyone and random requests on two seeds it
+    never saw, and come within 0.01 of the best fixed rule (where2comm there, about 0.04 above boxes)."""
+    config = {"detector": "oracle", "max_cycles": 20, "cache": 4, "episode_seeds": 4}
     model = train("ppo", total_timesteps=4096, env_config=config, n_envs=2, seed=0, progress_bar=False,
                   algo_kwargs={"n_steps": 256, "batch_size": 256, "gamma": 0.0})
     evaluation = {k: v for k, v in config.items() if k not in ("cache", "episode_seeds")}
     ppo = evaluate(SB3Policy(model), "ppo", episodes=2, seed=100, **evaluation).mean_reward
     baselines = {name: evaluate(make_policy(name), name, episodes=2, seed=100, **evaluation).mean_reward
                  for name in ("none", "random", "boxes", "where2comm")}
-    # Random requests lose reward to drops here; doing nothing gains nothing; PPO must do better than both and
-    # come within 0.01 of the best fixed rule (on these held-out seeds, the rules are within 0.04 of each other).
-    assert ppo > max(baselines["none"], baselines["random"]) + 0.01
-    assert ppo >= max(baselines.values()) - 0.01
+    for name in ("none", "random", "boxes"):
+        assert ppo > baselines[name] + 0.02, (name, ppo, baselines)
+    assert ppo >= max(baselines.values()) - 0.01, (ppo, baselines)
 
 
 def test_dict_observations_train_with_multi_input_policy(tmp_path):
