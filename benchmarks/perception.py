@@ -8,7 +8,9 @@ detections decoded (what each needs alone), the partners' maps warped into one r
 and the receiver's head run and decoded. Clouds are synthetic LiDAR-like scenes (box surfaces and ground
 around each vehicle). The untrained head is given planted scores near the objects so that NMS works on
 as many candidates as a trained one would. Times are medians; the baseline of the pillarisation row is
-spconv's CPU ``PointToVoxel`` (OpenCOOD's voxeliser) on the same cloud, when spconv is installed.
+spconv's CPU ``PointToVoxel`` (OpenCOOD's voxeliser) on the same cloud less the own vehicle's points, when spconv
+is installed (``pip install -e '.[bench]'``, as ``make bench`` does); the two must find as many pillars, or the
+script fails.
 """
 
 from __future__ import annotations
@@ -131,8 +133,15 @@ def pillar_rows(preset: str, points: int, repeats: int, device: torch.device):
         voxeliser = PointToVoxel(vsize_xyz=[*config.pillar_size, z1 - z0], coors_range_xyz=list(config.point_range),
                                  num_point_features=4, max_num_voxels=config.max_pillars_test,
                                  max_num_points_per_voxel=config.max_points_per_pillar, device=device)
-        theirs, _ = timed(lambda: voxeliser(cloud), repeats, device)
+        # spconv has no own-vehicle box: it gets the cloud without those points (ours drops them as it goes).
+        ox0, oy0, ox1, oy1 = config.own_vehicle
+        own = (cloud[:, 0] >= ox0) & (cloud[:, 0] <= ox1) & (cloud[:, 1] >= oy0) & (cloud[:, 1] <= oy1)
+        outside = cloud[~own].contiguous()
+        theirs, (_, coordinates, _) = timed(lambda: voxeliser(outside), repeats, device)
         row[4] = theirs
+        if len(coordinates) != result.num_pillars:
+            raise SystemExit(f"disagreement with spconv ({preset}, {len(cloud)} points): {result.num_pillars} "
+                             f"pillars, spconv {len(coordinates)}")
     return row
 
 
