@@ -177,8 +177,8 @@ class LearnedBackend(Backend):
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state, with the maps fusion reads: the receivers' own
         (``local``) and, as a receiver decodes it, the map of every vehicle asked for one (``received``: the
-        channel compressor's output decoded; ``sent`` is left out, as fusion reads only what arrives). Rows of
-        vehicles no request reads a map of are not filled, and rows past the last one read are left out."""
+        channel compressor's output decoded; ``sent`` is left out, as fusion reads only what arrives). Rows past
+        the last vehicle a request reads are left out."""
         encoding = Encoding(state.clouds, state.poses, solo=state.solo, map_frames=state.map_frames)
         encoding.confidence = state.confidence.float()
         senders = sorted({p for r in requests for p, kind in r.partners.items() if kind in ("full", "sparse")})
@@ -187,15 +187,16 @@ class LearnedBackend(Backend):
         if state.stages is not None:  # stage-fusing models send their stage maps uncompressed
             encoding.stages = [s.float() for s in state.stages]
             return encoding
-        receivers = sorted({r.receiver for r in requests})
-        rows = max(senders + receivers) + 1
-        own = [k for k in range(rows) if k not in senders]
-        maps = [None] * rows
-        for k, tensor in zip(own, state.local_maps(own).float(), strict=True):
-            maps[k] = tensor
-        for k in senders:
-            maps[k] = self._received(*state.origin(k))
-        encoding.local = encoding.received = torch.stack(maps)
+        receivers = {r.receiver for r in requests}
+        rows = max(senders + sorted(receivers)) + 1
+        decoded = {k: self._received(*state.origin(k)) for k in senders}
+        own_rows = [k for k in range(rows) if k not in decoded or k in receivers]
+        own = dict(zip(own_rows, state.local_maps(own_rows).float(), strict=True))
+        encoding.local = torch.stack([own.get(k, decoded.get(k)) for k in range(rows)])
+        # A receiver that another receiver asks for (the ideal channel fuses a frame's own vehicles) fuses its own
+        # map and sends its decoded one: two tensors then; otherwise one serves both.
+        encoding.received = encoding.local if not receivers & decoded.keys() else torch.stack(
+            [decoded.get(k, own.get(k)) for k in range(rows)])
         return encoding
 
     def _received(self, state: _Stored, vehicle: int) -> torch.Tensor:

@@ -17,6 +17,14 @@ from tests.coopenv.test_env import tiny_detector
 SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 10}
 
 
+def sensitive_detector():
+    """The tiny untrained detector with its class prior at a score of 0.5, so that it reports boxes whose scores
+    follow its maps (at the trained prior an untrained head reports nothing, and any two fusions would agree)."""
+    detector = tiny_detector()
+    detector.head.cls.bias.data.fill_(0.0)
+    return detector
+
+
 def identical(a, b, where="") -> None:
     """Equal values of equal types, arrays bit for bit."""
     assert type(a) is type(b), f"{where}: {type(a)} vs {type(b)}"
@@ -96,7 +104,7 @@ def test_partly_remembered_steps_fuse_what_fusing_without_the_memo_does(detector
 
 def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():
     """What lets the memo keep learned detections per receiver on the CPU."""
-    env = coopenv.parallel_env(detector=tiny_detector(), cache=1, **{**SCENE, "max_cycles": 2})
+    env = coopenv.parallel_env(detector=sensitive_detector(), cache=1, **{**SCENE, "max_cycles": 2})
     env.reset(seed=0)
     view = env._now()
     assert env.backend.batch_invariant
@@ -105,6 +113,7 @@ def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():
             1: [Delivery("sparse", view.state, 0, pose(0), 0.1), Delivery("boxes", view.state, 2, pose(2))],
             2: [Delivery("full", view.state, 1, pose(1))]}
     together = env.backend.detect_delivered(view.state, list(jobs), list(jobs.values()))
+    assert all(len(d) > 0 for d in together)
     for (receiver, got), both in zip(jobs.items(), together, strict=True):
         alone, = env.backend.detect_delivered(view.state, [receiver], [got])
         identical(alone.boxes, both.boxes)
@@ -113,12 +122,31 @@ def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():
 
 
 
+
+def test_receivers_that_send_to_each_other_fuse_as_they_do_apart():
+    """The ideal channel fuses a frame's own vehicles: a receiver may be another's sender in the same batch, and
+    then fuses its own map, not its map as a receiver decodes it (the compressor's output)."""
+    from perception.structures import Request
+
+    env = coopenv.parallel_env(detector=sensitive_detector(), cache=1, conditions="ideal",
+                               **{**SCENE, "max_cycles": 2})
+    env.reset(seed=0)
+    state = env._now().state
+    assert env.backend.detector.compressor is not None
+    requests = [Request(0, {1: "full", 2: "sparse"}, fractions={2: 0.1}), Request(1, {0: "full"}),
+                Request(2, {0: "sparse", 1: "boxes"}, fractions={0: 0.02})]
+    together = env.backend.detect(state, requests)
+    assert all(len(d) > 0 for d in together)
+    for request, both in zip(requests, together, strict=True):
+        alone, = env.backend.detect(state, [request])
+        identical((alone.boxes, alone.scores, alone.labels), (both.boxes, both.scores, both.labels))
+
 def test_decoded_maps_are_kept_bounded_and_change_nothing():
     """The backend keeps the maps it decoded (a sender's map reaches several receivers, and again under latency):
     with room for one map or for many, fusing gives what a backend that keeps none gives."""
     from coopenv.backends import LearnedBackend
 
-    detector = tiny_detector()
+    detector = sensitive_detector()
     env = coopenv.parallel_env(detector=detector, cache=1, **{**SCENE, "max_cycles": 2})
     env.reset(seed=0)
     view = env._now()
@@ -129,7 +157,7 @@ def test_decoded_maps_are_kept_bounded_and_change_nothing():
     for room in (0, 1, 64):
         backend = LearnedBackend(detector, decoded_maps=room)
         runs = [backend.detect_delivered(view.state, [0, 1], jobs) for _ in range(2)]
-        assert len(backend._decoded) == min(room, 2)
+        assert len(backend._decoded) == min(room, 2) and all(len(d) > 0 for d in runs[0])
         results += runs
     for got in results[1:]:
         for a, b in zip(results[0], got, strict=True):
