@@ -171,8 +171,7 @@ class LearnedBackend(Backend):
                 if d.fraction is not None:
                     fractions[v] = d.fraction
             requests.append(Request(receiver, partners, fractions=fractions))
-        combined = _Stored.combine(parts)
-        return self.detect(combined, requests)
+        return self.detect(_Stored.combine(parts), requests)
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state, with the maps fusion reads: the receivers' own
