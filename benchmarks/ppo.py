@@ -60,11 +60,16 @@ def env_vec_env(detector: str, frames: int, scenes: int) -> tuple[SB3VecEnv, flo
     """The training environment copies and the seconds pre-rolling their pool of scenes took."""
     config = {"detector": detector, "max_cycles": frames, "cache": scenes, "episode_seeds": scenes}
     venv = make_vec_env(len(BUDGETS), [{"budget": b} for b in BUDGETS], **config)
-    env = venv.venv.vec_envs[0].par_env.unwrapped  # one copy: the copies share the cache
+    env = copies(venv)[0]  # one copy: the copies share the cache
     start = time.perf_counter()
     for seed in range(scenes):
         env.reset(seed=seed)
     return venv, time.perf_counter() - start
+
+
+def copies(venv: SB3VecEnv) -> list[CoopPerceptionEnv]:
+    """The environment copies inside make_vec_env's vector env."""
+    return [v.par_env.unwrapped for v in venv.venv.vec_envs]
 
 
 def learn_seconds(venv: SB3VecEnv, steps: int) -> tuple[float, int]:
@@ -102,10 +107,9 @@ def main() -> None:
         venv, preroll = env_vec_env(detector, args.frames, args.scenes)
         seconds, ran = learn_seconds(venv, steps)
         per = seconds * PER / ran
-        memo = venv.venv.vec_envs[0].par_env.unwrapped.fusion_memo
-        hits = sum(v.par_env.unwrapped.fusion_memo.hits for v in venv.venv.vec_envs)
-        misses = sum(v.par_env.unwrapped.fusion_memo.misses for v in venv.venv.vec_envs)
-        note = "" if not memo.capacity else f"fusion memo hits {hits / max(hits + misses, 1):.0%} of {hits + misses:,}"
+        memos = [env.fusion_memo for env in copies(venv)]
+        hits, misses = sum(m.hits for m in memos), sum(m.misses for m in memos)
+        note = f"fusion memo hits {hits / max(hits + misses, 1):.0%} of {hits + misses:,}" if memos[0].capacity else ""
         scaled = "" if ran >= PER else " (scaled)"
         print(f"| {name}, {args.scenes} scenes x {args.frames} frames | {ran:,} | {preroll:.0f} | {seconds:.0f} "
               f"| {per / 60:.1f} min{scaled} | {per / base:.1f}x | {note} |", flush=True)

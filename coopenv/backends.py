@@ -151,22 +151,22 @@ class LearnedBackend(Backend):
         that reached several receivers is one vehicle of the batch. The vehicles whose maps are asked for come
         first (after the receivers), so that the maps the batch holds stop where the boxes-only ones begin."""
         receivers = list(receivers)
-        maps, boxes = {}, {}  # (frame state, sender, reported pose) -> (state, sender, pose), in arrival order
-        for got in deliveries:
-            for d in got:
-                key = (id(d.state), d.sender, d.pose.tobytes())
-                boxes.setdefault(key, (d.state, d.sender, d.pose))
-                if d.kind != "boxes":
-                    maps.setdefault(key, boxes[key])
-        order = list(maps) + [key for key in boxes if key not in maps]
+        # A message is its frame's state, sender and reported pose; each one once, in arrival order.
+        keyed = [[((id(d.state), d.sender, d.pose.tobytes()), d) for d in got] for got in deliveries]
+        messages = {}
+        for row in keyed:
+            for key, d in row:
+                messages.setdefault(key, d)
+        with_maps = {key for row in keyed for key, d in row if d.kind != "boxes"}
+        order = [key for key in messages if key in with_maps] + [key for key in messages if key not in with_maps]
         vehicle = {key: len(receivers) + v for v, key in enumerate(order)}
         parts = [(state, receivers, state.poses[receivers])] + [
-            (boxes[key][0], [boxes[key][1]], boxes[key][2][None]) for key in order]
+            (messages[key].state, [messages[key].sender], messages[key].pose[None]) for key in order]
         requests = []
-        for receiver, got in enumerate(deliveries):
+        for receiver, row in enumerate(keyed):
             partners, fractions = {}, {}
-            for d in got:
-                v = vehicle[(id(d.state), d.sender, d.pose.tobytes())]
+            for key, d in row:
+                v = vehicle[key]
                 partners[v] = d.kind
                 if d.fraction is not None:
                     fractions[v] = d.fraction

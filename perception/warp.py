@@ -76,8 +76,7 @@ def warp_cells(features: torch.Tensor, theta, mask: torch.Tensor | None = None
     values = None
     for index, weight in taps:
         index, weight = index[maps, cells], weight[maps, cells]
-        used = weight > 0
-        if not bool(used.any()):
+        if not bool((weight > 0).any()):
             continue  # a tap no valid cell reads (whole-cell moves): adding its zeros would change nothing
         term = weight[:, None] * flat[maps, :, index]
         values = term if values is None else values + term
