@@ -5,8 +5,9 @@ PettingZoo environment with the same agents and spaces, measured in the same run
 
 Rows (agent-steps per second: steps times live agents; the whole loop is timed, as an RL rollout runs it:
 ``reset``, choosing the actions -- random requests, or the policy's -- and ``step``):
-- the do-nothing environment (fresh zero observations, zero rewards, empty infos, truncated after
-  ``--frames`` steps): the baseline of every ratio, the median of its runs at the start and at the end;
+- the do-nothing environment (each action checked against its space, fresh zero observations, zero rewards,
+  empty infos, truncated after ``--frames`` steps: the issue's baseline, "the same agents, spaces and action
+  checks"): the baseline of every ratio, the median of its runs at the start and at the end;
 - the oracle backend from pre-rolled episodes (``cache``), random requests;
 - the learned default detector (``coopenv.backends.DEFAULT_DETECTOR``) from a pre-rolled episode, random requests;
 - the same learned backend replaying a deterministic map-requesting policy (``where2comm``) over the same
@@ -46,7 +47,8 @@ TARGETS = {"oracle": 0.1, "learned": 0.0025, "replay": 0.02}
 
 
 class DoNothing(ParallelEnv):
-    """The agents and spaces of ``like``, and nothing else: every step returns fresh zero observations."""
+    """The agents and spaces of ``like``, and nothing else: every step checks each live agent's action against
+    its action space (as any environment must) and returns fresh zero observations."""
 
     metadata = {"name": "do_nothing_v0"}
     render_mode = None
@@ -73,6 +75,9 @@ class DoNothing(ParallelEnv):
         return {a: self._zero.copy() for a in self.agents}, {a: {} for a in self.agents}
 
     def step(self, actions):
+        for agent in self.agents:
+            if not self._action_spaces[agent].contains(np.asarray(actions[agent])):
+                raise ValueError(f"action of {agent!r} is not in its action space: {actions[agent]!r}")
         self._t += 1
         truncated = self._t >= self.max_cycles
         observations = {a: self._zero.copy() for a in self.agents}

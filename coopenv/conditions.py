@@ -21,7 +21,6 @@ the frame index and the vehicles' positions in the frame, so cached and live run
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -104,10 +103,10 @@ class Conditions:
         """Exact poses, no latency, no loss: what a receiver is served is the partner's current frame."""
         return self.pose_noise == (0.0, 0.0) and self.latency is None and self.loss is None
 
-    @functools.lru_cache(maxsize=256)  # noqa: B019 (the presets live as long as the module)
     def draw(self, episode_seed: int, frame_index: int, n: int) -> FrameDraws:
-        """The frame's draws for its ``n`` vehicles (each as a sender, and each link receiver x sender); kept,
-        read-only, for the frames a step asks about again (late deliveries, infos)."""
+        """The frame's draws for its ``n`` vehicles (each as a sender, and each link receiver x sender),
+        read-only: the environment keeps them with the frame, for the steps that ask about it again (late
+        deliveries, infos, revisits of a pre-rolled episode)."""
         rng = np.random.default_rng([_SEED, int(episode_seed) % 2 ** 63, int(frame_index)])
         metres, degrees = self.pose_noise
         errors = rng.standard_normal((n, 3)) * np.array([metres, metres, degrees]) + 0.0  # no -0.0

@@ -510,8 +510,11 @@ class CoopPerceptionEnv(ParallelEnv):
 
     # ------------------------------------------------------------------------------------ conditions
     def _draws(self, view: FrameView, t: int) -> FrameDraws:
-        """The conditions' draws of frame ``t`` of this episode (a pure function of the seed and ``t``)."""
-        return self.config.channel.conditions.draw(self._seed, t, len(view.ids))
+        """The conditions' draws of frame ``t`` of this episode (a pure function of the seed and ``t``), kept
+        with the frame's view."""
+        if view.draws is None:
+            view.draws = self.config.channel.conditions.draw(self._seed, t, len(view.ids))
+        return view.draws
 
     def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> tuple[int, Delivery]:
         """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at

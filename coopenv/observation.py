@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from coopenv.comm import MAX_LEVELS, MessageLevels, PayloadSizes
+from coopenv.conditions import FrameDraws
 from perception.geometry import invert_pose
 from perception.head import Detections
 from perception.scene import Frame
@@ -77,11 +78,13 @@ class FrameView:
     index: dict[str, int] = field(init=False)  # each CAV id's index (built once, read every stage)
     valid: np.ndarray = field(init=False)  # (n, K) which slots hold a partner
     reported: dict[int, np.ndarray] = field(init=False, repr=False)  # sender -> the pose it reported (lazy)
+    draws: FrameDraws | None = field(init=False, repr=False)  # the channel conditions' draws of the frame (lazy)
 
     def __post_init__(self):
         self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
         self.valid = self.slots >= 0
         self.reported = {}
+        self.draws = None
 
 
 def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth: list, alone: np.ndarray,

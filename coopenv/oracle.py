@@ -20,6 +20,7 @@ import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from perception.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted, wrap_angle
@@ -30,6 +31,7 @@ from perception.structures import Request
 __all__ = ["OracleDetector", "OracleFrame"]
 
 _SERIALS = itertools.count()  # tells frames apart in the keys of what is kept of them
+_NO_PULL, _NO_WEIGHT = np.zeros((0, 3)), np.zeros(0)  # boxes that no partner's map moves
 
 
 @dataclass
@@ -104,20 +106,15 @@ class OracleDetector:
         boxes[:, 6] = rng.uniform(-np.pi, np.pi, count)
         return Detections(boxes, rng.uniform(0.2, 0.45, count), labels)
 
-    def _found(self, evidence: OracleFrame, vehicle: int, points: np.ndarray, found: np.ndarray
-               ) -> tuple[Detections, np.ndarray]:
+    def _found(self, evidence: OracleFrame, vehicle: int, points: np.ndarray, found: np.ndarray,
+               pull: np.ndarray = _NO_PULL, weight: np.ndarray = _NO_WEIGHT) -> tuple[Detections, np.ndarray]:
         """Noisy boxes of the found objects in ``vehicle``'s frame, scored by the points behind them, and the
-        objects they belong to."""
+        objects they belong to; with ``pull`` (M, 3) and ``weight`` (M,), each box moved by its object's pull
+        over its weight (:meth:`detect_delivered`)."""
         index = np.flatnonzero(found)
-        support = np.maximum(points[index], 1).astype(float)
-        boxes = evidence.boxes[vehicle, index].copy()
-        z = evidence.noise[vehicle, index]
-        sigma = self.position_noise / np.sqrt(support)
-        boxes[:, 0] += sigma * z[:, 0]
-        boxes[:, 1] += sigma * z[:, 1]
-        boxes[:, 6] = wrap_angle(boxes[:, 6] + self.yaw_noise / np.sqrt(support) * z[:, 2])
-        boxes[:, 3:6] *= np.exp(self.size_noise / np.sqrt(support) * z[:, 3])[:, None]
-        scores = np.clip(1.0 - np.exp(-support / 10.0), 0.2, 0.99)
+        boxes, scores = _noisy_boxes(evidence.boxes[vehicle], evidence.noise[vehicle], index,
+                                     np.asarray(points, dtype=np.int64), pull, weight, self.position_noise,
+                                     self.yaw_noise, self.size_noise)
         return Detections(boxes, scores, evidence.classes[index]), index
 
     def _signature(self) -> tuple:
@@ -179,8 +176,13 @@ class OracleDetector:
 
     def _own_alarms(self, evidence: OracleFrame, receiver: int) -> tuple[Detections, np.ndarray]:
         """The receiver's false alarms, with ids of their own."""
-        alarm = evidence.false_alarms[receiver]
-        return alarm, np.full(len(alarm), -1 - 1000 * (receiver + 1)) - np.arange(len(alarm))
+        key = ("alarms", receiver)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            alarm = evidence.false_alarms[receiver]
+            kept = evidence.kept[key] = _frozen((alarm, np.full(len(alarm), -1 - 1000 * (receiver + 1))
+                                                 - np.arange(len(alarm))))
+        return kept
 
     def _sparse_points(self, evidence: OracleFrame, signature: tuple, receiver: int, partner: int,
                        fraction: float) -> np.ndarray:
@@ -240,12 +242,8 @@ class OracleDetector:
                     # part's (objects of the capture odd, its false alarms even).
                     late.append((detections, np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)))
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
-            fused, index = self._found(evidence, i, points.astype(np.int64), found)
-            shift = pull[index] / np.maximum(weight[index], 1e-9)[:, None]
-            boxes = fused.boxes.copy()
-            boxes[:, :2] += shift[:, :2]
-            boxes[:, 6] = wrap_angle(boxes[:, 6] + shift[:, 2])
-            parts = [(Detections(boxes, fused.scores, fused.labels), index), self._own_alarms(evidence, i), *late]
+            fused, index = self._found(evidence, i, points.astype(np.int64), found, pull, weight)
+            parts = [(fused, index), self._own_alarms(evidence, i), *late]
             out.append(_merge_by_object(parts))
         return out
 
@@ -291,6 +289,45 @@ class OracleDetector:
         return kept
 
 
+@numba.njit(cache=True, nogil=True)
+def _wrap(angle):  # pragma: no cover - compiled
+    """:func:`perception.geometry.wrap_angle` of one angle."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@numba.njit(cache=True, nogil=True)
+def _noisy_boxes(boxes, noise, index, points, pull, weight, position_noise, yaw_noise, size_noise
+                 ):  # pragma: no cover - compiled
+    """(K, 7) boxes and (K,) scores of the objects ``index`` from their true ``boxes`` (M, 7), standard normal
+    ``noise`` (M, 4) and ``points`` (M,): the centre, yaw and log-size errors shrink with the square root of
+    the points (at least 1), the score is 1 - exp(-points / 10) clipped to [0.2, 0.99]; where ``pull`` (M, 3)
+    is given, each box then moves by its object's pull (x, y, yaw) over its ``weight`` (M,). One compiled
+    pass: the step's few boxes cost no numpy call each."""
+    count = index.shape[0]
+    out = np.empty((count, 7))
+    scores = np.empty(count)
+    shifted = pull.shape[0] > 0
+    for r in range(count):
+        m = index[r]
+        support = float(max(points[m], 1))
+        root = np.sqrt(support)
+        for c in range(7):
+            out[r, c] = boxes[m, c]
+        out[r, 0] += position_noise / root * noise[m, 0]
+        out[r, 1] += position_noise / root * noise[m, 1]
+        out[r, 6] = _wrap(out[r, 6] + yaw_noise / root * noise[m, 2])
+        scale = np.exp(size_noise / root * noise[m, 3])
+        for c in range(3, 6):
+            out[r, c] *= scale
+        scores[r] = min(max(1.0 - np.exp(-support / 10.0), 0.2), 0.99)
+        if shifted:
+            w = max(weight[m], 1e-9)
+            out[r, 0] += pull[m, 0] / w
+            out[r, 1] += pull[m, 1] / w
+            out[r, 6] = _wrap(out[r, 6] + pull[m, 2] / w)
+    return out, scores
+
+
 def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
     """(M_then,) index of each object of an earlier frame in the current one, -1 if it is gone."""
     if len(ids_now) == 0:
@@ -301,10 +338,14 @@ def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
 
 
 def _merge_by_object(parts: list[tuple[Detections, np.ndarray]]) -> Detections:
-    """One detection per object (the most confident among the parts); false alarms (negative ids) as they are."""
+    """One detection per object (the most confident among the parts); false alarms (negative ids) as they are.
+    ``parts``: the receiver's detections and its false alarms, then each partner's boxes; the first two alone
+    name each object once, so without a partner's boxes they are kept as they are."""
     boxes = np.concatenate([d.boxes for d, _ in parts]).reshape(-1, 7)
     scores = np.concatenate([d.scores for d, _ in parts])
     labels = np.concatenate([d.labels for d, _ in parts]).astype(np.int64)
+    if len(parts) == 2:
+        return Detections(boxes, scores, labels)
     objects = np.concatenate([index for _, index in parts]).astype(np.int64)
     order = np.lexsort((-scores, objects))
     first = np.ones(len(order), dtype=bool)

@@ -23,11 +23,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-import torch
 
 from perception._validate import non_negative_number
-from perception.boxes import _bev_iou_pairs
+from perception.boxes import bev_iou_elementwise64
 from perception.head import Detections
 from perception.metrics import APEvaluator, FrameQuality, frame_qualities
 
@@ -79,23 +79,31 @@ def step_qualities(detections: list[Detections], ground_truth: list[tuple[np.nda
             boxes = np.concatenate([np.asarray(d.boxes, dtype=np.float64).reshape(-1, 7) for d in detections])
             gt_boxes = np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 7) for b, _ in ground_truth])
             # The pairwise IoU perception.metrics matches on (its inputs are the backend's finite boxes).
-            iou = _bev_iou_pairs(torch.from_numpy(boxes[order[rank]]), torch.from_numpy(gt_boxes[gt])).numpy()
+            iou = bev_iou_elementwise64(boxes[order[rank]], gt_boxes[gt])
             hits = np.flatnonzero(iou >= threshold)
-            rows, gts, values = rank[hits].tolist(), gt[hits].tolist(), iou[hits].tolist()
-            owner = frame[order].tolist()
-            taken: set[int] = set()
-            k = 0
-            while k < len(rows):  # detection by detection (rank order), its candidates in ground-truth order
-                row, chosen, top = rows[k], -1, -1.0
-                while k < len(rows) and rows[k] == row:
-                    if values[k] > top and gts[k] not in taken:
-                        chosen, top = gts[k], values[k]
-                    k += 1
-                if chosen >= 0:
-                    taken.add(chosen)
-                    tp[owner[row]] += 1
+            tp = _greedy_hits(rank[hits], gt[hits], iou[hits], frame[order], len(gt_frame), n).tolist()
     return np.array([getattr(FrameQuality(tp=t, fp=d - t, fn=len(labels) - t), measure)
                      for t, d, (_, labels) in zip(tp, kept, ground_truth, strict=True)], dtype=np.float64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _greedy_hits(rows, gts, values, owner, n_gt, n):  # pragma: no cover - compiled
+    """(n,) true positives per frame: detection by detection (``rows`` ascending: rank order), each takes the
+    remaining ground-truth box of its candidates (``gts``, in ground-truth order, with their IoUs ``values``, all
+    at or above the threshold) with the highest IoU, the first of equal ones; ``owner`` is each row's frame."""
+    tp = np.zeros(n, dtype=np.int64)
+    taken = np.zeros(n_gt, dtype=np.bool_)
+    k = 0
+    while k < rows.shape[0]:
+        row, chosen, top = rows[k], -1, -1.0
+        while k < rows.shape[0] and rows[k] == row:
+            if values[k] > top and not taken[gts[k]]:
+                chosen, top = gts[k], values[k]
+            k += 1
+        if chosen >= 0:
+            taken[chosen] = True
+            tp[owner[row]] += 1
+    return tp
 
 
 def _frame_ap(detections: Detections, gt_boxes: np.ndarray, gt_labels: np.ndarray, iou_threshold: float) -> float:

@@ -22,6 +22,7 @@ __all__ = [
     "box_corners",
     "bev_corners",
     "bev_iou",
+    "bev_iou_elementwise64",
     "iou_3d",
     "axis_aligned_bev_iou",
     "nms",
@@ -245,6 +246,31 @@ def _clipped_areas(a, b):  # pragma: no cover - compiled
     for k in range(a.shape[0]):
         out[k] = _pair_area(a[k], b[k], polygon, clipped, corners)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _bev_iou_elementwise(a, b):  # pragma: no cover - compiled
+    """BEV IoU of (K, 7) float64 box pairs, elementwise: :func:`_bev_iou_pairs`'s numbers (pairs whose
+    circumscribed circles do not meet are 0 without clipping), in one compiled pass."""
+    out = np.zeros(a.shape[0])
+    polygon = np.empty((16, 2))
+    clipped = np.empty((16, 2))
+    corners = np.empty((4, 2))
+    for k in range(a.shape[0]):
+        reach = (np.hypot(a[k, 3], a[k, 4]) + np.hypot(b[k, 3], b[k, 4])) / 2
+        if np.hypot(a[k, 0] - b[k, 0], a[k, 1] - b[k, 1]) > reach * (1 + 1e-6):
+            continue
+        inter = _pair_area(a[k], b[k], polygon, clipped, corners)
+        union = a[k, 3] * a[k, 4] + b[k, 3] * b[k, 4] - inter
+        if union > 0:
+            out[k] = min(max(inter / max(union, 2.2250738585072014e-308), 0.0), 1.0)
+    return out
+
+
+def bev_iou_elementwise64(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K,) BEV IoU of aligned (K, 7) pairs of finite float64 boxes, in numpy: the numbers of
+    ``bev_iou(a, b, elementwise=True)`` without torch's per-call cost, for the few pairs of an environment step."""
+    return _bev_iou_elementwise(np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64))
 
 
 @numba.njit(cache=True, nogil=True)
