@@ -454,8 +454,9 @@ class CoopPerceptionEnv(ParallelEnv):
             i = view.index[agent]
             ages = self._ages[agent]
             ages += 1
-            for slot, k in enumerate(view.slots[i]):
-                if k >= 0 and int(k) in served.arrived(i):
+            arrived = served.arrived(i)
+            for slot, k in enumerate(view.slots[i].tolist()):
+                if k >= 0 and k in arrived:
                     ages[slot] = 0
         live = [view.index[a] for a in self.agents]
         kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.levels.items()}

@@ -346,12 +346,20 @@ def _merge_by_object(parts: list[tuple[Detections, np.ndarray]]) -> Detections:
     labels = np.concatenate([d.labels for d, _ in parts]).astype(np.int64)
     if len(parts) == 2:
         return Detections(boxes, scores, labels)
-    objects = np.concatenate([index for _, index in parts]).astype(np.int64)
-    order = np.lexsort((-scores, objects))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = objects[order][1:] != objects[order][:-1]
-    keep = np.sort(order[first])
+    keep = _most_confident(np.concatenate([index for _, index in parts]).astype(np.int64), scores)
     return Detections(boxes[keep], scores[keep], labels[keep])
+
+
+@numba.njit(cache=True, nogil=True)
+def _most_confident(objects, scores):  # pragma: no cover - compiled
+    """Indices, ascending, of the most confident entry of each object (the first of equal scores): what
+    ``np.lexsort((-scores, objects))`` and taking each object's first gives."""
+    order = np.argsort(-scores, kind="mergesort")
+    order = order[np.argsort(objects[order], kind="mergesort")]
+    first = np.ones(order.shape[0], dtype=np.bool_)
+    for r in range(1, order.shape[0]):
+        first[r] = objects[order[r]] != objects[order[r - 1]]
+    return np.sort(order[first])
 
 
 def _frozen(kept):
