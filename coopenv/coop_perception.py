@@ -326,17 +326,24 @@ class CoopPerceptionEnv(ParallelEnv):
         deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in levels}
         captured: dict[int, dict[int, int]] = {r: {} for r in levels}
         links = [(r, k, level) for r, got in levels.items() for k, level in got.items()]
-        if links:
-            r_, k_, level_ = (np.array(column, dtype=np.int64) for column in zip(*links, strict=True))
-            # Every link's latency at once (elementwise sums and products: the same numbers one at a time).
+        known = view.links
+        missing = [link for link in links if link not in known]
+        if missing:
+            r_, k_, level_ = (np.array(column, dtype=np.int64) for column in zip(*missing, strict=True))
+            # Every new link's latency at once (elementwise sums and products: the same numbers one at a time).
             ms = conditions.latency_ms(draws.jitter[r_, k_], view.costs[k_, level_], channel.link_rate).tolist()
-            for (r, k, level), link_ms in zip(links, ms, strict=True):
+            for (r, k, level), link_ms in zip(missing, ms, strict=True):
                 if conditions.loss is not None and conditions.lost(draws.luck[r, k],
                                                                    np.linalg.norm(view.relative[r, k, :2, 3])):
-                    lost[r].append(k)
-                    continue
-                latency[r][k] = link_ms
-                captured[r][k], deliveries[r][k] = self._delivery(view, k, level, link_ms)
+                    known[r, k, level] = None
+                else:
+                    known[r, k, level] = (link_ms, *self._delivery(view, k, level, link_ms))
+        for r, k, level in links:
+            outcome = known[r, k, level]
+            if outcome is None:
+                lost[r].append(k)
+            else:
+                latency[r][k], captured[r][k], deliveries[r][k] = outcome
         return Served(allocation, levels, deliveries, latency, lost, draws, captured)
 
     def _fuse(self, view: FrameView, served: Served) -> Fused:
