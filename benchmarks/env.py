@@ -170,7 +170,8 @@ def timed_rows(args) -> list[str]:
     nothing_times += [run(nothing_env, args.steps * 5, [0], rng) for _ in range(args.repeats)]
     nothing = rate(nothing_times)
 
-    rows.append(row("do-nothing PettingZoo env, same agents and spaces", nothing, nothing, note="the baseline"))
+    rows.append(row("do-nothing PettingZoo env, same agents, spaces and action checks", nothing, nothing,
+                    note="the baseline"))
     rows.append(row("oracle, pre-rolled, random requests", oracle_rate, nothing, TARGETS["oracle"],
                     f"{len(seeds)} episodes of {args.frames} frames"))
     rows.append(row(f"learned {DEFAULT_DETECTOR}, pre-rolled, random requests", learned_rate, nothing,
