@@ -32,6 +32,7 @@ __all__ = ["OracleDetector", "OracleFrame"]
 
 _SERIALS = itertools.count()  # tells frames apart in the keys of what is kept of them
 _NO_PULL, _NO_WEIGHT = np.zeros((0, 3)), np.zeros(0)  # boxes that no partner's map moves
+_NO_PULL.flags.writeable = _NO_WEIGHT.flags.writeable = False
 
 
 @dataclass
