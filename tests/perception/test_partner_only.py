@@ -4,8 +4,7 @@ as late fusion does with the partner's boxes.
 The frame is live highway-env traffic with coop-synth's validation settings (intersection, 5 CAVs, 2 Hz, 5
 substeps, seed 10000, the 7th frame); the object is a car 30 m ahead of the ego, which none of the ego's beams
 reach and its partners see. S-AdaFusion and F-Cooper, retrained on lattice maps with a fitted compressor
-(docs/training.md, "Session 3"), find it. The shipped C-3DFusion does not yet: its test is marked
-``xfail(strict=True)`` and turns into a failure, to be unmarked, the day a retrained C-3DFusion finds the car.
+(docs/training.md, "Session 3"), and C-3DFusion, retrained on them in session 6, find it.
 """
 
 import numpy as np
@@ -67,10 +66,6 @@ def test_the_case_is_fair(scene):
     assert finds_target("late", scene)
 
 
-C3D_NOT_YET = pytest.mark.xfail(strict=True, raises=AssertionError,
-                                reason="issue 12: the shipped C-3DFusion subtracts its partners' maps")
-
-
-@pytest.mark.parametrize("model", ["sada", "max", pytest.param("c3d", marks=C3D_NOT_YET)])
+@pytest.mark.parametrize("model", ["sada", "max", "c3d"])
 def test_intermediate_fusion_finds_what_only_a_partner_sees(scene, model):
     assert finds_target(model, scene), f"lite-{model} misses the car only its partners see"
