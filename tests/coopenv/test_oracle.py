@@ -103,3 +103,17 @@ def test_what_a_frame_keeps_changes_no_detection():
     solo[0].boxes[...] = 0.0
     for a, b in zip(answers(detector, evidence), first, strict=True):
         np.testing.assert_array_equal(a.boxes, b.boxes)
+
+
+def test_the_compiled_merge_keeps_what_lexsort_keeps():
+    """Each object's most confident entry, the first of equal scores, in input order (ties drawn on purpose)."""
+    from coopenv.oracle import _most_confident
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        objects = rng.integers(-3, 6, 40)
+        scores = rng.choice([0.2, 0.5, 0.5, 0.9], 40)
+        order = np.lexsort((-scores, objects))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = objects[order][1:] != objects[order][:-1]
+        np.testing.assert_array_equal(_most_confident(objects, scores), np.sort(order[first]))

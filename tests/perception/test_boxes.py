@@ -226,6 +226,17 @@ def test_compiled_clipper_and_torch_path_agree():
     np.testing.assert_allclose(_clipped_areas(a, b), torch_path, atol=1e-8)
 
 
+def test_numpy_elementwise_iou_is_bev_iou_to_the_bit():
+    """The environment's reward scores pairs with bev_iou_elementwise64: the numbers of bev_iou(elementwise=True)."""
+    from perception.boxes import bev_iou_elementwise64
+
+    rng = np.random.default_rng(10)
+    a, b = special_pairs(rng, 200)
+    a, b = np.concatenate([a, random_boxes(rng, 500)]), np.concatenate([b, random_boxes(rng, 500)])
+    np.testing.assert_array_equal(bev_iou_elementwise64(a, b), bev_iou(a, b, elementwise=True))
+    assert bev_iou_elementwise64(np.zeros((0, 7)), np.zeros((0, 7))).shape == (0,)
+
+
 def test_compiled_and_batched_nms_agree():
     from perception.boxes import _nms_sorted
 
