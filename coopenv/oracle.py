@@ -168,11 +168,9 @@ class OracleDetector:
                     points += self._sparse_points(evidence, signature, i, partner, request.fraction(partner))
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
             fused, index = self._found(evidence, i, points, found)
-            parts = [(fused, index), self._own_alarms(evidence, i)]
-            for partner, kind in request.partners.items():
-                if kind == "boxes":  # late fusion: the partner's boxes moved into the receiver's frame
-                    parts.append(self._late(evidence, signature, i, partner))
-            out.append(_merge_by_object(parts))
+            late = [self._late(evidence, signature, i, partner)  # the partners' boxes moved into the receiver's frame
+                    for partner, kind in request.partners.items() if kind == "boxes"]
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late))
         return out
 
     def _own_alarms(self, evidence: OracleFrame, receiver: int) -> tuple[Detections, np.ndarray]:
@@ -244,8 +242,7 @@ class OracleDetector:
                     late.append((detections, np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)))
             found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
             fused, index = self._found(evidence, i, points.astype(np.int64), found, pull, weight)
-            parts = [(fused, index), self._own_alarms(evidence, i), *late]
-            out.append(_merge_by_object(parts))
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late))
         return out
 
     def _delivered(self, evidence: OracleFrame, signature: tuple, receiver: int, delivery) -> tuple:
@@ -338,14 +335,16 @@ def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
     return np.where(ids_now[order][position] == ids_then, order[position], -1)
 
 
-def _merge_by_object(parts: list[tuple[Detections, np.ndarray]]) -> Detections:
+def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detections, np.ndarray],
+                     late: list[tuple[Detections, np.ndarray]]) -> Detections:
     """One detection per object (the most confident among the parts); false alarms (negative ids) as they are.
-    ``parts``: the receiver's detections and its false alarms, then each partner's boxes; the first two alone
-    name each object once, so without a partner's boxes they are kept as they are."""
+    The receiver's ``own`` detections and ``alarms`` name each object once, so without partners' boxes (``late``)
+    they are kept as they are."""
+    parts = [own, alarms, *late]
     boxes = np.concatenate([d.boxes for d, _ in parts]).reshape(-1, 7)
     scores = np.concatenate([d.scores for d, _ in parts])
     labels = np.concatenate([d.labels for d, _ in parts]).astype(np.int64)
-    if len(parts) == 2:
+    if not late:
         return Detections(boxes, scores, labels)
     keep = _most_confident(np.concatenate([index for _, index in parts]).astype(np.int64), scores)
     return Detections(boxes[keep], scores[keep], labels[keep])

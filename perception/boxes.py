@@ -35,6 +35,7 @@ _CHUNK_PAIRS = {"cpu": 1 << 13, "cuda": 1 << 18}
 _DENSE_PAIRS = 1 << 14
 # Local rectangle corners, counter-clockwise from front-left: (+l, +w), (-l, +w), (-l, -w), (+l, -w).
 _CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
+_TINY64 = float(np.finfo(np.float64).tiny)  # the union's floor, as the torch path's clamp_min
 
 
 def as_box_tensor(boxes, name: str = "boxes", dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -263,7 +264,7 @@ def _bev_iou_elementwise(a, b):  # pragma: no cover - compiled
         inter = _pair_area(a[k], b[k], polygon, clipped, corners)
         union = a[k, 3] * a[k, 4] + b[k, 3] * b[k, 4] - inter
         if union > 0:
-            out[k] = min(max(inter / max(union, 2.2250738585072014e-308), 0.0), 1.0)
+            out[k] = min(max(inter / max(union, _TINY64), 0.0), 1.0)
     return out
 
 
