@@ -138,10 +138,14 @@ class FrameDraws:
     jitter: np.ndarray
     luck: np.ndarray
 
-    def reported_pose(self, pose: np.ndarray, sender: int) -> np.ndarray:
-        """The pose ``sender`` reports: its true pose with its error, in its own frame (x, y forward / left)."""
-        dx, dy, dyaw = self.pose_errors[sender]
-        return pose @ pose_matrix(dx, dy, 0.0, 0.0, 0.0, math.radians(dyaw))
+    def reported_poses(self, poses: np.ndarray) -> np.ndarray:
+        """(n, 4, 4) the poses the senders report, read-only: each true pose (n, 4, 4) with its error, in its
+        own frame (x, y forward / left), all at once."""
+        dx, dy, dyaw = self.pose_errors.T
+        zero = np.zeros_like(dx)
+        reported = np.asarray(poses, dtype=np.float64) @ pose_matrix(dx, dy, zero, zero, zero, np.radians(dyaw))
+        reported.flags.writeable = False
+        return reported
 
 
 PRESETS = {

@@ -68,8 +68,8 @@ class Requests:
 class Served:
     """Stage 2's output: the channel's allocation, per receiver index ``{sender index: level}`` transmitted
     within the budget, and under non-ideal conditions what arrived (``deliveries``, None when the channel is
-    ideal and every transmitted message arrives as the partner's current data, with ``captured`` the frame
-    index each delivery's data is of), each link's latency and the lost messages."""
+    ideal and every transmitted message arrives as the partner's current data), each link's latency and the lost
+    messages."""
 
     allocation: Allocation
     levels: dict[int, dict[int, int]]
@@ -77,7 +77,6 @@ class Served:
     latency_ms: dict[int, dict[int, float]]
     lost: dict[int, list[int]]
     draws: FrameDraws
-    captured: dict[int, dict[int, int]] | None = None
 
     def arrived(self, receiver: int) -> Iterable[int]:
         """The senders whose message reached ``receiver``."""
@@ -131,7 +130,8 @@ class CoopPerceptionEnv(ParallelEnv):
     ``episode_seeds``: unseeded resets draw their episode seed from ``range(episode_seeds)`` (a fixed pool
     of scenes, which ``cache`` then holds), instead of from all seeds. ``fusion_memo``: in pre-rolled episodes,
     keep the fused detections (and their quality) of that many receiver visits, least recently used out, by
-    exactly what was fused (frame, receiver, each delivery's sender, level, capture frame and reported pose),
+    exactly what was fused (frame, receiver, each served sender and level, which under the conditions
+    determine every delivery's loss, capture frame and reported pose),
     so that a repeated request costs a lookup (0: off; never used for live traffic); results are the same
     either way. ``env.fusion_memo.stats()`` counts its hits.
     """
@@ -324,7 +324,6 @@ class CoopPerceptionEnv(ParallelEnv):
         if conditions.ideal:
             return Served(allocation, levels, None, latency, lost, draws)
         deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in levels}
-        captured: dict[int, dict[int, int]] = {r: {} for r in levels}
         links = [(r, k, level) for r, got in levels.items() for k, level in got.items()]
         known = view.links
         missing = [link for link in links if link not in known]
@@ -337,14 +336,14 @@ class CoopPerceptionEnv(ParallelEnv):
                                                                    np.linalg.norm(view.relative[r, k, :2, 3])):
                     known[r, k, level] = None
                 else:
-                    known[r, k, level] = (link_ms, *self._delivery(view, k, level, link_ms))
+                    known[r, k, level] = (link_ms, self._delivery(view, k, level, link_ms))
         for r, k, level in links:
             outcome = known[r, k, level]
             if outcome is None:
                 lost[r].append(k)
             else:
-                latency[r][k], captured[r][k], deliveries[r][k] = outcome
-        return Served(allocation, levels, deliveries, latency, lost, draws, captured)
+                latency[r][k], deliveries[r][k] = outcome
+        return Served(allocation, levels, deliveries, latency, lost, draws)
 
     def _fuse(self, view: FrameView, served: Served) -> Fused:
         """Fusion: each live receiver's detections with what reached it (its own where nothing did, scored
@@ -389,14 +388,12 @@ class CoopPerceptionEnv(ParallelEnv):
 
     @staticmethod
     def _arrived_key(served: Served, receiver: int) -> tuple:
-        """What reached ``receiver``, exactly and in order: per sender its index, level and, under conditions,
-        the frame its data was captured in and the pose it reported (the ideal channel: the current frame at
-        the true pose)."""
-        levels = served.levels[receiver]
-        if served.deliveries is None:
-            return tuple(levels.items())
-        captured = served.captured[receiver]
-        return tuple((k, levels[k], captured[k], d.pose.tobytes()) for k, d in served.deliveries[receiver].items())
+        """What reached ``receiver`` in a pre-rolled episode, named by what it was served, in order: each
+        sender's index and level. Under conditions that names each delivery exactly: which messages are lost,
+        their latency, the frame their data were captured in and the pose reported with it are pure functions
+        of the episode, the frame, the link and the level (the draws are seeded by them, the whole episode is
+        held), so the key needs no capture frame or pose."""
+        return tuple(served.levels[receiver].items())
 
     def _quality(self, view: FrameView, fused: Fused) -> np.ndarray:
         """Quality: each live receiver's detections against its ground truth (those not known yet scored in
@@ -524,10 +521,9 @@ class CoopPerceptionEnv(ParallelEnv):
             view.draws = self.config.channel.conditions.draw(self._seed, t, len(view.ids))
         return view.draws
 
-    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> tuple[int, Delivery]:
+    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
         """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at
-        least that long before this one (within the history kept), at the pose it reported then; with the
-        index of that frame."""
+        least that long before this one (within the history kept), at the pose it reported then."""
         cav_id = view.ids[sender]
         oldest = 0 if self._episode is not None else self._t - len(self._history) + 1  # the oldest frame held
         first = max(self._t - self.config.channel.conditions.history, oldest, 0)
@@ -535,13 +531,11 @@ class CoopPerceptionEnv(ParallelEnv):
                           lambda f: cav_id in self._past(f).index)
         past = self._past(t)
         index = past.index[cav_id]
-        pose = past.reported.get(index)  # one report per sender and frame, whoever receives it
-        if pose is None:
-            pose = self._draws(past, t).reported_pose(past.frame.cavs[cav_id].pose, index)
-            pose.flags.writeable = False
-            past.reported[index] = pose
+        if past.reported is None:  # one report per sender and frame, whoever receives it
+            past.reported = self._draws(past, t).reported_poses(np.stack([past.frame.cavs[i].pose for i in past.ids]))
+        pose = past.reported[index]
         kind = self.levels.kind(level)
-        return t, Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
+        return Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
 
     def _past(self, t: int) -> FrameView | None:
         """Frame ``t`` of this episode, if still held (all of a cached episode; the recent ones live)."""

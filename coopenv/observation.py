@@ -77,16 +77,16 @@ class FrameView:
     relative: np.ndarray  # (n, n, 4, 4) receiver_from_sender
     index: dict[str, int] = field(init=False)  # each CAV id's index (built once, read every stage)
     valid: np.ndarray = field(init=False)  # (n, K) which slots hold a partner
-    reported: dict[int, np.ndarray] = field(init=False, repr=False)  # sender -> the pose it reported (lazy)
+    reported: np.ndarray | None = field(init=False, repr=False)  # (n, 4, 4) the poses the senders report (lazy)
     draws: FrameDraws | None = field(init=False, repr=False)  # the channel conditions' draws of the frame (lazy)
     # Each link's outcome under the channel's conditions, by (receiver, sender, level): None if lost, else its
-    # latency (ms), the frame its data was captured in and the delivery (lazy; a pure function of the frame).
+    # latency (ms) and the delivery (lazy; a pure function of the frame).
     links: dict[tuple[int, int, int], tuple | None] = field(init=False, repr=False)
 
     def __post_init__(self):
         self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
         self.valid = self.slots >= 0
-        self.reported = {}
+        self.reported = None
         self.draws = None
         self.links = {}
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from perception.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted, wrap_angle
+from perception.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted
 from perception.head import Detections
 from perception.scene import Frame
 from perception.structures import Request
@@ -31,8 +31,10 @@ from perception.structures import Request
 __all__ = ["OracleDetector", "OracleFrame"]
 
 _SERIALS = itertools.count()  # tells frames apart in the keys of what is kept of them
+_SETTINGS: dict[tuple, int] = {}  # each detector setting's number in those keys (OracleDetector._signature)
 _NO_PULL, _NO_WEIGHT = np.zeros((0, 3)), np.zeros(0)  # boxes that no partner's map moves
-_NO_PULL.flags.writeable = _NO_WEIGHT.flags.writeable = False
+_NO_MAPS = np.zeros((0, 6))  # no map delivered: the rows _fused_boxes adds up
+_NO_PULL.flags.writeable = _NO_WEIGHT.flags.writeable = _NO_MAPS.flags.writeable = False
 
 
 @dataclass
@@ -118,9 +120,11 @@ class OracleDetector:
                                      self.yaw_noise, self.size_noise)
         return Detections(boxes, scores, evidence.classes[index]), index
 
-    def _signature(self) -> tuple:
-        """The settings what is kept of a frame depends on (a frame may be seen by several detectors)."""
-        return self.extent, self.cell_area, self.cells, self.position_noise, self.yaw_noise, self.size_noise
+    def _signature(self) -> int:
+        """The settings what is kept of a frame depends on (a frame may be seen by several detectors), as the
+        number they were first given: a key of what is kept hashes one small int instead of every setting."""
+        settings = self.extent, self.cell_area, self.cells, self.position_noise, self.yaw_noise, self.size_noise
+        return _SETTINGS.setdefault(settings, len(_SETTINGS))
 
     def _solo(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
         """A vehicle's own detections in its frame and their objects (-1 - k for its k-th false alarm)."""
@@ -136,12 +140,37 @@ class OracleDetector:
         return _concat([found, alarm]), np.concatenate([index, -1 - np.arange(len(alarm))])
 
     def solo(self, evidence: OracleFrame) -> list[Detections]:
-        """Each vehicle's own detections, in its own frame (arrays of their own, apart from what is kept)."""
-        return [self._own(evidence, k)[0] for k in range(len(evidence.boxes))]
+        """Each vehicle's own detections, in its own frame (arrays of their own, apart from what is kept, which
+        this fills for the partners' boxes later)."""
+        kept = [self._solo(evidence, k)[0] for k in range(len(evidence.boxes))]
+        return [Detections(d.boxes.copy(), d.scores.copy(), d.labels.copy()) for d in kept]
 
     def _request(self, evidence: OracleFrame, receiver: int) -> np.ndarray:
-        """(M,) the receiver's request on each object: 1 - its confidence, 0 outside its range."""
-        return evidence.reportable[receiver] * np.exp(-evidence.points[receiver] / 10.0)
+        """(M,) the receiver's request on each object: 1 - its confidence, 0 outside its range (kept)."""
+        key = ("request", receiver)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            request = evidence.reportable[receiver] * np.exp(-evidence.points[receiver] / 10.0)
+            kept = evidence.kept[key] = _frozen(request)
+        return kept
+
+    @staticmethod
+    def _sensor_from_world(evidence: OracleFrame, vehicle: int) -> np.ndarray:
+        """(4, 4) the inverse of a vehicle's pose (kept)."""
+        key = ("sensor_from_world", vehicle)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            kept = evidence.kept[key] = _frozen(invert_trusted(evidence.poses[vehicle]))
+        return kept
+
+    @staticmethod
+    def _now(evidence: OracleFrame, then: OracleFrame) -> np.ndarray:
+        """(M_then,) each object of the earlier frame ``then`` in this one, -1 if gone (kept)."""
+        key = ("now", then.serial)
+        kept = evidence.kept.get(key)
+        if kept is None:
+            kept = evidence.kept[key] = _frozen(_index_now(evidence.ids, then.ids))
+        return kept
 
     def _sparse_cover(self, evidence: OracleFrame, sender: int, fraction: float, request: np.ndarray) -> np.ndarray:
         """(M,) objects a sender's sparse message of ``fraction`` of the cells covers: best first on its
@@ -183,7 +212,7 @@ class OracleDetector:
                                                  - np.arange(len(alarm))))
         return kept
 
-    def _sparse_points(self, evidence: OracleFrame, signature: tuple, receiver: int, partner: int,
+    def _sparse_points(self, evidence: OracleFrame, signature: int, receiver: int, partner: int,
                        fraction: float) -> np.ndarray:
         """(M,) the points a partner's sparse message of ``fraction`` gives the receiver (current frame)."""
         key = ("sparse", signature, receiver, partner, fraction)
@@ -193,7 +222,7 @@ class OracleDetector:
             kept = evidence.kept[key] = _frozen(evidence.points[partner] * cover)
         return kept
 
-    def _late(self, evidence: OracleFrame, signature: tuple, receiver: int, partner: int
+    def _late(self, evidence: OracleFrame, signature: int, receiver: int, partner: int
               ) -> tuple[Detections, np.ndarray]:
         """A partner's boxes moved into the receiver's frame (current frame, true poses), with their objects."""
         key = ("late", signature, receiver, partner)
@@ -223,66 +252,52 @@ class OracleDetector:
         itself where it sees well. A partner's boxes are its stale detections moved with its reported pose, merged
         by object as in :meth:`detect` (the most confident wins)."""
         signature = self._signature()
+        thresholds = self.min_points[evidence.classes]
         out = []
         for i, got in zip(receivers, deliveries, strict=True):
-            points = evidence.points[i].astype(float)
-            pull = np.zeros((len(evidence.ids), 3))
-            weight = points.copy()
-            late = []
+            maps, late = [], []
             for d in got:
                 if d.kind in ("full", "sparse"):
-                    now, theirs, trust, offset = self._delivered(evidence, signature, i, d)
-                    np.add.at(points, now, theirs)
-                    np.add.at(weight, now, trust)
-                    np.add.at(pull, now, offset)
+                    maps.append(self._delivered(evidence, signature, i, d))
                 elif d.kind == "boxes":
                     detections, current, stale = self._delivered(evidence, signature, i, d)
                     # Stale detections that match no current object get ids of their own, apart from every other
                     # part's (objects of the capture odd, its false alarms even).
                     late.append((detections, np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)))
-            found = evidence.reportable[i] & (points >= self.min_points[evidence.classes])
-            fused, index = self._found(evidence, i, points.astype(np.int64), found, pull, weight)
+            boxes, scores, index = _fused_boxes(evidence.points[i], evidence.reportable[i], thresholds,
+                                                np.concatenate(maps) if maps else _NO_MAPS, evidence.boxes[i],
+                                                evidence.noise[i], self.position_noise, self.yaw_noise,
+                                                self.size_noise)
+            fused = Detections(boxes, scores, evidence.classes[index])
             out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late))
         return out
 
-    def _delivered(self, evidence: OracleFrame, signature: tuple, receiver: int, delivery) -> tuple:
+    def _delivered(self, evidence: OracleFrame, signature: int, receiver: int, delivery) -> tuple:
         """What one delivery adds to the receiver's evidence, kept with the frame by the delivery's sender, kind,
         fraction, captured frame and reported pose. A map: the current objects it has points on, those
         points, their weights in the pull (the points times the receiver's need there) and the weighted
         offsets (x, y, yaw) of where it places them; boxes: the partner's detections moved into the receiver's
-        frame and in its range, each one's current object (-1: none) and its id in the capture."""
+        frame and in its range, each one's current object (-1: none) and its id in the capture. A map's four are the
+        columns of one (K, 6) array, so that a receiver's maps are added up in one compiled pass."""
         then, k = delivery.state, delivery.sender
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
                delivery.pose.tobytes())
         kept = evidence.kept.get(key)
         if kept is not None:
             return kept
-        receiver_from_sender = invert_trusted(evidence.poses[receiver]) @ delivery.pose
-        now = _index_now(evidence.ids, then.ids)
-        seen = now >= 0
+        receiver_from_sender = self._sensor_from_world(evidence, receiver) @ delivery.pose
+        now = self._now(evidence, then)
         request_now = self._request(evidence, receiver)
         if delivery.kind in ("full", "sparse"):
-            theirs = then.points[k]
-            if delivery.kind == "sparse":
-                request = np.where(seen, request_now[np.maximum(now, 0)], 0.0)
-                theirs = theirs * self._sparse_cover(then, k, delivery.fraction, request)
-            placed = transform_boxes_trusted(then.boxes[k, seen], receiver_from_sender)
-            truth = evidence.boxes[receiver, now[seen]]
-            offset = np.stack([placed[:, 0] - truth[:, 0], placed[:, 1] - truth[:, 1],
-                               wrap_angle(placed[:, 6] - truth[:, 6])], axis=1)
-            trust = theirs[seen] * request_now[now[seen]]
-            kept = (now[seen], theirs[seen], trust, trust[:, None] * offset)
+            sparse = delivery.kind == "sparse"
+            kept = _map_rows(then.boxes[k], then.points[k], now, receiver_from_sender, evidence.boxes[receiver],
+                             request_now, sparse, self.cell_area,
+                             max(1, round(delivery.fraction * self.cells)) if sparse else 0)
         else:
-            x0, y0, x1, y1 = self.extent
             detections, objects = self._solo(then, k)
-            moved = transform_boxes_trusted(detections.boxes, receiver_from_sender)
-            inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
-            current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
-            # Not the receiver's own vehicle; an object gone since the capture keeps its own id.
-            inside &= np.where(current >= 0, evidence.reportable[receiver, np.maximum(current, 0)], True)
-            stale = np.where(objects >= 0, 2 * objects + 1, -2 * objects)
-            kept = (Detections(moved[inside], detections.scores[inside], detections.labels[inside]),
-                    current[inside], stale[inside])
+            moved, keep, current, stale = _moved_boxes(detections.boxes, objects, now, receiver_from_sender,
+                                                       evidence.reportable[receiver], *self.extent)
+            kept = (Detections(moved, detections.scores[keep], detections.labels[keep]), current, stale)
         evidence.kept[key] = kept = _frozen(kept)
         return kept
 
@@ -326,6 +341,111 @@ def _noisy_boxes(boxes, noise, index, points, pull, weight, position_noise, yaw_
     return out, scores
 
 
+@numba.njit(cache=True, nogil=True)
+def _fused_boxes(own_points, reportable, thresholds, maps, boxes, noise, position_noise, yaw_noise, size_noise
+                 ):  # pragma: no cover - compiled
+    """A receiver's noisy boxes, scores and objects from its own points (M,) and the rows of the maps delivered
+    to it (K, 6: the current object, its points, their weight in the pull and the weighted x, y, yaw offsets),
+    added up in delivery order as ``np.add.at`` would: an object is found when it is ``reportable`` and its
+    points reach its class's threshold; each box then moves by its pull over its weight, the receiver's own
+    points weighing in as they are."""
+    count = own_points.shape[0]
+    points = own_points.astype(np.float64)
+    weight = points.copy()
+    pull = np.zeros((count, 3))
+    for r in range(maps.shape[0]):
+        m = int(maps[r, 0])
+        points[m] += maps[r, 1]
+        weight[m] += maps[r, 2]
+        for c in range(3):
+            pull[m, c] += maps[r, 3 + c]
+    index = np.flatnonzero(reportable & (points >= thresholds))
+    out, scores = _noisy_boxes(boxes, noise, index, points.astype(np.int64), pull, weight, position_noise,
+                               yaw_noise, size_noise)
+    return out, scores, index
+
+
+@numba.njit(cache=True, nogil=True)
+def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, sparse, cell_area, cells
+              ):  # pragma: no cover - compiled
+    """What a sender's map captured in an earlier frame adds to a receiver's evidence, one row per object it saw
+    there that is still in the current frame (``now`` >= 0): its current index, the sender's points on it (a
+    sparse map: only on the objects it covers, best first on the sender's confidence times the receiver's
+    ``request_now``, until their footprints fill ``cells``), their weight in the pull (points times the
+    request) and the weighted offsets (x, y, yaw) of where the map places it (its box moved by
+    ``receiver_from_sender``) from the truth. The numbers of :func:`_sparse_cover` and
+    :func:`perception.geometry.transform_boxes_trusted` in one compiled pass."""
+    count = boxes.shape[0]
+    theirs = points.astype(np.float64)
+    if sparse:
+        score = np.zeros(count)
+        for r in range(count):
+            if now[r] >= 0:
+                score[r] = (1.0 - np.exp(-points[r] / 10.0)) * request_now[now[r]]
+        candidates = np.flatnonzero(score > 0)
+        order = candidates[np.argsort(-score[candidates], kind="mergesort")]
+        covered = np.zeros(count, dtype=np.bool_)
+        filled = 0.0
+        for r in order:
+            filled += np.ceil(boxes[r, 3] * boxes[r, 4] / cell_area)
+            if filled <= cells:
+                covered[r] = True
+        for r in range(count):
+            if not covered[r]:
+                theirs[r] = 0.0
+    rows = np.empty((count, 6))
+    q = 0
+    t = receiver_from_sender
+    for r in range(count):
+        m = now[r]
+        if m < 0:
+            continue
+        x = t[0, 0] * boxes[r, 0] + t[0, 1] * boxes[r, 1] + t[0, 2] * boxes[r, 2] + t[0, 3]
+        y = t[1, 0] * boxes[r, 0] + t[1, 1] * boxes[r, 1] + t[1, 2] * boxes[r, 2] + t[1, 3]
+        c, s = np.cos(boxes[r, 6]), np.sin(boxes[r, 6])
+        yaw = _wrap(np.arctan2(t[1, 0] * c + t[1, 1] * s, t[0, 0] * c + t[0, 1] * s))
+        trust = theirs[r] * request_now[m]
+        rows[q, 0], rows[q, 1], rows[q, 2] = m, theirs[r], trust
+        rows[q, 3] = trust * (x - truth[m, 0])
+        rows[q, 4] = trust * (y - truth[m, 1])
+        rows[q, 5] = trust * _wrap(yaw - truth[m, 6])
+        q += 1
+    return rows[:q]
+
+
+@numba.njit(cache=True, nogil=True)
+def _moved_boxes(boxes, objects, now, receiver_from_sender, reportable, x0, y0, x1, y1
+                 ):  # pragma: no cover - compiled
+    """A sender's detections captured in an earlier frame, as a receiver gets them: moved by
+    ``receiver_from_sender`` (:func:`perception.geometry.transform_boxes_trusted`'s numbers), kept when inside
+    the receiver's range and not on an object it may not report (its own vehicle); with the indices kept, each
+    one's current object (-1: none, or gone) and its id in the capture (objects odd, false alarms even)."""
+    count = boxes.shape[0]
+    moved = np.empty((count, 7))
+    keep = np.empty(count, dtype=np.int64)
+    current = np.empty(count, dtype=np.int64)
+    stale = np.empty(count, dtype=np.int64)
+    t = receiver_from_sender
+    q = 0
+    for r in range(count):
+        x = t[0, 0] * boxes[r, 0] + t[0, 1] * boxes[r, 1] + t[0, 2] * boxes[r, 2] + t[0, 3]
+        y = t[1, 0] * boxes[r, 0] + t[1, 1] * boxes[r, 1] + t[1, 2] * boxes[r, 2] + t[1, 3]
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            continue
+        m = now[objects[r]] if objects[r] >= 0 else -1
+        if m >= 0 and not reportable[m]:
+            continue
+        c, s = np.cos(boxes[r, 6]), np.sin(boxes[r, 6])
+        moved[q, 0], moved[q, 1] = x, y
+        moved[q, 2] = t[2, 0] * boxes[r, 0] + t[2, 1] * boxes[r, 1] + t[2, 2] * boxes[r, 2] + t[2, 3]
+        moved[q, 3], moved[q, 4], moved[q, 5] = boxes[r, 3], boxes[r, 4], boxes[r, 5]
+        moved[q, 6] = _wrap(np.arctan2(t[1, 0] * c + t[1, 1] * s, t[0, 0] * c + t[0, 1] * s))
+        keep[q], current[q] = r, m
+        stale[q] = 2 * objects[r] + 1 if objects[r] >= 0 else -2 * objects[r]
+        q += 1
+    return moved[:q], keep[:q], current[:q], stale[:q]
+
+
 def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
     """(M_then,) index of each object of an earlier frame in the current one, -1 if it is gone."""
     if len(ids_now) == 0:
@@ -340,6 +460,8 @@ def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detection
     """One detection per object (the most confident among the parts); false alarms (negative ids) as they are.
     The receiver's ``own`` detections and ``alarms`` name each object once, so without partners' boxes (``late``)
     they are kept as they are."""
+    if not late and not len(alarms[0]):
+        return own[0]
     parts = [own, alarms, *late]
     boxes = np.concatenate([d.boxes for d, _ in parts]).reshape(-1, 7)
     scores = np.concatenate([d.scores for d, _ in parts])

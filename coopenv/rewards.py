@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from perception._validate import non_negative_number
-from perception.boxes import bev_iou_elementwise64
+from perception.boxes import bev_iou_pair64
 from perception.head import Detections
 from perception.metrics import APEvaluator, FrameQuality, frame_qualities
 
@@ -55,55 +55,58 @@ def qualities(detections: Sequence[Detections], ground_truth: Sequence[tuple[np.
 def step_qualities(detections: list[Detections], ground_truth: list[tuple[np.ndarray, np.ndarray]],
                    measure: str, iou_threshold: float, score_threshold: float) -> np.ndarray:
     """:func:`qualities`, the same numbers (tests/coopenv/test_memo.py compares them), with less
-    overhead for the few receivers of a step. The F1 family matches greedily -- each frame's detections in
+    overhead for the few receivers of a step: the F1 family's greedy matching -- each frame's detections in
     descending score order, each taking the remaining ground-truth box of its class with the highest BEV IoU
-    (the first of equal ones), a hit when that IoU reaches the threshold -- so only the pairs at or above the
-    threshold can decide anything: the receivers are laid out together and matched on those pairs alone, their
-    IoUs from one call. AP goes to ``qualities``."""
+    (the first of equal ones), a hit when that IoU reaches the threshold -- in one compiled pass over the
+    receivers laid out together. AP goes to ``qualities``."""
     threshold = float(iou_threshold)
     if measure == "ap" or not 0.0 < threshold <= 1.0 or not detections:
         return qualities(detections, ground_truth, measure, iou_threshold, score_threshold)
-    n = len(detections)
-    scores = np.concatenate([np.asarray(d.scores, dtype=np.float64).reshape(-1) for d in detections])
-    frame = np.repeat(np.arange(n), [len(d.scores) for d in detections])
-    keep = np.flatnonzero(scores >= score_threshold)
-    order = keep[np.lexsort((-scores[keep], frame[keep]))]  # frame by frame, each by descending score (stable)
-    kept = np.bincount(frame[keep], minlength=n).tolist()
-    gt_frame = np.repeat(np.arange(n), [len(labels) for _, labels in ground_truth])
-    tp = [0] * n
-    if len(order) and len(gt_frame):
-        labels = np.concatenate([np.asarray(d.labels, dtype=np.int64).reshape(-1) for d in detections])[order]
-        gt_labels = np.concatenate([np.asarray(labels, dtype=np.int64).reshape(-1) for _, labels in ground_truth])
-        rank, gt = np.nonzero((frame[order][:, None] == gt_frame[None, :]) & (labels[:, None] == gt_labels[None, :]))
-        if len(rank):
-            boxes = np.concatenate([np.asarray(d.boxes, dtype=np.float64).reshape(-1, 7) for d in detections])
-            gt_boxes = np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 7) for b, _ in ground_truth])
-            # The pairwise IoU perception.metrics matches on (its inputs are the backend's finite boxes).
-            iou = bev_iou_elementwise64(boxes[order[rank]], gt_boxes[gt])
-            hits = np.flatnonzero(iou >= threshold)
-            tp = _greedy_hits(rank[hits], gt[hits], iou[hits], frame[order], len(gt_frame), n).tolist()
-    return np.array([getattr(FrameQuality(tp=t, fp=d - t, fn=len(labels) - t), measure)
-                     for t, d, (_, labels) in zip(tp, kept, ground_truth, strict=True)], dtype=np.float64)
+    counts = np.array([len(d.scores) for d in detections], dtype=np.int64)
+    gt_counts = np.array([len(labels) for _, labels in ground_truth], dtype=np.int64)
+    tp, kept = _true_positives(
+        np.concatenate([np.asarray(d.boxes, dtype=np.float64).reshape(-1, 7) for d in detections]),
+        np.concatenate([np.asarray(d.scores, dtype=np.float64).reshape(-1) for d in detections]),
+        np.concatenate([np.asarray(d.labels, dtype=np.int64).reshape(-1) for d in detections]), counts,
+        np.concatenate([np.asarray(b, dtype=np.float64).reshape(-1, 7) for b, _ in ground_truth]),
+        np.concatenate([np.asarray(labels, dtype=np.int64).reshape(-1) for _, labels in ground_truth]), gt_counts,
+        float(score_threshold), threshold)
+    return np.array([getattr(FrameQuality(tp=t, fp=k - t, fn=g - t), measure)
+                     for t, k, g in zip(tp.tolist(), kept.tolist(), gt_counts.tolist(), strict=True)],
+                    dtype=np.float64)
 
 
 @numba.njit(cache=True, nogil=True)
-def _greedy_hits(rows, gts, values, owner, n_gt, n):  # pragma: no cover - compiled
-    """(n,) true positives per frame: detection by detection (``rows`` ascending: rank order), each takes the
-    remaining ground-truth box of its candidates (``gts``, in ground-truth order, with their IoUs ``values``, all
-    at or above the threshold) with the highest IoU, the first of equal ones; ``owner`` is each row's frame."""
+def _true_positives(boxes, scores, labels, counts, gt_boxes, gt_labels, gt_counts, score_threshold, iou_threshold
+                    ):  # pragma: no cover - compiled
+    """(n,) true positives and (n,) detections scored at least ``score_threshold`` of n frames laid out one after
+    another (``counts`` detections and ``gt_counts`` ground-truth boxes each): per frame, the kept detections in
+    descending score order (the first of equal scores first), each taking the untaken ground-truth box of its
+    class with the highest BEV IoU at or above ``iou_threshold`` (the first of equal ones)."""
+    n = counts.shape[0]
     tp = np.zeros(n, dtype=np.int64)
-    taken = np.zeros(n_gt, dtype=np.bool_)
-    k = 0
-    while k < rows.shape[0]:
-        row, chosen, top = rows[k], -1, -1.0
-        while k < rows.shape[0] and rows[k] == row:
-            if values[k] > top and not taken[gts[k]]:
-                chosen, top = gts[k], values[k]
-            k += 1
-        if chosen >= 0:
-            taken[chosen] = True
-            tp[owner[row]] += 1
-    return tp
+    kept = np.zeros(n, dtype=np.int64)
+    polygon, clipped, corners = np.empty((16, 2)), np.empty((16, 2)), np.empty((4, 2))
+    start = gt_start = 0
+    for f in range(n):
+        stop, gt_stop = start + counts[f], gt_start + gt_counts[f]
+        keep = np.flatnonzero(scores[start:stop] >= score_threshold) + start
+        kept[f] = keep.shape[0]
+        if keep.shape[0] and gt_stop > gt_start:
+            taken = np.zeros(gt_stop - gt_start, dtype=np.bool_)
+            for r in keep[np.argsort(-scores[keep], kind="mergesort")]:
+                chosen, top = -1, -1.0
+                for g in range(gt_start, gt_stop):
+                    if labels[r] != gt_labels[g] or taken[g - gt_start]:
+                        continue
+                    iou = bev_iou_pair64(boxes[r], gt_boxes[g], polygon, clipped, corners)
+                    if iou >= iou_threshold and iou > top:
+                        chosen, top = g, iou
+                if chosen >= 0:
+                    taken[chosen - gt_start] = True
+                    tp[f] += 1
+        start, gt_start = stop, gt_stop
+    return tp, kept
 
 
 def _frame_ap(detections: Detections, gt_boxes: np.ndarray, gt_labels: np.ndarray, iou_threshold: float) -> float:

@@ -23,6 +23,7 @@ __all__ = [
     "bev_corners",
     "bev_iou",
     "bev_iou_elementwise64",
+    "bev_iou_pair64",
     "iou_3d",
     "axis_aligned_bev_iou",
     "nms",
@@ -250,21 +251,27 @@ def _clipped_areas(a, b):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def bev_iou_pair64(a, b, polygon, clipped, corners):  # pragma: no cover - compiled
+    """Compiled BEV IoU of two float64 boxes (7,), for other compiled loops: :func:`_bev_iou_pairs`'s number
+    (boxes whose circumscribed circles do not meet are 0 without clipping). ``polygon``, ``clipped`` (16, 2) and
+    ``corners`` (4, 2) are scratch arrays."""
+    reach = (np.hypot(a[3], a[4]) + np.hypot(b[3], b[4])) / 2
+    if np.hypot(a[0] - b[0], a[1] - b[1]) > reach * (1 + 1e-6):
+        return 0.0
+    inter = _pair_area(a, b, polygon, clipped, corners)
+    union = a[3] * a[4] + b[3] * b[4] - inter
+    return min(max(inter / max(union, _TINY64), 0.0), 1.0) if union > 0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def _bev_iou_elementwise(a, b):  # pragma: no cover - compiled
-    """BEV IoU of (K, 7) float64 box pairs, elementwise: :func:`_bev_iou_pairs`'s numbers (pairs whose
-    circumscribed circles do not meet are 0 without clipping), in one compiled pass."""
+    """BEV IoU of (K, 7) float64 box pairs, elementwise, in one compiled pass."""
     out = np.zeros(a.shape[0])
     polygon = np.empty((16, 2))
     clipped = np.empty((16, 2))
     corners = np.empty((4, 2))
     for k in range(a.shape[0]):
-        reach = (np.hypot(a[k, 3], a[k, 4]) + np.hypot(b[k, 3], b[k, 4])) / 2
-        if np.hypot(a[k, 0] - b[k, 0], a[k, 1] - b[k, 1]) > reach * (1 + 1e-6):
-            continue
-        inter = _pair_area(a[k], b[k], polygon, clipped, corners)
-        union = a[k, 3] * a[k, 4] + b[k, 3] * b[k, 4] - inter
-        if union > 0:
-            out[k] = min(max(inter / max(union, _TINY64), 0.0), 1.0)
+        out[k] = bev_iou_pair64(a[k], b[k], polygon, clipped, corners)
     return out
 
 

@@ -198,3 +198,14 @@ def test_every_constructor_takes_conditions_and_levels():
     for bad in ((1.0,), (0.1, 0.01), "small"):
         with pytest.raises(ValueError, match="levels"):
             coopenv.parallel_env(levels=bad, **FAST)
+
+
+def test_the_reported_poses_are_each_senders_pose_with_its_error():
+    from coopenv.conditions import PRESETS
+
+    draws = PRESETS["harsh"].draw(7, 3, 4)
+    poses = np.stack([pose_matrix(5.0 * k, -2.0 * k, 1.8, yaw=0.4 * k) for k in range(4)])
+    reported = draws.reported_poses(poses)
+    for k, (dx, dy, dyaw) in enumerate(draws.pose_errors):
+        np.testing.assert_allclose(reported[k], poses[k] @ pose_matrix(dx, dy, 0.0, yaw=np.radians(dyaw)), atol=1e-12)
+    assert not reported.flags.writeable and np.abs(reported - poses).max() > 0.01

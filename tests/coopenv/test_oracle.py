@@ -117,3 +117,64 @@ def test_the_compiled_merge_keeps_what_lexsort_keeps():
         first = np.ones(len(order), dtype=bool)
         first[1:] = objects[order][1:] != objects[order][:-1]
         np.testing.assert_array_equal(_most_confident(objects, scores), np.sort(order[first]))
+
+
+def _numpy_map_rows(boxes, points, now, transform, truth, request_now, sparse, cell_area, cells):
+    """The rows a delivered map adds, the numpy way (the reference of the compiled ``_map_rows``)."""
+    from perception.geometry import transform_boxes_trusted, wrap_angle
+
+    seen = now >= 0
+    theirs = points.copy()
+    if sparse:
+        score = (1.0 - np.exp(-points / 10.0)) * np.where(seen, request_now[np.maximum(now, 0)], 0.0)
+        candidates = np.flatnonzero(score > 0)
+        order = candidates[np.argsort(-score[candidates], kind="stable")]
+        covered = np.zeros(len(points), dtype=bool)
+        covered[order[np.cumsum(np.ceil(boxes[order, 3] * boxes[order, 4] / cell_area)) <= cells]] = True
+        theirs = theirs * covered
+    placed = transform_boxes_trusted(boxes[seen], transform)
+    target = truth[now[seen]]
+    offset = np.stack([placed[:, 0] - target[:, 0], placed[:, 1] - target[:, 1],
+                       wrap_angle(placed[:, 6] - target[:, 6])], axis=1)
+    trust = theirs[seen] * request_now[now[seen]]
+    return np.column_stack([now[seen], theirs[seen], trust, trust[:, None] * offset])
+
+
+def _random_boxes(rng, count):
+    return np.column_stack([rng.uniform(-40, 40, (count, 2)), rng.uniform(-1, 1, count),
+                            rng.uniform(0.5, 5, (count, 3)), rng.uniform(-np.pi, np.pi, count)])
+
+
+def test_the_compiled_delivery_rows_are_the_numpy_numbers():
+    """A delivered map's rows and a partner's moved boxes, compiled, against the numpy reference: the same
+    objects, points and weights exactly, the same positions to rounding."""
+    from coopenv.oracle import _map_rows, _moved_boxes
+    from perception.geometry import transform_boxes_trusted
+
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        then, current = int(rng.integers(0, 14)), int(rng.integers(1, 14))
+        boxes, truth = _random_boxes(rng, then), _random_boxes(rng, current)
+        points = rng.integers(0, 60, then)
+        now = np.where(rng.uniform(size=then) < 0.8, rng.permutation(max(then, current))[:then] % current, -1)
+        request_now = rng.uniform(0, 1, current) * (rng.uniform(size=current) < 0.8)
+        transform = pose_matrix(*rng.uniform(-20, 20, 2), 0.1, yaw=rng.uniform(-np.pi, np.pi))
+        sparse, cells = trial % 3 != 0, int(rng.integers(1, 40))
+        rows = _map_rows(boxes, points, now, transform, truth, request_now, sparse, 0.64, cells)
+        expected = _numpy_map_rows(boxes, points, now, transform, truth, request_now, sparse, 0.64, cells)
+        np.testing.assert_array_equal(rows[:, :3], expected[:, :3])
+        np.testing.assert_allclose(rows, expected, rtol=0, atol=1e-9)
+
+        objects = rng.integers(-3, max(then, 1), then) if then else np.zeros(0, dtype=np.int64)
+        objects = np.where(objects >= then, -1, objects)
+        reportable = rng.uniform(size=current) < 0.8
+        moved, keep, found, stale = _moved_boxes(boxes, objects, now, transform, reportable, -32.0, -32.0, 32.0, 32.0)
+        reference = transform_boxes_trusted(boxes, transform)
+        inside = ((reference[:, 0] >= -32) & (reference[:, 0] <= 32) & (reference[:, 1] >= -32)
+                  & (reference[:, 1] <= 32))
+        object_now = np.where(objects >= 0, now[np.maximum(objects, 0)] if then else -1, -1)
+        inside &= np.where(object_now >= 0, reportable[np.maximum(object_now, 0)], True)
+        np.testing.assert_array_equal(keep, np.flatnonzero(inside))
+        np.testing.assert_array_equal(found, object_now[inside])
+        np.testing.assert_array_equal(stale, np.where(objects >= 0, 2 * objects + 1, -2 * objects)[inside])
+        np.testing.assert_allclose(moved, reference[inside], rtol=0, atol=1e-9)
