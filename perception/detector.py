@@ -41,7 +41,14 @@ from perception.checkpoint import (
 from perception.config import DetectorConfig, load_preset
 from perception.fusion.registry import build_fusion, fusion_class, fusion_names
 from perception.geometry import as_pose, relative
-from perception.head import AnchorGrid, AnchorHead, Detections, assign_targets, decode_detections
+from perception.head import (
+    AnchorGrid,
+    AnchorHead,
+    Detections,
+    assign_targets,
+    assign_weighted_targets,
+    decode_detections,
+)
 from perception.loss import detection_loss
 from perception.merging import in_view, merge_boxes, merged_cloud
 from perception.orientation import from_map_frame, into_map_frames, map_frames, to_map_frame
@@ -303,7 +310,8 @@ class CooperativeDetector(nn.Module):
 
     def loss_from_encoding(self, encoding: Encoding, requests: Sequence[Request], samples: Sequence[Sample],
                            reconstruction_weight: float = 0.0,
-                           total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+                           total: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                           box_weights: Sequence[np.ndarray] | None = None) -> dict[str, torch.Tensor]:
         """Training loss of ``encoding``'s receivers, one per request and sample, against each sample's ground
         truth: the receiver's map fused with its partners' full maps (intermediate) or its own map alone.
         Returns {"loss", "cls", "reg"}; with ``reconstruction_weight`` W > 0 also "reconstruction"
@@ -311,21 +319,32 @@ class CooperativeDetector(nn.Module):
         gains W times it. W = 0 computes nothing more: the loss is exactly the detection loss. ``total`` maps a
         count this batch's loss terms divide by (positive anchors, reconstructed elements) to the count to divide
         by instead: in data-parallel training, the count over every process's batch
-        (:meth:`perception.distributed.Ranks.total`), so the processes' losses add up to the whole batch's."""
+        (:meth:`perception.distributed.Ranks.total`), so the processes' losses add up to the whole batch's.
+        ``box_weights`` (one (K,) array per sample) weigh each ground-truth box's anchors in the detection loss
+        (:func:`perception.head.assign_weighted_targets`; ``perception.train --partner-only-weight``)."""
         if reconstruction_weight < 0:
             raise ValueError(f"reconstruction_weight must be >= 0, got {reconstruction_weight}")
+        if box_weights is not None and len(box_weights) != len(samples):
+            raise ValueError(f"box_weights has {len(box_weights)} entries for {len(samples)} samples")
         if self.intermediate:
             maps = self.fuse(encoding, requests)
         else:
             maps = encoding.local[[r.receiver for r in requests]]
         logits, residuals = self.head_outputs(maps)
         frames = [None if encoding.map_frames is None else encoding.map_frames[r.receiver] for r in requests]
-        labels, deltas = zip(*(assign_targets(self.anchors, torch.as_tensor(
-            to_map_frame(np.asarray(s.gt_boxes, np.float64).reshape(-1, 7), frame), dtype=torch.float32,
-            device=self.device), torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long,
-                                                 device=self.device).reshape(-1))
-                               for s, frame in zip(samples, frames, strict=True)), strict=True)
-        losses = detection_loss(logits, residuals, torch.stack(labels), torch.stack(deltas), total=total)
+        targets = []
+        for k, (s, frame) in enumerate(zip(samples, frames, strict=True)):
+            boxes = torch.as_tensor(to_map_frame(np.asarray(s.gt_boxes, np.float64).reshape(-1, 7), frame),
+                                    dtype=torch.float32, device=self.device)
+            labels = torch.as_tensor(np.asarray(s.gt_labels), dtype=torch.long, device=self.device).reshape(-1)
+            if box_weights is None:
+                targets.append(assign_targets(self.anchors, boxes, labels))
+            else:
+                targets.append(assign_weighted_targets(self.anchors, boxes, labels, torch.as_tensor(
+                    box_weights[k], dtype=torch.float32, device=self.device)))
+        stacked = [torch.stack(column) for column in zip(*targets, strict=True)]
+        weights = stacked[2] if box_weights is not None else None
+        losses = detection_loss(logits, residuals, stacked[0], stacked[1], total=total, anchor_weights=weights)
         if reconstruction_weight > 0:
             losses["reconstruction"] = self.reconstruction_loss(encoding.local, total)
             losses["loss"] = losses["loss"] + reconstruction_weight * losses["reconstruction"]

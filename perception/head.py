@@ -17,7 +17,8 @@ from torch import nn
 from perception.boxes import _bev_iou_pairs, _pair_indices, nms
 from perception.config import DetectorConfig
 
-__all__ = ["AnchorGrid", "AnchorHead", "BoxCoder", "Detections", "assign_targets", "decode_detections"]
+__all__ = ["AnchorGrid", "AnchorHead", "BoxCoder", "Detections", "assign_targets", "assign_weighted_targets",
+           "decode_detections"]
 
 
 @dataclass
@@ -111,13 +112,37 @@ def assign_targets(anchors: AnchorGrid, gt_boxes: torch.Tensor, gt_labels: torch
     the class's ``positive`` threshold, or when it is that box's best anchor; negative when every IoU is
     below ``negative``; ignored in between. A positive regresses to its best box.
     """
+    target, deltas, _ = _assign(anchors, gt_boxes, gt_labels)
+    return target, deltas
+
+
+def assign_weighted_targets(anchors: AnchorGrid, gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
+                            gt_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`assign_targets` plus per-anchor loss weights (A,): a positive anchor takes the weight of the box
+    it regresses to (``gt_weights`` (K,)), every other anchor 1 -- so that some objects (those only partners
+    see, issue 12) can count more in :func:`perception.loss.detection_loss`."""
+    gt_weights = torch.as_tensor(gt_weights, dtype=gt_boxes.dtype, device=gt_boxes.device).reshape(-1)
+    if len(gt_weights) != len(gt_boxes):
+        raise ValueError(f"gt_weights has {len(gt_weights)} entries for {len(gt_boxes)} boxes")
+    target, deltas, best_box = _assign(anchors, gt_boxes, gt_labels)
+    weights = torch.ones(len(anchors), dtype=gt_boxes.dtype, device=gt_boxes.device)
+    positive = target == 1
+    weights[positive] = gt_weights[best_box[positive]]
+    return target, deltas, weights
+
+
+def _assign(anchors: AnchorGrid, gt_boxes: torch.Tensor, gt_labels: torch.Tensor
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`assign_targets`' labels and targets, and each anchor's box index (A,): the box a positive
+    regresses to, else its best-overlapping box (-1: none)."""
     device = gt_boxes.device
     boxes, labels = anchors.on(device, gt_boxes.dtype)
     n = len(anchors)
     target = torch.zeros(n, dtype=torch.long, device=device)
     deltas = torch.zeros(n, 7, dtype=gt_boxes.dtype, device=device)
+    best_box = torch.full((n,), -1, dtype=torch.long, device=device)
     if len(gt_boxes) == 0:
-        return target, deltas
+        return target, deltas, best_box
     i, j = _pair_indices(boxes, gt_boxes)
     same = labels[i] == gt_labels[j]
     i, j = i[same], j[same]
@@ -125,7 +150,6 @@ def assign_targets(anchors: AnchorGrid, gt_boxes: torch.Tensor, gt_labels: torch
     # Best box per anchor (max IoU and its index), over the sparse candidate pairs.
     best_iou = torch.zeros(n, dtype=iou.dtype, device=device).scatter_reduce(0, i, iou, "amax")
     is_best = (iou == best_iou[i]) & (iou > 0)
-    best_box = torch.full((n,), -1, dtype=torch.long, device=device)
     best_box[i[is_best]] = j[is_best]
 
     positive_thr = torch.tensor([anchors.thresholds[int(c)][0] for c in range(len(anchors.thresholds))],
@@ -141,7 +165,7 @@ def assign_targets(anchors: AnchorGrid, gt_boxes: torch.Tensor, gt_labels: torch
     target[(best_iou >= negative_thr) & ~positive] = -1
     target[positive] = 1
     deltas[positive] = BoxCoder.encode(gt_boxes[best_box[positive]], boxes[positive])
-    return target, deltas
+    return target, deltas, best_box
 
 
 class AnchorHead(nn.Module):

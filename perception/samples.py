@@ -46,8 +46,8 @@ from perception.scene import Frame
 from perception.structures import Sample
 
 __all__ = ["open_frames", "FrameSubset", "SceneLayout", "fixed_group", "random_group", "group_ground_truth",
-           "crop_to_range", "group_poses", "perturb_poses", "Augmentation", "build_sample", "CooperativeDataset",
-           "CachedSample", "StageCache", "CachedStageDataset", "VISIBILITY"]
+           "group_partner_only", "crop_to_range", "group_poses", "perturb_poses", "Augmentation", "build_sample",
+           "CooperativeDataset", "CachedSample", "StageCache", "CachedStageDataset", "VISIBILITY"]
 
 VISIBILITY = ("group", "ego")
 _MANIFEST = "manifest.json"
@@ -211,6 +211,20 @@ def group_ground_truth(layout: SceneLayout, group: Sequence[int], visibility: st
     keep = visible & (layout.ids != layout.cav_object_ids[ego])
     boxes = transform_boxes(layout.boxes[keep], invert_pose(layout.poses[ego]))
     return boxes, layout.classes[keep]
+
+
+def group_partner_only(layout: SceneLayout, group: Sequence[int], visibility: str = "group") -> np.ndarray:
+    """(K,) bool over :func:`group_ground_truth`'s objects, in its order (not cropped): those the ego
+    (``group[0]``) has no LiDAR point on, so that only other members see them (issue 12's partner-only
+    objects; none with ``visibility="ego"``)."""
+    if visibility not in VISIBILITY:
+        raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+    if not len(layout.ids):
+        return np.zeros(0, bool)
+    members = list(group) if visibility == "group" else [group[0]]
+    ego = group[0]
+    keep = (layout.num_points[:, members].sum(axis=1) > 0) & (layout.ids != layout.cav_object_ids[ego])
+    return layout.num_points[keep, ego] == 0
 
 
 def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -437,6 +451,7 @@ class CachedSample:
     gt_boxes: np.ndarray
     gt_labels: np.ndarray
     map_frames: np.ndarray | None = None
+    gt_partner_only: np.ndarray | None = None  # (K,) bool: which gt_boxes only partners see (group_partner_only)
 
 
 class StageCache:
@@ -600,7 +615,10 @@ class CachedStageDataset(_GroupSampler, Dataset):
         layout = self.cache.layout(index)
         rng = self._rng(index)
         group = self._group(layout, rng)
-        boxes, labels = crop_to_range(*group_ground_truth(layout, group, self.visibility), self.config)
+        boxes, labels = group_ground_truth(layout, group, self.visibility)
+        inside = self.config.in_range(boxes)  # crop_to_range, keeping the partner-only flags aligned
+        boxes, labels = boxes[inside], labels[inside]
+        partner_only = group_partner_only(layout, group, self.visibility)[inside]
         rows = self.cache.row_offset(index) + np.asarray(group, dtype=np.int64)
         world = layout.poses[list(group)]
         if any(self.delay_ms) and len(group) > 1:  # (rows and world are this sample's own arrays)
@@ -614,4 +632,4 @@ class CachedStageDataset(_GroupSampler, Dataset):
                     world[p] = self.cache.pose_at(rows[p])
         poses = group_poses(world, self.config.map_lattice)
         return CachedSample(self.cache.maps_at(rows), self._noisy(poses, index), boxes, labels,
-                            map_frames(self.config, poses))
+                            map_frames(self.config, poses), partner_only)

@@ -32,7 +32,9 @@ fusion's merge) sees, the ground truth staying exact; ``--delay-ms LOW HIGH`` (o
 recorded at the environment's rate) gives each partner's map and pose of the earlier frame that the
 environment's latency would deliver, against the ego's current ground truth, in training and validation.
 Validation also logs the recall on the objects only partners see (``partner_only``,
-:func:`perception.evaluate.evaluate`), outside the early-stopping score.
+:func:`perception.evaluate.evaluate`), outside the early-stopping score. ``--partner-only-weight W`` (stage-cache
+training) multiplies the focal and regression terms of the anchors assigned to those objects by W
+(:func:`partner_only_box_weights`).
 
 Under ``torchrun --nproc-per-node N -m perception.train ...`` (issue 16; :mod:`perception.distributed`) the N
 processes train one detector: every step takes N x ``--batch-size`` samples of the epoch's order, each process
@@ -75,8 +77,8 @@ from perception.samples import (
 )
 from perception.structures import SINGLE_VEHICLE_MODES, Request, Sample
 
-__all__ = ["TrainSettings", "Trainer", "PARTS", "model_parts", "loss_from_stages", "load_matching_weights",
-           "backbone_fingerprint", "validation_score", "main"]
+__all__ = ["TrainSettings", "Trainer", "PARTS", "model_parts", "loss_from_stages", "partner_only_box_weights",
+           "load_matching_weights", "backbone_fingerprint", "validation_score", "main"]
 
 STATE_FORMAT = "coopenv-train-state/1"
 # Settings a resumed run may change: they do not alter what is computed.
@@ -124,6 +126,7 @@ class TrainSettings:
     min_cav: int = 1
     pose_noise: list[float] = field(default_factory=lambda: [0.0, 0.0])
     delay_ms: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    partner_only_weight: float = 1.0
     checkpoint_every: int = 200
     workers: int = 0
     device: str = "cpu"
@@ -167,6 +170,12 @@ class TrainSettings:
         if any(self.delay_ms) and self.cache is None:
             raise ValueError("delay_ms draws partners' maps from earlier frames of the stage cache: it needs cache "
                              "(and freeze_backbone); training on live clouds with latency is not built")
+        self.partner_only_weight = float(self.partner_only_weight)
+        if not (math.isfinite(self.partner_only_weight) and self.partner_only_weight > 0):
+            raise ValueError(f"partner_only_weight must be a positive number, got {self.partner_only_weight}")
+        if self.partner_only_weight != 1.0 and (self.cache is None or self.reconstruction_only):
+            raise ValueError("partner_only_weight weights the detection loss of stage-cache training: it needs cache "
+                             "(and freeze_backbone) and no reconstruction_only")
         if self.min_cav < 1 or (self.max_cav is not None and self.min_cav > self.max_cav):
             raise ValueError(f"min_cav must be in [1, max_cav], got {self.min_cav} (max_cav {self.max_cav})")
         if self.min_cav > 1 and self.fusion in ("none", "late"):
@@ -274,11 +283,14 @@ def reconstruction_only_loss(detector: CooperativeDetector, samples: Sequence[Sa
 
 def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSample],
                      reconstruction_weight: float = 0.0,
-                     total: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+                     total: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                     partner_only_weight: float = 1.0) -> dict[str, torch.Tensor]:
     """:meth:`CooperativeDetector.loss` for samples whose backbone stage maps are cached: the same decoding,
     shrink header, compressor, fusion of all partners' full maps, head and targets, from the stored maps
     (:meth:`CooperativeDetector.encode_stages`, then :meth:`CooperativeDetector.loss_from_encoding`, with
-    ``reconstruction_weight`` and ``total``)."""
+    ``reconstruction_weight`` and ``total``). ``partner_only_weight`` W != 1 multiplies the focal and
+    regression terms of the anchors assigned to objects only partners see (``CachedSample.gt_partner_only``)
+    by W (:func:`partner_only_box_weights`); W = 1 is exactly the unweighted loss."""
     if not samples:
         raise ValueError("loss_from_stages needs at least one sample")
     device = detector.device
@@ -290,8 +302,23 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
         [s.map_frames[:m] for s, m in zip(samples, members, strict=True)])
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
-    return detector.loss_from_encoding(detector.encode_stages(stages, poses, frames), requests, samples,
-                                       reconstruction_weight, total)
+    encoding = detector.encode_stages(stages, poses, frames)
+    if partner_only_weight == 1.0:
+        return detector.loss_from_encoding(encoding, requests, samples, reconstruction_weight, total)
+    weights = [partner_only_box_weights(s, partner_only_weight) for s in samples]
+    return detector.loss_from_encoding(encoding, requests, samples, reconstruction_weight, total, weights)
+
+
+def partner_only_box_weights(sample: CachedSample, partner_only_weight: float) -> np.ndarray:
+    """(K,) loss weight per ground-truth box of ``sample``: ``partner_only_weight`` on the boxes only partners
+    see, 1 on the others (issue 12: the objects cooperation exists to find count more)."""
+    flags = sample.gt_partner_only
+    if flags is None:
+        raise ValueError("partner_only_weight needs samples that flag their partner-only boxes (gt_partner_only)")
+    flags = np.asarray(flags, bool).reshape(-1)
+    if len(flags) != len(np.asarray(sample.gt_labels).reshape(-1)):
+        raise ValueError(f"gt_partner_only has {len(flags)} flags for {len(sample.gt_labels)} boxes")
+    return np.where(flags, float(partner_only_weight), 1.0)
 
 
 def _atomic_torch_save(payload: dict, path: Path) -> None:
@@ -395,7 +422,7 @@ class Trainer:
             return reconstruction_only_loss(self.detector, batch, total)
         weight = self.settings.reconstruction_weight
         if isinstance(self.dataset, CachedStageDataset):
-            return loss_from_stages(self.detector, batch, weight, total)
+            return loss_from_stages(self.detector, batch, weight, total, self.settings.partner_only_weight)
         return self.detector.loss(batch, weight, total)
 
     def _backward(self, loss: torch.Tensor, outputs: list[torch.Tensor]) -> None:
@@ -662,6 +689,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--delay-ms", type=float, nargs=2, default=defaults.delay_ms, metavar=("LOW", "HIGH"),
                    help="each partner's map and pose from the earlier frame a message of a latency uniform in "
                    "LOW..HIGH ms carries, in training (needs --cache) and validation (default 0 0: none)")
+    p.add_argument("--partner-only-weight", type=float, default=defaults.partner_only_weight, metavar="W",
+                   help="multiply the focal and regression loss of anchors assigned to objects only partners see "
+                   "(the ego has no LiDAR point on them) by W (needs --cache; default 1: unweighted)")
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every,
                    help="steps between mid-epoch checkpoints (0: only at epoch ends)")
     p.add_argument("--workers", type=int, default=defaults.workers, help="data-loading processes")
@@ -684,7 +714,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         bn_momentum=args.bn_momentum, seed=args.seed, reconstruction_weight=args.reconstruction_weight,
         train_only=args.train_only, reconstruction_only=args.reconstruction_only, init_parts=args.init_parts,
         min_cav=args.min_cav, pose_noise=list(args.pose_noise), delay_ms=list(args.delay_ms),
-        checkpoint_every=args.checkpoint_every, workers=args.workers, device=args.device, threads=args.threads,
+        partner_only_weight=args.partner_only_weight, checkpoint_every=args.checkpoint_every, workers=args.workers,
+        device=args.device, threads=args.threads,
         progress=not args.quiet)
     with process_group(settings.device) as ranks:  # under torchrun (WORLD_SIZE > 1): one of its processes
         summary = Trainer(settings).fit()
