@@ -287,11 +287,10 @@ class OracleDetector:
             return kept
         receiver_from_sender = self._sensor_from_world(evidence, receiver) @ delivery.pose
         now = self._now(evidence, then)
-        request_now = self._request(evidence, receiver)
         if delivery.kind in ("full", "sparse"):
             sparse = delivery.kind == "sparse"
             kept = _map_rows(then.boxes[k], then.points[k], now, receiver_from_sender, evidence.boxes[receiver],
-                             request_now, sparse, self.cell_area,
+                             self._request(evidence, receiver), sparse, self.cell_area,
                              max(1, round(delivery.fraction * self.cells)) if sparse else 0)
         else:
             detections, objects = self._solo(then, k)
