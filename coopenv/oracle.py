@@ -109,14 +109,13 @@ class OracleDetector:
         boxes[:, 6] = rng.uniform(-np.pi, np.pi, count)
         return Detections(boxes, rng.uniform(0.2, 0.45, count), labels)
 
-    def _found(self, evidence: OracleFrame, vehicle: int, points: np.ndarray, found: np.ndarray,
-               pull: np.ndarray = _NO_PULL, weight: np.ndarray = _NO_WEIGHT) -> tuple[Detections, np.ndarray]:
+    def _found(self, evidence: OracleFrame, vehicle: int, points: np.ndarray, found: np.ndarray
+               ) -> tuple[Detections, np.ndarray]:
         """Noisy boxes of the found objects in ``vehicle``'s frame, scored by the points behind them, and the
-        objects they belong to; with ``pull`` (M, 3) and ``weight`` (M,), each box moved by its object's pull
-        over its weight (:meth:`detect_delivered`)."""
+        objects they belong to (no partner's map pulls them: :func:`_fused_boxes` does that)."""
         index = np.flatnonzero(found)
         boxes, scores = _noisy_boxes(evidence.boxes[vehicle], evidence.noise[vehicle], index,
-                                     np.asarray(points, dtype=np.int64), pull, weight, self.position_noise,
+                                     np.asarray(points, dtype=np.int64), _NO_PULL, _NO_WEIGHT, self.position_noise,
                                      self.yaw_noise, self.size_noise)
         return Detections(boxes, scores, evidence.classes[index]), index
 
@@ -176,12 +175,7 @@ class OracleDetector:
         """(M,) objects a sender's sparse message of ``fraction`` of the cells covers: best first on its
         confidence times the receiver's ``request``, until their cells fill the message."""
         score = (1.0 - np.exp(-evidence.points[sender] / 10.0)) * request
-        candidates = np.flatnonzero(score > 0)
-        order = candidates[np.argsort(-score[candidates], kind="stable")]
-        footprint = np.ceil(evidence.boxes[sender, order, 3] * evidence.boxes[sender, order, 4] / self.cell_area)
-        covered = np.zeros(evidence.points.shape[1], dtype=bool)
-        covered[order[np.cumsum(footprint) <= max(1, round(fraction * self.cells))]] = True
-        return covered
+        return _covered(evidence.boxes[sender], score, self.cell_area, max(1, round(fraction * self.cells)))
 
     def detect(self, evidence: OracleFrame, requests: Sequence[Request]) -> list[Detections]:
         """Each request's detections in its receiver's frame."""
@@ -365,6 +359,20 @@ def _fused_boxes(own_points, reportable, thresholds, maps, boxes, noise, positio
 
 
 @numba.njit(cache=True, nogil=True)
+def _covered(boxes, score, cell_area, cells):  # pragma: no cover - compiled
+    """(M,) the objects a sparse message covers: those of positive ``score``, best first (the first of equal
+    scores first), until their footprints (ceil(l w / ``cell_area``) cells each) fill ``cells``."""
+    candidates = np.flatnonzero(score > 0)
+    covered = np.zeros(score.shape[0], dtype=np.bool_)
+    filled = 0.0
+    for r in candidates[np.argsort(-score[candidates], kind="mergesort")]:
+        filled += np.ceil(boxes[r, 3] * boxes[r, 4] / cell_area)
+        if filled <= cells:
+            covered[r] = True
+    return covered
+
+
+@numba.njit(cache=True, nogil=True)
 def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, sparse, cell_area, cells
               ):  # pragma: no cover - compiled
     """What a sender's map captured in an earlier frame adds to a receiver's evidence, one row per object it saw
@@ -372,8 +380,8 @@ def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, spar
     sparse map: only on the objects it covers, best first on the sender's confidence times the receiver's
     ``request_now``, until their footprints fill ``cells``), their weight in the pull (points times the
     request) and the weighted offsets (x, y, yaw) of where the map places it (its box moved by
-    ``receiver_from_sender``) from the truth. The numbers of :func:`_sparse_cover` and
-    :func:`perception.geometry.transform_boxes_trusted` in one compiled pass."""
+    ``receiver_from_sender``) from the truth, with :func:`perception.geometry.transform_boxes_trusted`'s numbers,
+    in one compiled pass."""
     count = boxes.shape[0]
     theirs = points.astype(np.float64)
     if sparse:
@@ -381,14 +389,7 @@ def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, spar
         for r in range(count):
             if now[r] >= 0:
                 score[r] = (1.0 - np.exp(-points[r] / 10.0)) * request_now[now[r]]
-        candidates = np.flatnonzero(score > 0)
-        order = candidates[np.argsort(-score[candidates], kind="mergesort")]
-        covered = np.zeros(count, dtype=np.bool_)
-        filled = 0.0
-        for r in order:
-            filled += np.ceil(boxes[r, 3] * boxes[r, 4] / cell_area)
-            if filled <= cells:
-                covered[r] = True
+        covered = _covered(boxes, score, cell_area, cells)
         for r in range(count):
             if not covered[r]:
                 theirs[r] = 0.0

@@ -227,7 +227,8 @@ def test_compiled_clipper_and_torch_path_agree():
 
 
 def test_numpy_elementwise_iou_is_bev_iou_to_the_bit():
-    """The environment's reward scores pairs with bev_iou_elementwise64: the numbers of bev_iou(elementwise=True)."""
+    """bev_iou_elementwise64 (bev_iou_pair64, which the environment's reward calls, pair by pair): the numbers
+    of bev_iou(elementwise=True)."""
     from perception.boxes import bev_iou_elementwise64
 
     rng = np.random.default_rng(10)
