@@ -199,17 +199,23 @@ def random_group(layout: SceneLayout, max_cav: int, communication_range: float,
     return [ego, *(int(p) for p in partners)]
 
 
+def _group_objects(layout: SceneLayout, group: Sequence[int], visibility: str) -> np.ndarray:
+    """(M,) which of the layout's objects are the group's ground truth: a LiDAR point from a member of the group
+    (``"group"``) or from the ego (``"ego"``), and not the ego's own vehicle."""
+    if visibility not in VISIBILITY:
+        raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
+    if not len(layout.ids):
+        return np.zeros(0, bool)
+    members = list(group) if visibility == "group" else [group[0]]
+    return (layout.num_points[:, members].sum(axis=1) > 0) & (layout.ids != layout.cav_object_ids[group[0]])
+
+
 def group_ground_truth(layout: SceneLayout, group: Sequence[int], visibility: str = "group"
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (K, 7) in the ego's frame (``group[0]``) and labels (K,) of the objects with a LiDAR point from
     a member of the group (``"group"``) or from the ego (``"ego"``); not the ego's own box; not cropped."""
-    if visibility not in VISIBILITY:
-        raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
-    members = list(group) if visibility == "group" else [group[0]]
-    ego = group[0]
-    visible = layout.num_points[:, members].sum(axis=1) > 0 if len(layout.ids) else np.zeros(0, bool)
-    keep = visible & (layout.ids != layout.cav_object_ids[ego])
-    boxes = transform_boxes(layout.boxes[keep], invert_pose(layout.poses[ego]))
+    keep = _group_objects(layout, group, visibility)
+    boxes = transform_boxes(layout.boxes[keep], invert_pose(layout.poses[group[0]]))
     return boxes, layout.classes[keep]
 
 
@@ -217,14 +223,7 @@ def group_partner_only(layout: SceneLayout, group: Sequence[int], visibility: st
     """(K,) bool over :func:`group_ground_truth`'s objects, in its order (not cropped): those the ego
     (``group[0]``) has no LiDAR point on, so that only other members see them (issue 12's partner-only
     objects; none with ``visibility="ego"``)."""
-    if visibility not in VISIBILITY:
-        raise ValueError(f"visibility must be one of {VISIBILITY}, got {visibility!r}")
-    if not len(layout.ids):
-        return np.zeros(0, bool)
-    members = list(group) if visibility == "group" else [group[0]]
-    ego = group[0]
-    keep = (layout.num_points[:, members].sum(axis=1) > 0) & (layout.ids != layout.cav_object_ids[ego])
-    return layout.num_points[keep, ego] == 0
+    return layout.num_points[_group_objects(layout, group, visibility), group[0]] == 0
 
 
 def crop_to_range(boxes: np.ndarray, labels: np.ndarray, config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:

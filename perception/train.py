@@ -303,9 +303,8 @@ def loss_from_stages(detector: CooperativeDetector, samples: Sequence[CachedSamp
     starts = np.cumsum([0, *members[:-1]]).tolist()
     requests = [Request(b, {b + j: "full" for j in range(1, m)}) for b, m in zip(starts, members, strict=True)]
     encoding = detector.encode_stages(stages, poses, frames)
-    if partner_only_weight == 1.0:
-        return detector.loss_from_encoding(encoding, requests, samples, reconstruction_weight, total)
-    weights = [partner_only_box_weights(s, partner_only_weight) for s in samples]
+    weights = None if partner_only_weight == 1.0 else [partner_only_box_weights(s, partner_only_weight)
+                                                       for s in samples]
     return detector.loss_from_encoding(encoding, requests, samples, reconstruction_weight, total, weights)
 
 
