@@ -87,6 +87,9 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--init", default=None,
                        help="sb3: start from this policy's weights (a shipped name or a policy file for the same "
                             "spaces): fine-tuning, or going on from an earlier run's policy.pt")
+    train.add_argument("--threads", type=int, default=1,
+                       help="sb3: torch CPU threads (default 1: the environment's detector runs small convolutions, "
+                            "which a second thread slows down as soon as another job shares the cores)")
 
 
 def _policy(name: str):
@@ -158,6 +161,9 @@ def _run_train(args) -> int:
         from policies.pretrained import load_pretrained_policy
         from policies.sb3 import save_policy, train
 
+        import torch
+
+        torch.set_num_threads(args.threads)
         init = None
         if args.init is not None:
             try:
@@ -212,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     scene_commands.add_commands(commands)
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    for name in ("episodes", "frames", "timesteps", "envs", "scenes"):
+    for name in ("episodes", "frames", "timesteps", "envs", "scenes", "threads"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name} must be at least 1")
