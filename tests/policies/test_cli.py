@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from policies.cli import main
 
@@ -22,8 +23,14 @@ def test_evaluate_and_train_policy(tmp_path, capsys):
                  "--episodes", "1", "--frames", "3", "--csv", str(tmp_path / "e.csv")]) == 0
     out = capsys.readouterr().out
     assert "| where2comm | dsrc-3.6 |" in out and "| where2comm | 40000 |" in out
-    assert main(["train-policy", "--out", str(tmp_path / "ppo"), "--timesteps", "64", "--frames", "4",
-                 "--scenes", "1", "--envs", "1", "--detector", "oracle"]) == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert main(["train-policy", "--out", str(tmp_path / "ppo"), "--timesteps", "64", "--frames", "4",
+                     "--scenes", "1", "--envs", "1", "--detector", "oracle"]) == 0
+        assert torch.get_num_threads() == 1  # the default --threads
+    finally:
+        torch.set_num_threads(threads)
     assert (tmp_path / "ppo" / "policy.pt").exists()
     assert main(["evaluate", "--policy", str(tmp_path / "ppo" / "policy.pt"), "--detector", "oracle",
                  "--episodes", "1", "--frames", "3"]) == 0
@@ -58,6 +65,7 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["evaluate", "--episodes", "0"], "--episodes"),
     (["coop-synth", "--out", "x", "--splits", "nope"], "unknown splits"),
     (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-sada-gate"], "--init"),
+    (["train-policy", "--out", "x", "--threads", "0"], "--threads"),
 ])
 def test_bad_arguments(arguments, message, capsys):
     with pytest.raises(SystemExit):
