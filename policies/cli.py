@@ -158,10 +158,10 @@ def _run_train(args) -> int:
     if args.engine == "rllib":
         _train_rllib(args, config, variants, path, command)
     else:
+        import torch
+
         from policies.pretrained import load_pretrained_policy
         from policies.sb3 import save_policy, train
-
-        import torch
 
         torch.set_num_threads(args.threads)
         init = None
