@@ -52,13 +52,11 @@ def detection_loss(logits: torch.Tensor, residuals: torch.Tensor, labels: torch.
     positives = labels == 1
     count = positives.sum()
     normaliser = (count if total is None else total(count)).clamp_min(1).to(logits.dtype)
-    if anchor_weights is None:
-        cls = focal_loss(logits.reshape(-1), labels.reshape(-1)) / normaliser
-        reg = box_regression_loss(residuals[positives], deltas[positives]) / normaliser
-    else:
-        if anchor_weights.shape != labels.shape:
-            raise ValueError(f"anchor_weights has shape {tuple(anchor_weights.shape)}, labels {tuple(labels.shape)}")
-        cls = focal_loss(logits.reshape(-1), labels.reshape(-1), weights=anchor_weights.reshape(-1)) / normaliser
-        reg = box_regression_loss(residuals[positives], deltas[positives],
-                                  weights=anchor_weights[positives]) / normaliser
+    if anchor_weights is not None and anchor_weights.shape != labels.shape:
+        raise ValueError(f"anchor_weights has shape {tuple(anchor_weights.shape)}, labels {tuple(labels.shape)}")
+    weighted = anchor_weights is not None
+    cls = focal_loss(logits.reshape(-1), labels.reshape(-1),
+                     weights=anchor_weights.reshape(-1) if weighted else None) / normaliser
+    reg = box_regression_loss(residuals[positives], deltas[positives],
+                              weights=anchor_weights[positives] if weighted else None) / normaliser
     return {"loss": cls_weight * cls + reg_weight * reg, "cls": cls, "reg": reg}
