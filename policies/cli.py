@@ -87,7 +87,7 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--init", default=None,
                        help="sb3: start from this policy's weights (a shipped name or a policy file for the same "
                             "spaces): fine-tuning, or going on from an earlier run's policy.pt")
-    train.add_argument("--threads", type=int, default=1,
+    train.add_argument("--threads", type=int, default=None,
                        help="sb3: torch CPU threads (default 1: the environment's detector runs small convolutions, "
                             "which a second thread slows down as soon as another job shares the cores)")
 
@@ -163,7 +163,7 @@ def _run_train(args) -> int:
         from policies.pretrained import load_pretrained_policy
         from policies.sb3 import save_policy, train
 
-        torch.set_num_threads(args.threads)
+        torch.set_num_threads(args.threads or 1)
         init = None
         if args.init is not None:
             try:
@@ -200,8 +200,10 @@ def _train_rllib(args, config: dict, variants: list[dict], path, command: str) -
 
 def _check_engine(args, parser: argparse.ArgumentParser) -> None:
     """Options of one engine are refused with the other, rather than silently ignored."""
-    if args.engine == "rllib" and args.init is not None:
-        parser.error("--init is for the sb3 engine")
+    if args.engine == "rllib":
+        for option, value in (("--init", args.init), ("--threads", args.threads)):
+            if value is not None:
+                parser.error(f"{option} is for the sb3 engine")
     if args.engine != "rllib":
         for option, value in (("--num-env-runners", args.num_env_runners), ("--address", args.address)):
             if value is not None:

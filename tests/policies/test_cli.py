@@ -66,6 +66,7 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["coop-synth", "--out", "x", "--splits", "nope"], "unknown splits"),
     (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-sada-gate"], "--init"),
     (["train-policy", "--out", "x", "--threads", "0"], "--threads"),
+    (["train-policy", "--out", "x", "--engine", "rllib", "--threads", "2"], "--threads is for the sb3 engine"),
 ])
 def test_bad_arguments(arguments, message, capsys):
     with pytest.raises(SystemExit):
