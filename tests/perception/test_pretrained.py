@@ -17,7 +17,7 @@ from perception.pretrained import PRETRAINED_DIR, ChecksumError, main, pretraine
 from perception.samples import open_frames
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
-           "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet"]
+           "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet", "lite-v2xvit"]
 TOLERANCE = 0.05  # AP, absolute: on this machine the recorded values come back exactly
 
 
