@@ -79,8 +79,6 @@ def frame():
 
 # Live intersection traffic with coop-synth's settings, the kind of frame the shipped detectors were trained on.
 TRAFFIC_SEED, TRAFFIC_FRAME, TRAFFIC_CAVS = 20000, 16, 5
-# The registered fusion models without shipped weights, with the options of a small build of each.
-UNSHIPPED = {"v2xvit": {"depth": 1, "agent_heads": 2, "window_heads": (2, 1), "windows": (2, 4)}}
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +98,9 @@ def traffic():
     return [frame.cavs[i].points for i in ids], [frame.cavs[i].pose for i in ids], gt_boxes, gt_labels
 
 
-def test_every_fusion_family_but_the_unshipped_has_trained_weights():
+def test_every_fusion_family_has_trained_weights():
     shipped = {pretrained_info(name)["fusion"] for name in pretrained_names()}
-    assert shipped == {"none", "late", "early", *fusion_names()} - set(UNSHIPPED)
+    assert shipped == {"none", "late", "early", *fusion_names()}
 
 
 @pytest.mark.parametrize("name", pretrained_names())
@@ -126,21 +124,6 @@ def found_objects(detections: Detections, gt_boxes: np.ndarray, gt_labels: np.nd
     """Which ground-truth objects ``detections`` find, as the evaluation's recall counts them."""
     return matched_ground_truth(detections.boxes, detections.scores, gt_boxes, detections.labels, gt_labels,
                                 RECALL_IOU, RECALL_MIN_SCORE)
-
-
-@pytest.mark.parametrize("fusion", sorted(UNSHIPPED))
-def test_an_unshipped_model_runs_every_request_kind(fusion, frame):
-    """Without trained weights (its head biased to report boxes), the model still turns every kind of request
-    into boxes in the receiver's range."""
-    torch.manual_seed(0)
-    detector = CooperativeDetector(TINY, fusion, **UNSHIPPED[fusion]).eval()
-    with torch.no_grad():
-        detector.head.cls.bias.fill_(0.0)
-        encoding = detector.encode(frame, POSES)
-        for partners in ({1: "full", 2: "full"}, {1: "sparse", 2: "boxes"}):
-            detections = detector.detect(encoding, 0, partners, sparse_fraction=0.2)
-            assert len(detections) > 0 and np.isfinite(detections.boxes).all()
-            assert TINY.in_range(detections.boxes).all()
 
 
 def test_batched_receivers_equal_one_at_a_time(frame):
