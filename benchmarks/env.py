@@ -113,14 +113,15 @@ def resident_mb() -> float:
 
 def run(env, steps: int, seeds: list[int], rng: np.random.Generator, policy=None) -> tuple[float, int]:
     """Seconds and agent-steps for ``steps`` environment steps, resetting over ``seeds`` in turn; random
-    requests of the first four levels, or ``policy``'s."""
+    requests (uniform over each agent's action space, as ``action_space.sample()`` draws them: every level
+    equally likely, full maps included), or ``policy``'s."""
     agent_steps, elapsed, done, episode = 0, 0.0, 0, 0
     while done < steps:
         start = time.perf_counter()
         observations, _ = env.reset(seed=seeds[episode % len(seeds)])
         while env.agents and done < steps:
             if policy is None:
-                actions = {a: rng.integers(0, 4, env.partners) for a in env.agents}
+                actions = {a: rng.integers(0, env.action_space(a).nvec) for a in env.agents}
             else:
                 actions = {a: policy.act(observations[a]) for a in env.agents}
             agent_steps += len(env.agents)

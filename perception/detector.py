@@ -39,6 +39,7 @@ from perception.checkpoint import (
     write_checkpoint,
 )
 from perception.config import DetectorConfig, load_preset
+from perception.fusion.pooling import PoolingFusion
 from perception.fusion.registry import build_fusion, fusion_class, fusion_names
 from perception.geometry import as_pose, relative
 from perception.head import (
@@ -54,7 +55,7 @@ from perception.merging import in_view, merge_boxes, merged_cloud
 from perception.orientation import from_map_frame, into_map_frames, map_frames, to_map_frame
 from perception.pillars import PillarEncoder
 from perception.pretrained import pretrained_path
-from perception.stacking import fusion_stack, plan_slots
+from perception.stacking import fusion_stack, plan_slots, pooled_maps
 from perception.structures import SINGLE_VEHICLE_MODES, Encoding, Request, Sample, check_request
 
 __all__ = ["CooperativeDetector"]
@@ -195,6 +196,12 @@ class CooperativeDetector(nn.Module):
         if self.fuses_stages:
             return self.backbone.decode([fusion(*fusion_stack(plan, s, s), plan.priors)
                                          for s, fusion in zip(encoding.stages, self.stage_fusions, strict=True)])
+        if isinstance(self.fusion, PoolingFusion) and not torch.is_grad_enabled():
+            # Inference: the max and mean straight from the sent cells (the same numbers, no stack to build).
+            fused = self.fusion.from_pooled(*pooled_maps(plan, encoding.local, encoding.received))
+            if self.fusion.ego_gate is None:
+                return fused
+            return self.fusion.ego_gate(encoding.local[torch.tensor(plan.receivers, device=fused.device)], fused)
         return self._fused(*fusion_stack(plan, encoding.local, encoding.received), plan.priors)
 
     def _fused(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None) -> torch.Tensor:

@@ -2,7 +2,8 @@
 asked for (``"full"``, or ``"sparse"``: only the cells picked Where2comm-style, the partner's own confidence
 times the receiver's request map) warped into its grid in the next slots, padded slots zero with an all-False
 mask. :func:`plan_slots` lays the batch out once (warps, sparse cell masks, priors); :func:`fusion_stack`
-fills the stack for one map resolution (once per backbone stage for stage-fusing models)."""
+fills the stack for one map resolution (once per backbone stage for stage-fusing models); :func:`pooled_maps`
+gives what the pooling models read of it, the max and the mean over each stack, without building it."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from perception.orientation import maps_relative
 from perception.structures import Encoding, Request
 from perception.warp import bev_affine, warp, warp_cells
 
-__all__ = ["FusionSlots", "plan_slots", "fusion_stack", "request_maps", "sparse_mask", "resize_mask"]
+__all__ = ["FusionSlots", "plan_slots", "fusion_stack", "pooled_maps", "request_maps", "sparse_mask", "resize_mask"]
 
 
 @dataclass
@@ -80,18 +81,50 @@ def fusion_stack(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -
     stack[:, 0] = own[torch.tensor(plan.receivers, device=own.device)]
     mask[:, 0] = True
     if plan.senders:
-        maps = received[torch.tensor(plan.senders, device=received.device)]
-        sent_mask = None
-        if plan.cells:
-            sent_mask = torch.ones(len(plan.senders), h, w, dtype=torch.bool, device=own.device)
-            for i, cell_mask in plan.cells:
-                sent_mask[i] = resize_mask(cell_mask, (h, w))
-        senders, cells, values, valid = warp_cells(maps, plan.theta, sent_mask)
+        senders, cells, values, valid = _sent_cells(plan, received)
         rows = torch.tensor(plan.rows, device=own.device)
         cols = torch.tensor(plan.cols, device=own.device)
         stack.view(b, plan.depth, c, h * w)[rows[senders], cols[senders], :, cells] = values
         mask[rows, cols] = valid
     return stack, mask
+
+
+def _sent_cells(plan: FusionSlots, received: torch.Tensor):
+    """:func:`perception.warp.warp_cells` of every sender's received map into its receiver's grid (a sparse
+    message's unsent cells masked): (sender position, receiver cell, (K, C) values, (senders, H, W) valid)."""
+    h, w = received.shape[2:]
+    maps = received[torch.tensor(plan.senders, device=received.device)]
+    sent_mask = None
+    if plan.cells:
+        sent_mask = torch.ones(len(plan.senders), h, w, dtype=torch.bool, device=received.device)
+        for i, cell_mask in plan.cells:
+            sent_mask[i] = resize_mask(cell_mask, (h, w))
+    return warp_cells(maps, plan.theta, sent_mask)
+
+
+def pooled_maps(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (B, C, H, W) max and mean over each receiver's stack (:func:`fusion_stack`, then
+    :func:`perception.fusion.pooling.masked_max` and ``masked_mean``: the same numbers), from the receivers' maps
+    and the cells their partners sent alone: a copy of the receivers' maps, with each sent cell folded in, in
+    slot order, instead of a (B, depth, C, H, W) stack and three passes over it. Both come in channels-last
+    memory."""
+    b, (c, h, w) = len(plan.receivers), own.shape[1:]
+    ego = own[torch.tensor(plan.receivers, device=own.device)]
+    maximum = ego.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a row per cell, of ego's copy: own is kept
+    total = maximum.clone()
+    count = torch.ones(b * h * w, 1, dtype=own.dtype, device=own.device)
+    if plan.senders:
+        senders, cells, values, _ = _sent_cells(plan, received)
+        rows = torch.tensor(plan.rows, device=own.device)[senders] * (h * w) + cells
+        maximum.scatter_reduce_(0, rows[:, None].expand(-1, c), values, "amax")
+        total.index_add_(0, rows, values)
+        count.index_add_(0, rows, torch.ones_like(values[:, :1]))
+    mean = total / count
+
+    def as_maps(rows: torch.Tensor) -> torch.Tensor:
+        return rows.view(b, h, w, c).permute(0, 3, 1, 2)
+
+    return as_maps(maximum), as_maps(mean)
 
 
 def request_maps(receiver_confidence: torch.Tensor, sender_from_receiver: np.ndarray,

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["EgoGate"]
+__all__ = ["EgoGate", "conv3x3_to_one"]
 
 OPEN_BIAS = 4.0
 
@@ -30,5 +30,23 @@ class EgoGate(nn.Module):
         nn.init.constant_(self.conv.bias, OPEN_BIAS)
 
     def forward(self, ego: torch.Tensor, fused: torch.Tensor) -> torch.Tensor:
-        gate = torch.sigmoid(self.conv(torch.cat([ego, fused], dim=1)))
-        return ego + gate * (fused - ego)
+        c = ego.shape[1]
+        weight, bias = self.conv.weight, self.conv.bias
+        gate = torch.sigmoid(conv3x3_to_one(ego, weight[:, :c]) + conv3x3_to_one(fused, weight[:, c:]) + bias)
+        return ego + gate[:, None] * (fused - ego)
+
+
+def conv3x3_to_one(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``conv2d(x, weight, padding=1)[:, 0]`` for one output channel, (B, C, H, W) -> (B, H, W), as one matrix
+    product of the nine taps' weights with every cell's features and a shifted sum of the nine planes: the
+    same sum as the convolution (up to rounding), which oneDNN computes several times slower for one output
+    channel. Reads channels-last memory as it lies."""
+    b, c, h, w = x.shape
+    if weight.shape != (1, c, 3, 3):
+        raise ValueError(f"weight must have shape (1, {c}, 3, 3), got {tuple(weight.shape)}")
+    taps = torch.matmul(x.permute(0, 2, 3, 1), weight[0].reshape(c, 9))  # (B, H, W, 9): tap dy dx
+    padded = x.new_zeros(b, h + 2, w + 2)
+    for dy in range(3):
+        for dx in range(3):
+            padded[:, 2 - dy:h + 2 - dy, 2 - dx:w + 2 - dx] += taps[..., 3 * dy + dx]
+    return padded[:, 1:h + 1, 1:w + 1]

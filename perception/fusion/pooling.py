@@ -1,4 +1,6 @@
-"""MaxFusion (F-Cooper) and AvgFusion: the element-wise max or the mean over the vehicles that cover a cell."""
+"""MaxFusion (F-Cooper) and AvgFusion: the element-wise max or the mean over the vehicles that cover a cell; and
+:class:`PoolingFusion`, the base of the models that read nothing but those two (S-AdaFusion too), which the
+detector can then feed without building the fusion stack."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ import torch
 from perception.fusion.base import FusionModel
 from perception.fusion.registry import register
 
-__all__ = ["MaxFusion", "AvgFusion", "masked_max", "masked_mean"]
+__all__ = ["PoolingFusion", "MaxFusion", "AvgFusion", "masked_max", "masked_mean"]
 
 
 def masked_max(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -23,8 +25,22 @@ def masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (features * valid).sum(dim=1) / valid.sum(dim=1).clamp_min(1.0)
 
 
+class PoolingFusion(FusionModel):
+    """A fusion model of the masked max and mean over vehicles alone: ``forward(features, mask)`` is
+    ``from_pooled(masked_max(features, mask), masked_mean(features, mask))``. At inference the detector computes
+    the two straight from the cells the partners sent (:func:`perception.stacking.pooled_maps`, the same
+    numbers) instead of a (B, n, C, H, W) stack, which costs more than the model itself."""
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
+        return self.from_pooled(masked_max(features, mask), masked_mean(features, mask))
+
+    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) max and mean over the valid slots -> (B, C, H, W) fused map."""
+        raise NotImplementedError
+
+
 @register("max")
-class MaxFusion(FusionModel):
+class MaxFusion(PoolingFusion):
     """F-Cooper: the element-wise maximum over vehicles."""
 
     def __init__(self, channels: int, max_cav: int):
@@ -33,9 +49,12 @@ class MaxFusion(FusionModel):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return masked_max(features, mask)
 
+    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        return maximum
+
 
 @register("avg")
-class AvgFusion(FusionModel):
+class AvgFusion(PoolingFusion):
     """AvgFusion: the mean at the overlaps (where summation would weight overlaps more)."""
 
     def __init__(self, channels: int, max_cav: int):
@@ -43,3 +62,6 @@ class AvgFusion(FusionModel):
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return masked_mean(features, mask)
+
+    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        return mean

@@ -6,21 +6,21 @@ from __future__ import annotations
 import torch
 
 from perception.fusion._conv3d import SingleOutputConv3d
-from perception.fusion.base import FusionModel
-from perception.fusion.pooling import masked_max, masked_mean
+from perception.fusion.pooling import PoolingFusion
 from perception.fusion.registry import register
 
 __all__ = ["SpatialAdaFusion"]
 
 
 @register("sada")
-class SpatialAdaFusion(FusionModel):
+class SpatialAdaFusion(PoolingFusion):
     """Conv3d(2 -> 1, kernel k over C, H, W) + ReLU on [max, mean]; ``kernel_size`` 3 (paper) or 1 (ablation)."""
 
     def __init__(self, channels: int, max_cav: int, kernel_size: int = 3):
         super().__init__()
         self.conv = SingleOutputConv3d(2, kernel_size)
 
-    def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
-        pooled = torch.stack([masked_max(features, mask), masked_mean(features, mask)], dim=1)
+    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        # (B, 2, C, H, W) over (B, C, H, W, 2) memory: the layout the convolution reads, so it copies nothing more.
+        pooled = torch.stack([maximum, mean], dim=-1).permute(0, 4, 1, 2, 3)
         return torch.relu(self.conv(pooled))[:, 0]

@@ -8,11 +8,13 @@ from perception.config import BackboneConfig, load_preset
 from perception.detector import CooperativeDetector
 from perception.evaluate import RECALL_IOU, RECALL_MIN_SCORE
 from perception.fusion import fusion_names
+from perception.fusion.pooling import masked_max, masked_mean
 from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
 from perception.head import Detections, decode_detections
 from perception.merging import in_view, merged_cloud
 from perception.metrics import APEvaluator, matched_ground_truth
 from perception.pretrained import pretrained_info, pretrained_names
+from perception.stacking import fusion_stack, plan_slots, pooled_maps
 from perception.structures import Request, Sample
 from perception.synthetic import synthetic_cloud
 
@@ -302,3 +304,24 @@ def test_fuse_and_head_outputs_are_the_detection_path(frame):
     got = detector.detect_batch(encoding, [request])[0]
     np.testing.assert_array_equal(got.boxes, expected.boxes)
     np.testing.assert_array_equal(got.scores, expected.scores)
+
+
+@pytest.mark.parametrize("fusion, gate", [("max", False), ("avg", False), ("sada", False), ("sada", True)])
+def test_the_pooling_models_fuse_from_the_sent_cells_as_from_the_stack(fusion, gate, frame):
+    """At inference the pooling models' max and mean come from the sent cells (no stack); the numbers are the
+    stack's, full and sparse messages alike, in every receiver of a batch."""
+    torch.manual_seed(0)
+    detector = CooperativeDetector(TINY, fusion, ego_gate=gate).eval()
+    if gate:
+        torch.nn.init.normal_(detector.fusion.ego_gate.conv.weight, std=0.1)
+    with torch.no_grad():
+        encoding = detector.encode(frame, POSES)
+        requests = [Request(0, {1: "full", 2: "sparse"}, 0.3), Request(1, {2: "full"}), Request(2, {0: "sparse"}, 0.1)]
+        fast = detector.fuse(encoding, requests)
+        plan = plan_slots(TINY, encoding, requests)
+        stack, mask = fusion_stack(plan, encoding.local, encoding.received)
+        maximum, mean = pooled_maps(plan, encoding.local, encoding.received)
+        assert torch.equal(maximum, masked_max(stack, mask)) and torch.equal(mean, masked_mean(stack, mask))
+        stacked = detector._fused(stack, mask, None)
+    assert not torch.equal(stack[:, 0], stacked)  # the partners changed the maps (else the test tells nothing)
+    torch.testing.assert_close(fast, stacked, rtol=0, atol=0)

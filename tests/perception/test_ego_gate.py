@@ -8,6 +8,7 @@ import torch
 
 from perception.detector import CooperativeDetector
 from perception.fusion import build_fusion
+from perception.fusion._ego_gate import conv3x3_to_one
 from perception.train import load_matching_weights, model_parts
 from tests.perception.test_samples import TINY
 
@@ -61,3 +62,16 @@ def test_the_gate_is_refused_where_it_has_no_single_map():
         build_fusion("att", 8, 3, ego_gate=True)
     with pytest.raises(ValueError, match="ego_gate must be true or false"):
         build_fusion("max", 8, 3, ego_gate="yes")
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_the_gates_one_channel_convolution_is_conv2d(channels_last):
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2, 5, 7, 6, generator=g)
+    weight = torch.randn(1, 5, 3, 3, generator=g)
+    expected = torch.nn.functional.conv2d(x, weight, padding=1)[:, 0]
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(conv3x3_to_one(x, weight), expected)
+    with pytest.raises(ValueError, match=r"weight must have shape \(1, 5, 3, 3\)"):
+        conv3x3_to_one(x, weight[:, :4])
