@@ -4,13 +4,16 @@ agents and spaces (what SB3 itself costs), measured in the same run.
 
     python benchmarks/ppo.py                      # oracle 100,000 steps, learned 4,096 (then scaled)
     python benchmarks/ppo.py --learned-steps 100000
+    python benchmarks/ppo.py --processes 2         # and the learned rows with the copies in 1 and in 2 processes
 
 Settings: intersection, 4 CAVs, the v2x-vit channel, three copies of the environment (DSRC 3.6, C-V2X 7.2,
 DSRC 27), a pool of ``--scenes`` pre-rolled scenes of ``--frames`` frames, PPO with ``n_steps`` 128, batch 256,
 gamma 0 (``coopenv train-policy``'s settings for the shipped policy), one torch thread per process. Pre-rolling
 the pool (traffic, LiDAR, per-frame detector work) is timed apart from learning. A run shorter than 100,000
 steps is scaled linearly, which overstates a learned run's time: as the policy settles it repeats requests
-the fusion memo serves (the hit rate is printed).
+the fusion memo serves (the hit rate is printed). With ``--processes N``, two more rows train the learned
+detector's copies in one process and in N worker processes (``make_vec_env(processes=N)``); each worker pre-rolls
+the scenes its copies visit, so in both of these rows the pre-roll is part of the learning time.
 """
 
 from __future__ import annotations
@@ -67,6 +70,12 @@ def env_vec_env(detector: str, frames: int, scenes: int) -> tuple[SB3VecEnv, flo
     return venv, time.perf_counter() - start
 
 
+def cold_vec_env(detector: str, frames: int, scenes: int, processes: int) -> SB3VecEnv:
+    """The training copies in ``processes`` processes, nothing pre-rolled."""
+    config = {"detector": detector, "max_cycles": frames, "cache": scenes, "episode_seeds": scenes}
+    return make_vec_env(len(BUDGETS), [{"budget": b} for b in BUDGETS], processes, **config)
+
+
 def copies(venv: SB3VecEnv) -> list[CoopPerceptionEnv]:
     """The environment copies inside make_vec_env's vector env."""
     return [v.par_env.unwrapped for v in venv.venv.vec_envs]
@@ -91,6 +100,8 @@ def main() -> None:
                         help=f"the learned detector (default {DEFAULT_DETECTOR})")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--scenes", type=int, default=8)
+    parser.add_argument("--processes", type=int, default=1,
+                        help="also train the learned copies in 1 and in this many worker processes (pre-roll included)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
@@ -113,6 +124,17 @@ def main() -> None:
         scaled = "" if ran >= PER else " (scaled)"
         print(f"| {name}, {args.scenes} scenes x {args.frames} frames | {ran:,} | {preroll:.0f} | {seconds:.0f} "
               f"| {per / 60:.1f} min{scaled} | {per / base:.1f}x | {note} |", flush=True)
+        venv.close()
+    if args.processes > 1:
+        for processes in (1, args.processes):
+            venv = cold_vec_env(args.detector, args.frames, args.scenes, processes)
+            seconds, ran = learn_seconds(venv, args.learned_steps)
+            venv.close()
+            per = seconds * PER / ran
+            scaled = "" if ran >= PER else " (scaled)"
+            print(f"| {args.detector}, {args.scenes} scenes x {args.frames} frames, {processes} process"
+                  f"{'es' if processes > 1 else ''}, pre-roll in learning | {ran:,} | - | {seconds:.0f} "
+                  f"| {per / 60:.1f} min{scaled} | {per / base:.1f}x | |", flush=True)
 
 
 if __name__ == "__main__":

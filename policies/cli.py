@@ -90,6 +90,9 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--threads", type=int, default=None,
                        help="sb3: torch CPU threads (default 1: the environment's detector runs small convolutions, "
                             "which a second thread slows down as soon as another job shares the cores)")
+    train.add_argument("--processes", type=int, default=None,
+                       help="sb3: worker processes the environment copies step in (default 1: all in this process; "
+                            "at most --envs), each with its own detector and episode cache: one per core")
 
 
 def _policy(name: str):
@@ -170,11 +173,16 @@ def _run_train(args) -> int:
                 init = load_pretrained_policy(args.init)
             except (ValueError, OSError) as error:
                 raise SystemExit(f"coopenv train-policy: --init: {error}") from error
+        n_envs = args.envs or max(len(budgets), 2)
+        if (args.processes or 1) > n_envs:
+            raise SystemExit(f"coopenv train-policy: --processes ({args.processes}) cannot exceed the environment "
+                             f"copies ({n_envs}; --envs)")
         model = train("ppo", total_timesteps=args.timesteps, env_config=config,
-                      n_envs=args.envs or max(len(budgets), 2), env_configs=variants, seed=args.seed,
+                      n_envs=n_envs, env_configs=variants, seed=args.seed,
                       log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000),
                       algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
-                                   "learning_rate": args.learning_rate, "ent_coef": args.ent_coef}, init=init)
+                                   "learning_rate": args.learning_rate, "ent_coef": args.ent_coef}, init=init,
+                      processes=args.processes or 1)
         save_policy(model, path, config, name="ppo", command=command)
     print(f"saved {path}")
     return 0
@@ -201,13 +209,14 @@ def _train_rllib(args, config: dict, variants: list[dict], path, command: str) -
 def _check_engine(args, parser: argparse.ArgumentParser) -> None:
     """Options of one engine are refused with the other, rather than silently ignored."""
     if args.engine == "rllib":
-        for option, value in (("--init", args.init), ("--threads", args.threads)):
+        for option, value in (("--init", args.init), ("--threads", args.threads), ("--processes", args.processes)):
             if value is not None:
                 parser.error(f"{option} is for the sb3 engine")
     if args.engine != "rllib":
         for option, value in (("--num-env-runners", args.num_env_runners), ("--address", args.address)):
             if value is not None:
-                parser.error(f"{option} is for --engine rllib (RLlib on Ray); the sb3 engine trains in this process")
+                parser.error(f"{option} is for --engine rllib (RLlib on Ray); the sb3 engine runs on this machine "
+                             "(--processes)")
     elif args.num_env_runners is not None and args.num_env_runners < 0:
         parser.error("--num-env-runners must be at least 0")
 
@@ -220,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     scene_commands.add_commands(commands)
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    for name in ("episodes", "frames", "timesteps", "envs", "scenes", "threads"):
+    for name in ("episodes", "frames", "timesteps", "envs", "scenes", "threads", "processes"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name} must be at least 1")

@@ -13,7 +13,7 @@ SuperSuit 3.11 and SB3 2.9 do not work together out of the box; the thin layers 
   truncation is reported as such (``TimeLimit.truncated``), so that SB3 bootstraps instead of treating it as
   termination.
 
-    vec_env = make_vec_env(n_envs=2, detector="oracle")
+    vec_env = make_vec_env(n_envs=2, detector="oracle")          # processes=2: the copies step on two cores
     model = train("ppo", total_timesteps=20_000, env_config={"detector": "oracle"}, log_dir="runs/ppo")
     policy = SB3Policy(model)            # acts in the PettingZoo env: policy.act(observation)
     save_policy(model, "ppo.pt", env_config); load_policy("ppo.pt")   # plain tensors, no pickle
@@ -47,8 +47,9 @@ class PaddedAgents(ParallelEnv):
     """Every possible agent, always: agents that are absent or gone get zero observations, zero rewards and
     stay terminated; the episode is over when every agent is terminated or truncated."""
 
-    def __init__(self, env: ParallelEnv):
+    def __init__(self, env: ParallelEnv, seed_offset: int = 0):
         self.env = env
+        self.seed_offset = seed_offset  # added to every reset seed (each copy its own seed across processes)
         self.metadata = env.metadata
         self.possible_agents = list(env.possible_agents)
         self.render_mode = getattr(env, "render_mode", None)
@@ -72,7 +73,7 @@ class PaddedAgents(ParallelEnv):
         return np.zeros(space.shape, space.dtype)
 
     def reset(self, seed=None, options=None):
-        observations, infos = self.env.reset(seed=seed, options=options)
+        observations, infos = self.env.reset(seed=None if seed is None else seed + self.seed_offset, options=options)
         self.agents = list(self.possible_agents)
         self._gone = set(self.possible_agents) - set(self.env.agents)
         return ({a: observations.get(a, self._zeros(a)) for a in self.agents},
@@ -163,25 +164,70 @@ def shared_env_config(env_config: Mapping) -> dict:
     return shared
 
 
-def make_vec_env(n_envs: int = 1, env_configs: Sequence[Mapping] | None = None, **env_config) -> SB3VecEnv:
+def make_vec_env(n_envs: int = 1, env_configs: Sequence[Mapping] | None = None, processes: int = 1,
+                 **env_config) -> SB3VecEnv:
     """``n_envs`` copies of the environment, every agent a slot of one SB3 vector env (parameter sharing).
     With ``env_configs``, copy k uses ``{**env_config, **env_configs[k % len(env_configs)]}`` (e.g. one
     budget per copy, so that one policy learns them all). A detector given as a name or path is loaded once
-    and shared by the copies, and so is the episode cache (``cache=N`` episodes in all)."""
+    and shared by the copies, and so is the episode cache (``cache=N`` episodes in all). ``processes`` > 1
+    steps the copies in that many worker processes (SuperSuit's ``ProcConcatVec``), contiguous groups of
+    copies each, every process with its own detector, episode cache (``cache=N`` each) and fusion memo, and
+    the torch thread count of this one; copy k is seeded as in one process."""
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    if not 1 <= processes <= n_envs:
+        raise ValueError(f"processes must be from 1 to n_envs ({n_envs}), got {processes}")
     variants = [dict(c) for c in (env_configs or [{}])]
-    shared = shared_env_config(env_config)
-
-    def one(k: int):
-        return PaddedAgents(CoopPerceptionEnv(**{**shared, **variants[k % len(variants)]}))
-
-    vecs = [ss.pettingzoo_env_to_vec_env_v1(one(k)) for k in range(n_envs)]
+    if processes > 1:
+        return _in_processes(n_envs, variants, processes, env_config)
+    vecs = _Copies(env_config, variants, range(n_envs)).vector_envs()
     if n_envs == 1:
         return SB3VecEnv(vecs[0])
     # SuperSuit's concatenation (what concat_vec_envs_v1 builds, without its deep copies of one env: each copy
     # has its own config and they share the detector).
     return SB3VecEnv(ConcatVecEnv([lambda v=v: v for v in vecs]))
+
+
+class _Copies:
+    """Copies ``copies`` of the environment (their configs from ``env_config`` and ``variants``), sharing one
+    detector and episode cache; a picklable recipe, so that worker process ``worker`` builds its own."""
+
+    def __init__(self, env_config: Mapping, variants: list[dict], copies: Sequence[int], threads: int | None = None,
+                 worker: int = 0):
+        self.env_config, self.variants, self.copies = dict(env_config), variants, list(copies)
+        self.threads, self.worker = threads, worker
+
+    def vector_envs(self, seed_offset: int = 0) -> list:
+        shared = shared_env_config(self.env_config)
+        return [ss.pettingzoo_env_to_vec_env_v1(PaddedAgents(
+            CoopPerceptionEnv(**{**shared, **self.variants[k % len(self.variants)]}), seed_offset))
+            for k in self.copies]
+
+    def __call__(self, *_):
+        """In a worker process: the copies concatenated. SuperSuit seeds worker p's j-th copy with seed + p + j;
+        the offset s - p (s: the worker's first copy) makes that seed + s + j, as in one process."""
+        import torch
+
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+        vecs = self.vector_envs(seed_offset=self.copies[0] - self.worker)
+        return ConcatVecEnv([lambda v=v: v for v in vecs])
+
+
+def _in_processes(n_envs: int, variants: list[dict], processes: int, env_config: Mapping) -> SB3VecEnv:
+    """The copies in ``processes`` workers, contiguous groups as even as can be."""
+    import torch
+    from supersuit.vector.multiproc_vec import ProcConcatVec
+
+    bounds = [n_envs * p // processes for p in range(processes + 1)]
+    recipes = [_Copies(env_config, variants, range(bounds[p], bounds[p + 1]), threads=torch.get_num_threads(),
+                       worker=p) for p in range(processes)]
+    # The spaces, from a copy without detector or cache (they depend on neither).
+    example = PaddedAgents(CoopPerceptionEnv(**{**dict(env_config), **variants[0], "detector": "oracle", "cache": 0}))
+    agent = example.possible_agents[0]
+    venv = ProcConcatVec(recipes, example.observation_space(agent), example.action_space(agent),
+                         n_envs * len(example.possible_agents), example.metadata)
+    return SB3VecEnv(venv)
 
 
 def _algorithms():
@@ -197,19 +243,20 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
           seed: int = 0, log_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
           eval_every: int = 0, eval_episodes: int = 3, progress_bar: bool = True, algo_kwargs: Mapping | None = None,
           save_path: str | os.PathLike | None = None, env_configs: Sequence[Mapping] | None = None,
-          init: SB3Policy | None = None):
+          init: SB3Policy | None = None, processes: int = 1):
     """Train one shared policy for every CAV (``env_configs``: per-copy overrides, see :func:`make_vec_env`).
     TensorBoard logs and checkpoints (every ``checkpoint_every`` steps) go to ``log_dir``; ``eval_every``
     steps, an evaluation on separate episodes keeps the best model there. Dict observations get
     ``MultiInputPolicy``. ``init``: a loaded policy (:func:`load_policy`) to start from, whose spaces must be the
-    environment's (fine-tuning; its network's shape is kept). Returns the model (also saved to ``save_path``)."""
+    environment's (fine-tuning; its network's shape is kept). ``processes``: worker processes the copies step
+    in (:func:`make_vec_env`). Returns the model (also saved to ``save_path``)."""
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
     algorithms = _algorithms()
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}")
     env_config = dict(env_config or {})
-    env = make_vec_env(n_envs, env_configs, **env_config)
+    env = make_vec_env(n_envs, env_configs, processes, **env_config)
     policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
     tensorboard = None
     callbacks = []

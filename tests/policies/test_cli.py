@@ -67,11 +67,20 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-sada-gate"], "--init"),
     (["train-policy", "--out", "x", "--threads", "0"], "--threads"),
     (["train-policy", "--out", "x", "--engine", "rllib", "--threads", "2"], "--threads is for the sb3 engine"),
+    (["train-policy", "--out", "x", "--processes", "0"], "--processes"),
+    (["train-policy", "--out", "x", "--engine", "rllib", "--processes", "2"], "--processes is for the sb3 engine"),
 ])
 def test_bad_arguments(arguments, message, capsys):
     with pytest.raises(SystemExit):
         main(arguments)
     assert message in capsys.readouterr().err
+
+
+def test_train_policy_refuses_more_processes_than_copies(tmp_path):
+    with pytest.raises(SystemExit, match=r"--processes \(3\) cannot exceed the environment copies \(2; --envs\)"):
+        main(["train-policy", "--out", str(tmp_path / "p"), "--detector", "oracle", "--budget", "cv2x-7.2",
+              "--processes", "3"])
+    assert not (tmp_path / "p").exists()
 
 
 def test_boxes_benchmark_runs_small():

@@ -223,3 +223,24 @@ def test_training_starts_from_a_given_policy_and_refuses_other_spaces(tmp_path):
     with pytest.raises(ValueError, match="init"):
         train("ppo", total_timesteps=64, env_config={**config, "partners": 2}, progress_bar=False, init=start,
               algo_kwargs={"n_steps": 32, "batch_size": 32})
+
+
+def test_copies_in_worker_processes_step_as_in_one():
+    budgets = [{"budget": "dsrc-3.6"}, {"budget": "cv2x-7.2"}, {"budget": "dsrc-27"}]
+    runs = []
+    for processes in (1, 2):
+        env = make_vec_env(3, env_configs=budgets, processes=processes, **{**FAST, "max_cycles": 4})
+        env.seed(3)
+        steps = [env.reset()]
+        rng = np.random.default_rng(0)
+        for _ in range(4):
+            actions = rng.integers(0, env.action_space.nvec, (env.num_envs, len(env.action_space.nvec)))
+            observations, rewards, dones, _ = env.step(actions)
+            steps += [observations, rewards, dones]
+        env.close()
+        runs.append(steps)
+    for one, two in zip(*runs, strict=True):
+        np.testing.assert_array_equal(one, two)
+    assert not np.array_equal(runs[0][0][:4], runs[0][0][4:8])  # the copies differ (seeds and budgets)
+    with pytest.raises(ValueError, match=r"processes must be from 1 to n_envs \(3\), got 4"):
+        make_vec_env(3, processes=4, **FAST)
