@@ -189,13 +189,22 @@ class LearnedBackend(Backend):
         receivers = {r.receiver for r in requests}
         rows = max(senders + sorted(receivers)) + 1
         decoded = {k: self._received(*state.origin(k)) for k in senders}
-        own_rows = [k for k in range(rows) if k not in decoded or k in receivers]
-        own = dict(zip(own_rows, state.local_maps(own_rows).float(), strict=True))
-        encoding.local = torch.stack([own.get(k, decoded.get(k)) for k in range(rows)])
+        # Row k: vehicle k's own map (float32, converted as it is copied in), or the map decoded from it if k is
+        # a sender only.
+        first = next(iter(decoded.values()))
+        encoding.local = first.new_empty(rows, *first.shape)
+        for k in range(rows):
+            if k in decoded and k not in receivers:
+                encoding.local[k] = decoded[k]
+            else:
+                encoding.local[k] = state.own_map(k)
         # A receiver that another receiver asks for (the ideal channel fuses a frame's own vehicles) fuses its own
         # map and sends its decoded one: two tensors then; otherwise one serves both.
-        encoding.received = encoding.local if not receivers & decoded.keys() else torch.stack(
-            [decoded.get(k, own.get(k)) for k in range(rows)])
+        encoding.received = encoding.local
+        if receivers & decoded.keys():
+            encoding.received = encoding.local.clone()
+            for k in receivers & decoded.keys():
+                encoding.received[k] = decoded[k]
         return encoding
 
     def _received(self, state: _Stored, vehicle: int) -> torch.Tensor:
@@ -233,11 +242,10 @@ class _Stored:
         """The prepared frame's state ``vehicle`` is of, and its index there."""
         return (self, vehicle) if self.origins is None else self.origins[vehicle]
 
-    def local_maps(self, vehicles: list[int]) -> torch.Tensor:
-        """(len(vehicles), C, H, W) float16: the vehicles' own maps."""
-        if self.origins is None:
-            return self.local[vehicles]
-        return torch.stack([state.local[k] for state, k in (self.origins[v] for v in vehicles)])
+    def own_map(self, vehicle: int) -> torch.Tensor:
+        """(C, H, W) float16: the vehicle's own map."""
+        state, k = self.origin(vehicle)
+        return state.local[k]
 
     @staticmethod
     def combine(parts: Sequence[tuple[_Stored, list[int], np.ndarray]]) -> _Stored:

@@ -198,7 +198,7 @@ class CooperativeDetector(nn.Module):
                                          for s, fusion in zip(encoding.stages, self.stage_fusions, strict=True)])
         if isinstance(self.fusion, PoolingFusion) and not torch.is_grad_enabled():
             # Inference: the max and mean straight from the sent cells (the same numbers, no stack to build).
-            fused = self.fusion.from_pooled(*pooled_maps(plan, encoding.local, encoding.received))
+            fused = self.fusion.from_pooled(pooled_maps(plan, encoding.local, encoding.received))
             if self.fusion.ego_gate is None:
                 return fused
             return self.fusion.ego_gate(encoding.local[torch.tensor(plan.receivers, device=fused.device)], fused)

@@ -102,29 +102,27 @@ def _sent_cells(plan: FusionSlots, received: torch.Tensor):
     return warp_cells(maps, plan.theta, sent_mask)
 
 
-def pooled_maps(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The (B, C, H, W) max and mean over each receiver's stack (:func:`fusion_stack`, then
-    :func:`perception.fusion.pooling.masked_max` and ``masked_mean``: the same numbers), from the receivers' maps
-    and the cells their partners sent alone: a copy of the receivers' maps, with each sent cell folded in, in
-    slot order, instead of a (B, depth, C, H, W) stack and three passes over it. Both come in channels-last
-    memory."""
+def pooled_maps(plan: FusionSlots, own: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
+    """(B, 2, C, H, W): the max (``[:, 0]``) and the mean (``[:, 1]``) over each receiver's stack
+    (:func:`fusion_stack`, then :func:`perception.fusion.pooling.masked_max` and ``masked_mean``: the same
+    numbers, bit for bit), from the receivers' maps and the cells their partners sent alone: the receivers' maps
+    copied twice, each sent cell folded in (in slot order), instead of a (B, depth, C, H, W) stack and three
+    passes over it. In (B, C, H, W, 2) memory, the layout S-AdaFusion's convolution reads."""
     b, (c, h, w) = len(plan.receivers), own.shape[1:]
-    ego = own[torch.tensor(plan.receivers, device=own.device)]
-    maximum = ego.permute(0, 2, 3, 1).reshape(b * h * w, c)  # a row per cell, of ego's copy: own is kept
-    total = maximum.clone()
-    count = torch.ones(b * h * w, 1, dtype=own.dtype, device=own.device)
+    ego = own[torch.tensor(plan.receivers, device=own.device)].reshape(b, c, h * w)
+    pooled = torch.stack([ego, ego], dim=-1)  # (B, C, H W, 2)
     if plan.senders:
         senders, cells, values, _ = _sent_cells(plan, received)
-        rows = torch.tensor(plan.rows, device=own.device)[senders] * (h * w) + cells
-        maximum.scatter_reduce_(0, rows[:, None].expand(-1, c), values, "amax")
-        total.index_add_(0, rows, values)
-        count.index_add_(0, rows, torch.ones_like(values[:, :1]))
-    mean = total / count
-
-    def as_maps(rows: torch.Tensor) -> torch.Tensor:
-        return rows.view(b, h, w, c).permute(0, 3, 1, 2)
-
-    return as_maps(maximum), as_maps(mean)
+        receiver = torch.tensor(plan.rows, device=own.device)[senders]
+        # Flat index of (receiver, channel, cell, 0) for every sent value (K, C); + 1 is its mean slot.
+        index = ((receiver[:, None] * c + torch.arange(c, device=own.device)) * (h * w) + cells[:, None]) * 2
+        flat = pooled.view(-1)
+        flat.scatter_reduce_(0, index.flatten(), values.flatten(), "amax")
+        flat.index_add_(0, index.flatten() + 1, values.flatten())
+        count = torch.ones(b * h * w, dtype=own.dtype, device=own.device)
+        count.index_add_(0, receiver * (h * w) + cells, torch.ones_like(cells, dtype=own.dtype))
+        pooled[..., 1] /= count.view(b, 1, h * w)
+    return pooled.view(b, c, h, w, 2).permute(0, 4, 1, 2, 3)
 
 
 def request_maps(receiver_confidence: torch.Tensor, sender_from_receiver: np.ndarray,

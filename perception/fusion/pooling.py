@@ -27,15 +27,15 @@ def masked_mean(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 class PoolingFusion(FusionModel):
     """A fusion model of the masked max and mean over vehicles alone: ``forward(features, mask)`` is
-    ``from_pooled(masked_max(features, mask), masked_mean(features, mask))``. At inference the detector computes
-    the two straight from the cells the partners sent (:func:`perception.stacking.pooled_maps`, the same
-    numbers) instead of a (B, n, C, H, W) stack, which costs more than the model itself."""
+    ``from_pooled(stack([masked_max(features, mask), masked_mean(features, mask)], dim=1))``. At inference the
+    detector computes the two straight from the cells the partners sent (:func:`perception.stacking.pooled_maps`,
+    the same numbers) instead of a (B, n, C, H, W) stack, which costs more than the model itself."""
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
-        return self.from_pooled(masked_max(features, mask), masked_mean(features, mask))
+        return self.from_pooled(torch.stack([masked_max(features, mask), masked_mean(features, mask)], dim=1))
 
-    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) max and mean over the valid slots -> (B, C, H, W) fused map."""
+    def from_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
+        """(B, 2, C, H, W): the max and the mean over the valid slots -> (B, C, H, W) fused map."""
         raise NotImplementedError
 
 
@@ -49,8 +49,8 @@ class MaxFusion(PoolingFusion):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return masked_max(features, mask)
 
-    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        return maximum
+    def from_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
+        return pooled[:, 0]
 
 
 @register("avg")
@@ -63,5 +63,5 @@ class AvgFusion(PoolingFusion):
     def forward(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None = None):
         return masked_mean(features, mask)
 
-    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        return mean
+    def from_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
+        return pooled[:, 1]

@@ -20,7 +20,5 @@ class SpatialAdaFusion(PoolingFusion):
         super().__init__()
         self.conv = SingleOutputConv3d(2, kernel_size)
 
-    def from_pooled(self, maximum: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        # (B, 2, C, H, W) over (B, C, H, W, 2) memory: the layout the convolution reads, so it copies nothing more.
-        pooled = torch.stack([maximum, mean], dim=-1).permute(0, 4, 1, 2, 3)
+    def from_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
         return torch.relu(self.conv(pooled))[:, 0]
