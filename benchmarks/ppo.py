@@ -61,8 +61,7 @@ def do_nothing_vec_env(frames: int) -> SB3VecEnv:
 
 def env_vec_env(detector: str, frames: int, scenes: int) -> tuple[SB3VecEnv, float]:
     """The training environment copies and the seconds pre-rolling their pool of scenes took."""
-    config = {"detector": detector, "max_cycles": frames, "cache": scenes, "episode_seeds": scenes}
-    venv = make_vec_env(len(BUDGETS), [{"budget": b} for b in BUDGETS], **config)
+    venv = cold_vec_env(detector, frames, scenes, processes=1)
     env = copies(venv)[0]  # one copy: the copies share the cache
     start = time.perf_counter()
     for seed in range(scenes):

@@ -199,15 +199,16 @@ class CooperativeDetector(nn.Module):
         if isinstance(self.fusion, PoolingFusion) and not torch.is_grad_enabled():
             # Inference: the max and mean straight from the sent cells (the same numbers, no stack to build).
             fused = self.fusion.from_pooled(pooled_maps(plan, encoding.local, encoding.received))
-            if self.fusion.ego_gate is None:
-                return fused
-            return self.fusion.ego_gate(encoding.local[torch.tensor(plan.receivers, device=fused.device)], fused)
+            return self._gated(lambda: encoding.local[torch.tensor(plan.receivers, device=fused.device)], fused)
         return self._fused(*fusion_stack(plan, encoding.local, encoding.received), plan.priors)
 
     def _fused(self, features: torch.Tensor, mask: torch.Tensor, priors: torch.Tensor | None) -> torch.Tensor:
         """The fusion model's map, through its ego gate (slot 0 is the receiver) when it has one."""
-        fused = self.fusion(features, mask, priors)
-        return fused if self.fusion.ego_gate is None else self.fusion.ego_gate(features[:, 0], fused)
+        return self._gated(lambda: features[:, 0], self.fusion(features, mask, priors))
+
+    def _gated(self, ego: Callable[[], torch.Tensor], fused: torch.Tensor) -> torch.Tensor:
+        """``fused`` through the ego gate with the receivers' own maps (``ego()``, read only if there is a gate)."""
+        return fused if self.fusion.ego_gate is None else self.fusion.ego_gate(ego(), fused)
 
     def _solo_maps(self, encoding: Encoding) -> torch.Tensor:
         """Each vehicle's map fused with nobody else's: what it detects on its own."""
