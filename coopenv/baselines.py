@@ -7,7 +7,8 @@ ask for their full map. Which levels exist, and what each costs, the policies re
     policy = make_policy("knapsack")
     action = policy.act(observation)           # also: policy(observation, action_space)
 
-The budget-aware ones (``where2comm``, ``when2com``, ``knapsack``) never ask for more than fits.
+The budget-aware ones (``where2comm``, ``where2comm-fresh``, ``when2com``, ``knapsack``) never ask for more
+than fits.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from coopenv.observation import COSTS, SLOT, slot_features
 __all__ = ["Policy", "POLICIES", "make_policy", "policy_names"]
 
 _VALID, _NOVELTY, _MEAN_SCORE = SLOT.index("valid"), SLOT.index("novelty"), SLOT.index("mean_score")
+_LATENCY = SLOT.index("latency")
 
 
 def _costs(slots: np.ndarray) -> np.ndarray:
@@ -120,6 +122,30 @@ class Where2comm(Policy):
         return _greedy(out, valid, costs, (2,) if full > 2 else ())
 
 
+class FreshWhere2comm(Policy):
+    """Where2comm that reads each link's delay: from every partner, the largest sparse map whose data would
+    arrive within the frame (the link's delay plus the map's airtime, at least its cost over the budget, at
+    most one frame), nothing where even the smallest would arrive two frames old; the largest are shrunk
+    first until all fit the budget. In "whom" mode, the full maps that arrive within the frame, nearest first."""
+
+    name = "where2comm-fresh"
+
+    def levels(self, slots, costs):
+        out = np.zeros(len(slots), dtype=np.int64)
+        valid = np.flatnonzero(slots[:, _VALID] > 0)
+        full = costs.shape[1] - 1
+        in_time = slots[:, _LATENCY, None] + costs <= 1.0  # (K, L): the level's data arrive one frame old
+        if self.action_mode == "whom":
+            return _greedy(out, [s for s in valid if in_time[s, full]], costs, (full,))
+        for s in valid:
+            fresh = [level for level in range(BOXES + 1, full) if in_time[s, level]]
+            out[s] = fresh[-1] if fresh else NOTHING
+        while costs[valid, out[valid]].sum() > 1.0:
+            s = valid[np.argmax(out[valid])]
+            out[s] = out[s] - 1 if out[s] > BOXES + 1 else NOTHING
+        return out
+
+
 class When2com(Policy):
     """When2com-style: ask the partners whose handshake score (the share of their boxes new to the
     receiver) beats ``threshold``, best score first, each for the richest level that still fits."""
@@ -186,6 +212,7 @@ POLICIES = {
     "nearest-1": lambda **kw: NearestK(1, **kw),
     "nearest-2": lambda **kw: NearestK(2, **kw),
     "where2comm": Where2comm,
+    "where2comm-fresh": FreshWhere2comm,
     "when2com": When2com,
     "knapsack": Knapsack,
 }

@@ -38,7 +38,16 @@ from coopenv.comm import DEFAULT_SPARSE, NOTHING, Allocation, allocate
 from coopenv.conditions import Conditions, FrameDraws, Latency, Loss
 from coopenv.config import RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
-from coopenv.observation import AGE_CAP, FrameView, bev_raster, bev_space, build_view, flat_space, with_ages
+from coopenv.observation import (
+    AGE_CAP,
+    FrameView,
+    bev_raster,
+    bev_space,
+    build_view,
+    flat_space,
+    set_link_delays,
+    with_ages,
+)
 from coopenv.rewards import Outcome, Reward, qualities, step_qualities
 from coopenv.sources.registry import open_source
 from perception.head import Detections
@@ -235,7 +244,7 @@ class CoopPerceptionEnv(ParallelEnv):
             key = (self._seed, episode)
             preps = self._cache.get(key, lambda: self._roll_episode(episode))
             if key not in self._views:
-                self._views[key] = [self._view(p) for p in preps]
+                self._views[key] = [self._view(p, t) for t, p in enumerate(preps)]
                 while len(self._views) > self._cache.capacity:
                     self._views.popitem(last=False)
             self._episode = self._views[key]
@@ -243,7 +252,7 @@ class CoopPerceptionEnv(ParallelEnv):
         else:
             self._episode = None
             self._episode_key = None
-            self._current = self._view(self._prepare(self._first_frame(episode), 0))
+            self._current = self._view(self._prepare(self._first_frame(episode), 0), 0)
             self._history = deque([self._current], maxlen=self.config.channel.conditions.history + 1)
         view = self._now()
         self.agents = list(view.ids)
@@ -475,7 +484,7 @@ class CoopPerceptionEnv(ParallelEnv):
         if not truncated:
             self._t += 1
             if self._episode is None:
-                self._current = self._view(self._prepare(self._source.step(), self._t))
+                self._current = self._view(self._prepare(self._source.step(), self._t), self._t)
                 self._history.append(self._current)
             next_view = self._now()
         terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
@@ -578,11 +587,18 @@ class CoopPerceptionEnv(ParallelEnv):
         alone = qualities(solo, ground_truth, scoring.quality, scoring.iou_threshold, scoring.score_threshold)
         return FramePrep(frame, state, solo, ground_truth, alone)
 
-    def _view(self, prep: FramePrep) -> FrameView:
-        """A prepared frame as this environment sees it (costs against its budget, its slots)."""
-        return build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
+    def _view(self, prep: FramePrep, t: int) -> FrameView:
+        """Prepared frame ``t`` as this environment sees it (costs against its budget, its slots, and each
+        link's delay this frame as the partner's handshake measured it)."""
+        view = build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
                           self.levels, self.budget, self.partners, self.config.scene.communication_range,
                           self.backend.extent)
+        channel = self.config.channel
+        if channel.conditions.latency is not None:
+            handshakes = self.backend.payload.handshake(np.array([len(d) for d in view.solo]))
+            delay = channel.conditions.latency_ms(self._draws(view, t).jitter, handshakes[None, :], channel.link_rate)
+            set_link_delays(view, delay)
+        return view
 
     def _now(self) -> FrameView:
         return self._episode[self._t] if self._episode is not None else self._current

@@ -8,7 +8,10 @@ Flat observation (``OWN`` then ``SLOT`` x K, float32):
     slot: valid, dx / R, dy / R, cos dyaw, sin dyaw, distance / R (R: communication range),
           log(1 + partner points) / log(1 + 1e5), partner boxes / 50, partner mean score, novelty (its boxes in
           the receiver's range that the receiver has not detected, / 10), age of the last data received
-          (frames / 10, 1 if never or 10 frames ago or more), then the cost of each request level 1 ..
+          (frames / 10, 1 if never or 10 frames ago or more), the link's delay this frame as the partner's
+          handshake measured it (its latency under the channel conditions, in frames, clipped at 2; 0 without
+          latency: a request's data take this plus their own airtime, so it tells whether a map would arrive one
+          frame old or two), then the cost of each request level 1 ..
           ``MAX_LEVELS - 1`` (boxes, the sparse sizes, full) over the budget left after the handshakes
           (clipped at 10), -1 for the levels this environment does not have (so every configuration of
           ``levels=`` has the same layout, and a policy reads which levels exist from the observation)
@@ -24,31 +27,34 @@ from dataclasses import dataclass, field
 import numpy as np
 from gymnasium import spaces
 
-from coopenv.comm import MAX_LEVELS, MessageLevels, PayloadSizes
+from coopenv.comm import FRAME_RATE, MAX_LEVELS, MessageLevels, PayloadSizes
 from coopenv.conditions import FrameDraws
 from perception.geometry import invert_pose
 from perception.head import Detections
 from perception.scene import Frame
 
 __all__ = ["OWN", "SLOT", "COSTS", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space",
-           "bev_space", "slot_features"]
+           "bev_space", "slot_features", "set_link_delays"]
 
 OWN = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
 SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
-        "age", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
+        "age", "latency", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
 COSTS = slice(SLOT.index("cost_1"), len(SLOT))  # the per-level costs of a slot, level 1 first
 AGE_CAP = 10
 _POINTS_SCALE = np.log1p(1e5)
 _COST_CAP = 10.0
 _NEW_BOX_RADIUS = 2.0
 _AGE_COLUMN = len(OWN) + SLOT.index("age")
+_LATENCY_COLUMN = len(OWN) + SLOT.index("latency")
+_FRAME_MS = 1000.0 / FRAME_RATE  # the latency feature's unit: one frame
+_LATENCY_CAP = 2.0
 
 
 def flat_space(partners: int) -> spaces.Box:
     """The flat observation space for ``partners`` slots, with each feature's bounds."""
     own_low, own_high = [0, 0, 0, 0, 0, 0], [2, 1, 1, 1, 1, _COST_CAP]
-    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0] + [-1] * (MAX_LEVELS - 1)
-    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1] + [_COST_CAP] * (MAX_LEVELS - 1)
+    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0] + [-1] * (MAX_LEVELS - 1)
+    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, _LATENCY_CAP] + [_COST_CAP] * (MAX_LEVELS - 1)
     low = np.array(own_low + slot_low * partners, dtype=np.float32)
     high = np.array(own_high + slot_high * partners, dtype=np.float32)
     return spaces.Box(low, high, dtype=np.float32)
@@ -132,7 +138,7 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
             row = [1.0, *np.clip(offset[i, k] / communication_range, -1, 1), np.cos(yaw), np.sin(yaw),
                    min(distance[i, k] / communication_range, 1.0), np.log1p(points[k]) / _POINTS_SCALE,
                    min(n_boxes[k] / 50.0, 1.0), mean_score[k], _novelty(solo[i], solo[k], relative[i, k], extent),
-                   1.0, *level_costs]
+                   1.0, 0.0, *level_costs]
             start = len(OWN) + s * len(SLOT)
             static[i, start:start + len(SLOT)] = row
     return FrameView(frame, ids, state, solo, ground_truth, alone, costs, handshake_in, slots, static, relative)
@@ -160,6 +166,16 @@ def slot_features(observation) -> np.ndarray:
     if extra or partners < 1:
         raise ValueError(f"observation of length {vector.shape[-1]} is not {len(OWN)} + K x {len(SLOT)} features")
     return vector[..., len(OWN):].reshape(*vector.shape[:-1], partners, len(SLOT))
+
+
+def set_link_delays(view: FrameView, delay_ms: np.ndarray) -> None:
+    """Fill the view's latency features from ``delay_ms`` (n, n): the delay of each (receiver, sender) link's
+    handshake this frame, which the channel conditions draw (the view itself does not know them)."""
+    for i in range(len(view.ids)):
+        slots = view.slots[i]
+        valid = slots >= 0
+        columns = _LATENCY_COLUMN + len(SLOT) * np.flatnonzero(valid)
+        view.static[i, columns] = np.clip(delay_ms[i, slots[valid]] / _FRAME_MS, 0.0, _LATENCY_CAP)
 
 
 def with_ages(view: FrameView, agent: int, ages: np.ndarray) -> np.ndarray:

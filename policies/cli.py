@@ -22,6 +22,8 @@ from collections.abc import Sequence
 
 from coopenv import cli as scene_commands
 from coopenv.backends import DEFAULT_DETECTOR
+from coopenv.baselines import make_policy
+from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
 
 __all__ = ["main"]
@@ -87,6 +89,9 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--init", default=None,
                        help="sb3: start from this policy's weights (a shipped name or a policy file for the same "
                             "spaces): fine-tuning, or going on from an earlier run's policy.pt")
+    train.add_argument("--imitate", default=None, choices=baseline_names(),
+                       help="sb3: first clone this baseline's actions (and the returns they get) on the training "
+                            "scenes, then refine with PPO (policies.imitation)")
     train.add_argument("--threads", type=int, default=None,
                        help="sb3: torch CPU threads (default 1: the environment's detector runs small convolutions, "
                             "which a second thread slows down as soon as another job shares the cores)")
@@ -96,13 +101,12 @@ def _add_policy_commands(commands) -> None:
 
 
 def _policy(name: str):
-    from coopenv.baselines import make_policy, policy_names
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.pretrained import load_pretrained_policy
 
     if name == CLAIRVOYANT:
         return Clairvoyant()
-    return make_policy(name) if name in policy_names() else load_pretrained_policy(name)
+    return make_policy(name) if name in baseline_names() else load_pretrained_policy(name)
 
 
 def _run_demo(args) -> int:
@@ -124,13 +128,12 @@ def _run_demo(args) -> int:
 
 
 def _run_evaluate(args) -> int:
-    from coopenv.baselines import make_policy, policy_names
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     if args.all:
-        policies = {n: make_policy(n) for n in policy_names()}
+        policies = {n: make_policy(n) for n in baseline_names()}
         if args.policy is not None and args.policy not in policies:
             policies[args.policy] = _policy(args.policy)
     else:
@@ -173,6 +176,9 @@ def _run_train(args) -> int:
                 init = load_pretrained_policy(args.init)
             except (ValueError, OSError) as error:
                 raise SystemExit(f"coopenv train-policy: --init: {error}") from error
+        if init is not None and args.imitate is not None:
+            raise SystemExit("coopenv train-policy: give --init or --imitate, not both")
+        imitate = make_policy(args.imitate) if args.imitate is not None else None
         n_envs = args.envs or max(len(budgets), 2)
         if (args.processes or 1) > n_envs:
             raise SystemExit(f"coopenv train-policy: --processes ({args.processes}) cannot exceed the environment "
@@ -182,7 +188,9 @@ def _run_train(args) -> int:
                       log_dir=args.out, checkpoint_every=max(args.timesteps // 10, 1000),
                       algo_kwargs={"n_steps": args.n_steps, "batch_size": 256, "gamma": args.gamma,
                                    "learning_rate": args.learning_rate, "ent_coef": args.ent_coef}, init=init,
-                      processes=args.processes or 1)
+                      processes=args.processes or 1, imitate=imitate)
+        if imitate is not None:
+            print(f"cloned {args.imitate}: the same action on {model.imitation_match:.1%} of its agent-steps")
         save_policy(model, path, config, name="ppo", command=command)
     print(f"saved {path}")
     return 0
@@ -209,7 +217,8 @@ def _train_rllib(args, config: dict, variants: list[dict], path, command: str) -
 def _check_engine(args, parser: argparse.ArgumentParser) -> None:
     """Options of one engine are refused with the other, rather than silently ignored."""
     if args.engine == "rllib":
-        for option, value in (("--init", args.init), ("--threads", args.threads), ("--processes", args.processes)):
+        for option, value in (("--init", args.init), ("--imitate", args.imitate), ("--threads", args.threads),
+                              ("--processes", args.processes)):
             if value is not None:
                 parser.error(f"{option} is for the sb3 engine")
     if args.engine != "rllib":

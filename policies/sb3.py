@@ -243,19 +243,24 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
           seed: int = 0, log_dir: str | os.PathLike | None = None, checkpoint_every: int = 0,
           eval_every: int = 0, eval_episodes: int = 3, progress_bar: bool = True, algo_kwargs: Mapping | None = None,
           save_path: str | os.PathLike | None = None, env_configs: Sequence[Mapping] | None = None,
-          init: SB3Policy | None = None, processes: int = 1):
+          init: SB3Policy | None = None, processes: int = 1, imitate=None, imitate_seeds=None):
     """Train one shared policy for every CAV (``env_configs``: per-copy overrides, see :func:`make_vec_env`).
     TensorBoard logs and checkpoints (every ``checkpoint_every`` steps) go to ``log_dir``; ``eval_every``
     steps, an evaluation on separate episodes keeps the best model there. Dict observations get
     ``MultiInputPolicy``. ``init``: a loaded policy (:func:`load_policy`) to start from, whose spaces must be the
     environment's (fine-tuning; its network's shape is kept). ``processes``: worker processes the copies step
-    in (:func:`make_vec_env`). Returns the model (also saved to ``save_path``)."""
+    in (:func:`make_vec_env`). ``imitate``: a baseline policy whose actions the network is cloned from before PPO
+    starts (:mod:`policies.imitation`), on the episodes of ``imitate_seeds`` (default: the training pool,
+    ``episode_seeds``) in every copy's configuration; ``model.imitation_match`` is then the share of those
+    agent-steps it acts on as the baseline does. Returns the model (also saved to ``save_path``)."""
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 
     algorithms = _algorithms()
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}")
     env_config = dict(env_config or {})
+    if imitate is not None and init is not None:
+        raise ValueError("give init (a trained policy to start from) or imitate (a baseline to clone), not both")
     env = make_vec_env(n_envs, env_configs, processes, **env_config)
     policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
     tensorboard = None
@@ -285,6 +290,12 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     model = algorithms[algo](policy, env, seed=seed, tensorboard_log=tensorboard, verbose=0, **algo_kwargs)
     if init is not None:
         model.policy.load_state_dict(init.model.state_dict())
+    if imitate is not None:
+        from policies.imitation import clone, demonstrations
+
+        seeds = imitate_seeds if imitate_seeds is not None else range(env_config.get("episode_seeds") or 8)
+        demos = demonstrations(imitate, shared_env_config(env_config), env_configs, seeds, gamma=model.gamma)
+        model.imitation_match = clone(model.policy, demos, seed=seed)
     model.learn(total_timesteps=total_timesteps, callback=callbacks or None, progress_bar=progress_bar)
     if save_path is not None:
         model.save(save_path)
@@ -292,7 +303,10 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     return model
 
 
-POLICY_FORMAT = "coopenv-policy/2"  # /1: four request levels and the observation layout before channel conditions
+POLICY_FORMAT = "coopenv-policy/3"
+# Earlier formats, for the error that says why such a file does not load.
+_RETIRED_FORMATS = {"coopenv-policy/1": "four request levels and the observation layout before channel conditions",
+                    "coopenv-policy/2": "the observation layout before each slot's link delay"}
 # Bounds on what a policy file may describe, checked before any space or network is built from it.
 MAX_PARTNERS = 256  # partner slots (a scene's CAVs but one)
 MAX_BEV_SIZE = 256  # cells a side of the dict observation's raster
@@ -352,9 +366,9 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
 
     saved = load_plain(path, "policy file", map_location=device)
     version = saved.get("format") if isinstance(saved, dict) else None
-    if version == "coopenv-policy/1":
-        raise ValueError(f"{path}: a policy for the environment's earlier observation layout and four request levels "
-                         "(coopenv-policy/1); retrain it with `coopenv train-policy`")
+    if version in _RETIRED_FORMATS:
+        raise ValueError(f"{path}: a policy for {_RETIRED_FORMATS[version]} ({version}); retrain it with "
+                         "`coopenv train-policy`")
     if not isinstance(version, str) or version != POLICY_FORMAT:
         raise ValueError(f"{path}: not a valid policy file for this project (format {POLICY_FORMAT!r} expected)")
     _check_description(saved, path)

@@ -5,6 +5,7 @@ import coopenv
 from coopenv.backends import Delivery, OracleBackend
 from coopenv.conditions import PRESETS, Conditions, Latency, Loss, make_conditions
 from coopenv.lidar import LidarSimulator
+from coopenv.observation import SLOT, slot_features
 from coopenv.oracle import OracleDetector
 from perception.geometry import pose_matrix
 from perception.scene import CAV, Frame, Objects
@@ -108,6 +109,35 @@ def test_ideal_infos_are_exact_and_the_default_carries_noise_and_latency():
     # One sender's error is the same for every receiver in the frame.
     senders = {k: e for i in infos.values() for k, e in i["pose_errors"].items()}
     assert all(i["pose_errors"][k] == senders[k] for i in infos.values() for k in i["pose_errors"])
+
+
+def test_the_observation_carries_each_links_delay_as_its_handshake_measured_it():
+    """A served message's latency is the delay the slot's feature shows plus the message's extra airtime, so a
+    policy can tell whether a map would arrive one frame old or two; without latency the feature is 0."""
+    column = SLOT.index("latency")
+    env = coopenv.parallel_env(**FAST, budget="cv2x-7.2")
+    observations, _ = env.reset(seed=4)
+    view = env.unwrapped._now()
+    rate = env.unwrapped.config.channel.link_rate
+    handshakes = env.unwrapped.backend.payload.handshake([len(d) for d in view.solo])
+    _, _, _, _, infos = env.step({a: np.array([2, 4, 1]) for a in env.agents})
+    checked = 0
+    for agent, info in infos.items():
+        i = view.index[agent]
+        features = slot_features(observations[agent])
+        for s, k in enumerate(view.slots[i]):
+            sender = view.ids[k] if k >= 0 else None
+            if sender not in info["latency_ms"]:
+                continue
+            level = [2, 4, 1][s]
+            airtime = (view.costs[k, level] - handshakes[k]) * 8 / rate * 1000
+            assert info["latency_ms"][sender] == pytest.approx(features[s, column] * 100 + airtime)
+            checked += 1
+    assert checked >= 3
+    assert (slot_features(observations["cav0"])[:, column] > 0).any()
+    env = coopenv.parallel_env(**FAST, conditions="ideal", budget="cv2x-7.2")
+    observations, _ = env.reset(seed=4)
+    assert all((slot_features(o)[:, column] == 0).all() for o in observations.values())
 
 
 def test_exact_current_deliveries_give_the_ideal_result():

@@ -45,6 +45,10 @@ def test_evaluate_and_train_policy(tmp_path, capsys):
                  "--init", str(tmp_path / "ppo" / "policy.pt")]) == 0
     with pytest.raises(SystemExit, match="--init"):
         main(["train-policy", "--out", str(tmp_path / "x"), "--detector", "oracle", "--init", "no-such-policy"])
+    with pytest.raises(SystemExit, match="--init or --imitate, not both"):
+        main(["train-policy", "--out", str(tmp_path / "x"), "--detector", "oracle", "--imitate", "where2comm",
+              "--init", str(tmp_path / "ppo" / "policy.pt")])
+    assert not (tmp_path / "x").exists()
 
 
 def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
@@ -69,6 +73,8 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["train-policy", "--out", "x", "--engine", "rllib", "--threads", "2"], "--threads is for the sb3 engine"),
     (["train-policy", "--out", "x", "--processes", "0"], "--processes"),
     (["train-policy", "--out", "x", "--engine", "rllib", "--processes", "2"], "--processes is for the sb3 engine"),
+    (["train-policy", "--out", "x", "--engine", "rllib", "--imitate", "where2comm"], "--imitate is for the sb3"),
+    (["train-policy", "--out", "x", "--imitate", "no-such-baseline"], "--imitate: invalid choice"),
 ])
 def test_bad_arguments(arguments, message, capsys):
     with pytest.raises(SystemExit):

@@ -22,7 +22,7 @@ def test_baselines_fit_the_action_spaces(mode):
             assert env.action_space(agent).contains(policy.act(observation)), name
 
 
-@pytest.mark.parametrize("name", ["where2comm", "when2com", "knapsack"])
+@pytest.mark.parametrize("name", ["where2comm", "where2comm-fresh", "when2com", "knapsack"])
 @pytest.mark.parametrize("budget", ["dsrc-3.6", "cv2x-7.2", 25_000])
 def test_budget_aware_baselines_never_get_dropped(name, budget):
     env = coopenv.parallel_env(budget=budget, **FAST)
@@ -32,6 +32,23 @@ def test_budget_aware_baselines_never_get_dropped(name, budget):
         observations, _, _, _, infos = env.step({a: policy.act(o) for a, o in observations.items()})
         for info in infos.values():
             assert info["dropped"] == [] and info["bytes"] <= info["budget"]
+
+
+@pytest.mark.parametrize("budget", ["dsrc-3.6", "cv2x-7.2"])
+def test_the_latency_aware_where2comm_gets_only_maps_that_arrive_within_the_frame(budget):
+    """It reads each link's delay: every map it is served is one frame old (latency at most 100 ms), where
+    where2comm's largest-that-fits gets maps two frames old on the same frames."""
+    latencies = {}
+    for name in ("where2comm-fresh", "where2comm"):
+        env = coopenv.parallel_env(budget=budget, **FAST)
+        policy = make_policy(name)
+        observations, _ = env.reset(seed=3)
+        latencies[name] = []
+        for _ in range(10):
+            observations, _, _, _, infos = env.step({a: policy.act(o) for a, o in observations.items()})
+            latencies[name] += [ms for info in infos.values() for ms in info["latency_ms"].values()]
+    assert len(latencies["where2comm-fresh"]) > 40 and max(latencies["where2comm-fresh"]) <= 100.0
+    assert max(latencies["where2comm"]) > 100.0
 
 
 def test_unbounded_baselines_ask_and_get_dropped():
@@ -153,7 +170,7 @@ SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / 
     ({"partners": 10**7}, "partners must be an integer from 1 to 256, got 10000000"),
     ({"partners": "3"}, "partners must be an integer from 1 to 256, got '3'"),
     ({"observation": "dict", "bev_size": 10**5}, "bev_size must be an integer from 1 to 256"),
-    ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 60 inputs"),
+    ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 63 inputs"),
     ({"net_arch": "64x64"}, "net_arch must be"),
     ({"levels": 5}, "levels must be a list of sparse cell fractions, got 5"),
     ({"levels": [0.5, 0.1]}, "levels must be distinct ascending fractions"),
@@ -176,13 +193,25 @@ def test_policy_files_with_wrong_types_or_sizes_are_named_before_anything_is_bui
         load_policy(tmp_path / "p.pt")
 
 
+@pytest.mark.parametrize("version, layout", [("coopenv-policy/1", "four request levels"),
+                                             ("coopenv-policy/2", "before each slot's link delay")])
+def test_a_policy_file_of_an_earlier_format_says_to_retrain(tmp_path, version, layout):
+    import torch
+
+    from policies.sb3 import load_policy
+
+    torch.save({**torch.load(SHIPPED_POLICY, weights_only=True), "format": version}, tmp_path / "p.pt")
+    with pytest.raises(ValueError, match=f"p.pt: a policy for .*{layout}.*retrain it with `coopenv train-policy`"):
+        load_policy(tmp_path / "p.pt")
+
+
 def test_policy_files_with_objects_are_refused_without_the_unsafe_hint(tmp_path):
     import pickle
 
     from policies.sb3 import load_policy
 
     # len, not print: Ray (imported by other tests of the session) replaces builtins.print with its own
-    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/2", "hook": len}, protocol=2))
+    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/3", "hook": len}, protocol=2))
     with pytest.raises(ValueError, match="p.pt: not a valid policy file for this project") as error:
         load_policy(tmp_path / "p.pt")
     assert "GLOBAL len" in str(error.value)
