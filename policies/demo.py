@@ -14,7 +14,8 @@ from policies.pretrained import DEFAULT_POLICY, load_pretrained_policy
 
 __all__ = ["BASELINES", "BUDGETS", "run_demo"]
 
-BASELINES = ("none", "boxes", "all-full", "random", "nearest-1", "where2comm", "when2com", "knapsack")
+BASELINES = ("none", "boxes", "all-full", "random", "nearest-1", "where2comm", "where2comm-fresh", "when2com",
+             "knapsack")
 BUDGETS = ("dsrc-3.6", "cv2x-7.2", "dsrc-27")
 
 
