@@ -60,7 +60,9 @@ def demonstrations(teacher, env_config: Mapping, env_configs: Sequence[Mapping] 
                 to_go = 0.0
                 for observation, action, reward in reversed(steps):
                     to_go = reward + gamma * to_go
-                    observations.append(observation), actions.append(action), returns.append(to_go)
+                    observations.append(observation)
+                    actions.append(action)
+                    returns.append(to_go)
     if not actions:
         raise ValueError("the teacher's episodes have no agent-steps (no seeds, or no CAV in the scenes)")
     return Demonstrations(np.asarray(observations, np.float32), np.asarray(actions, np.int64),

@@ -261,6 +261,10 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     env_config = dict(env_config or {})
     if imitate is not None and init is not None:
         raise ValueError("give init (a trained policy to start from) or imitate (a baseline to clone), not both")
+    if imitate is not None and processes == 1:
+        # One detector and episode cache for the clone's episodes and the copies: the scenes it rolls are the ones
+        # training reads, so they are rolled once.
+        env_config = shared_env_config(env_config)
     env = make_vec_env(n_envs, env_configs, processes, **env_config)
     policy = "MultiInputPolicy" if isinstance(env.observation_space, spaces.Dict) else "MlpPolicy"
     tensorboard = None
