@@ -23,8 +23,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from perception.boxes import bev_iou, nms  # noqa: E402
-from perception.metrics import APEvaluator  # noqa: E402
+from perception.evaluation.metrics import APEvaluator  # noqa: E402
+from perception.utils.boxes import bev_iou, nms  # noqa: E402
 from tests.perception import shapely_reference as ref  # noqa: E402
 
 

@@ -19,7 +19,7 @@ Rows (agent-steps per second: steps times live agents; the whole loop is timed, 
 - live traffic (highway-env + LiDAR every step) with the oracle, beside highway-env's own ``intersection-v0``
   step at the same 10 Hz simulation rate with 4 controlled vehicles (which builds Kinematics observations, a
   reward and infos) and beside that step's simulation alone (what our source does before its LiDAR);
-then the resident memory over many steps. Targets (issue 15): oracle pre-rolled >= 0.1x the do-nothing
+then the resident memory over many steps. Targets: oracle pre-rolled >= 0.1x the do-nothing
 environment, learned pre-rolled with random requests >= 0.0025x, learned replaying where2comm >= 0.02x.
 """
 

@@ -1,4 +1,4 @@
-"""Issue 12: why a partner's feature map is worth less than its boxes. Recall of the shipped detectors on the
+"""Why a partner's feature map is worth less than its boxes. Recall of the shipped detectors on the
 objects only a partner sees, and the measurements that locate the loss (see docs/training.md, "Diagnosis").
 
     python benchmarks/partner_only.py                       # 2 episodes x 30 frames, coop-synth validate seeds
@@ -7,7 +7,7 @@ objects only a partner sees, and the measurements that locate the loss (see docs
 
 Frames: live highway-env intersection traffic with coop-synth's settings (5 CAVs, 2 Hz, 5 substeps, its
 validation seeds 10000 on), or a recording. Each frame is scored for its first CAV with the fixed group of
-``perception.evaluate`` (recall at BEV IoU 0.5, detections scored >= 0.3, vehicles). Rows per model:
+``perception.evaluation.evaluate`` (recall at BEV IoU 0.5, detections scored >= 0.3, vehicles). Rows per model:
 
 - ``as shipped``: partners' decoded maps (``compressor.decoder(compressor.encoder(local))``) warped and fused;
 - ``local maps``: the partners' uncompressed maps fused instead (the compressor bypassed);
@@ -40,17 +40,17 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import perception.stacking as stacking  # noqa: E402
-from perception.evaluate import RECALL_IOU, RECALL_MIN_SCORE, partner_only_mask  # noqa: E402
-from perception.geometry import relative, transform_boxes  # noqa: E402
-from perception.head import Detections  # noqa: E402
-from perception.merging import in_view  # noqa: E402
-from perception.metrics import matched_ground_truth  # noqa: E402
-from perception.orientation import to_map_frame  # noqa: E402
-from perception.resolve import resolve_detector  # noqa: E402
-from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth  # noqa: E402
-from perception.stacking import fusion_stack, plan_slots  # noqa: E402
-from perception.structures import Request  # noqa: E402
+import perception.models.stacking as stacking  # noqa: E402
+from perception.datasets.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth  # noqa: E402
+from perception.evaluation.evaluate import RECALL_IOU, RECALL_MIN_SCORE, partner_only_mask  # noqa: E402
+from perception.evaluation.metrics import matched_ground_truth  # noqa: E402
+from perception.models.head import Detections  # noqa: E402
+from perception.models.merging import in_view  # noqa: E402
+from perception.models.orientation import to_map_frame  # noqa: E402
+from perception.models.resolve import resolve_detector  # noqa: E402
+from perception.models.stacking import fusion_stack, plan_slots  # noqa: E402
+from perception.models.structures import Request  # noqa: E402
+from perception.utils.geometry import relative, transform_boxes  # noqa: E402
 
 INTERMEDIATE = ("max", "avg", "c3d", "cada", "sada", "v2vnet")
 
@@ -67,7 +67,7 @@ def highway_frames(episodes: int, frames: int, seed: int):
 
 
 def recorded_frames(path: str, max_frames: int | None):
-    from perception.samples import open_frames
+    from perception.datasets.samples import open_frames
 
     recording = open_frames(path)
     for index in range(len(recording) if max_frames is None else min(max_frames, len(recording))):
@@ -75,7 +75,7 @@ def recorded_frames(path: str, max_frames: int | None):
 
 
 def warp_nearest(features: torch.Tensor, theta, mask: torch.Tensor | None = None):
-    """``perception.warp.warp`` with nearest-cell sampling: every receiver cell copies the sender cell its centre
+    """``perception.models.warp.warp`` with nearest-cell sampling: every receiver cell copies the sender cell its centre
     falls in (a single-cell peak moves, it is never spread over four cells)."""
     b, c, h, w = features.shape
     theta64 = torch.as_tensor(theta, dtype=torch.float64)
@@ -200,7 +200,7 @@ def run(frames, models, threads: int, checkpoints: dict[str, str] | None = None)
                     partner = int(np.argmax(counts))
                     one = np.zeros(len(gt_labels), bool)
                     one[gt_index] = True
-                    moved = encoding.solo[partner]
+                    moved = encoding.ego_detections[partner]
                     late = Detections(transform_boxes(moved.boxes, relative(layout.poses[group[0]],
                                                                             layout.poses[group[partner]])),
                                       moved.scores, moved.labels)
@@ -303,7 +303,7 @@ def _yaw_study(detector, encoding, layout, group, tally, yaw_errors) -> None:
         transform = relative(layout.poses[group[0]], layout.poses[group[j]])
         yaw = abs(np.degrees(np.arctan2(transform[1, 0], transform[0, 0])))
         bin_name = next(f"{lo}-{min(hi, 180)} deg" for lo, hi in YAW_BINS if lo <= yaw < hi)
-        moved = encoding.solo[j]
+        moved = encoding.ego_detections[j]
         late = Detections(transform_boxes(moved.boxes, transform), moved.scores, moved.labels)
         tally.add(("max", f"yaw study, relative yaw {bin_name}: partner's boxes moved", "partner sees"),
                   found(late, gt_boxes, gt_labels, config))
@@ -323,7 +323,7 @@ def phase_1b_gradients(detector, frame) -> str:
     ``--max-cav 1``) and with its whole group."""
     import copy
 
-    from perception.samples import build_sample
+    from perception.datasets.samples import build_sample
 
     model = copy.deepcopy(detector).float().train()
     layout = SceneLayout.from_frame(frame)
@@ -339,7 +339,7 @@ def phase_1b_gradients(detector, frame) -> str:
 
 def compressor_norms(detectors) -> str:
     """Norms of the compressor's 1x1 weights, shipped against PyTorch's default initialisation."""
-    from perception.detector import CooperativeDetector
+    from perception.models.detector import CooperativeDetector
 
     torch.manual_seed(0)
     fresh = CooperativeDetector("lite", "max").state_dict()
@@ -364,7 +364,7 @@ def _cada_weights(detector, encoding, partners):
     """C-AdaFusion's excitation weight per slot for the ego with ``partners``."""
     plan = plan_slots(detector.config, encoding, [Request(0, {j: "full" for j in partners})])
     stack, mask = fusion_stack(plan, encoding.local, encoding.received)
-    from perception.fusion.c3d import pad_slots
+    from perception.models.fusion.c3d import pad_slots
 
     x = pad_slots(stack, mask, detector.fusion.max_cav)
     squeezed = torch.cat([x.mean(dim=(2, 3, 4)), x.amax(dim=(2, 3, 4))], dim=1)

@@ -28,13 +28,13 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from perception.config import load_preset  # noqa: E402
-from perception.detector import CooperativeDetector  # noqa: E402
-from perception.geometry import invert_pose, pose_matrix, relative  # noqa: E402
-from perception.head import assign_targets, decode_detections  # noqa: E402
-from perception.pillars import PillarGrid, pillarize  # noqa: E402
-from perception.synthetic import synthetic_cloud, synthetic_scene  # noqa: E402
-from perception.warp import bev_affine, warp  # noqa: E402
+from perception.datasets.synthetic import synthetic_cloud, synthetic_scene  # noqa: E402
+from perception.models.config import load_preset  # noqa: E402
+from perception.models.detector import CooperativeDetector  # noqa: E402
+from perception.models.head import assign_targets, decode_detections  # noqa: E402
+from perception.models.pillars import PillarGrid, pillarize  # noqa: E402
+from perception.models.warp import bev_affine, warp  # noqa: E402
+from perception.utils.geometry import invert_pose, pose_matrix, relative  # noqa: E402
 
 
 def timed(function: Callable, repeats: int, device: torch.device) -> tuple[float, object]:
@@ -89,8 +89,8 @@ def frame_row(detector: CooperativeDetector, rng: np.random.Generator, n: int, p
     tensors = detector._clouds(clouds)
     detector.encode(tensors, poses)  # warm-up
     t_encode, (maps, _) = timed(lambda: detector._local_maps(tensors), repeats, device)
-    encoding = detector.encode(tensors, poses, solo=False)
-    t_solo_head, _ = timed(lambda: detector.head_outputs(detector._solo_maps(encoding)), repeats, device)
+    encoding = detector.encode(tensors, poses, with_ego=False)
+    t_solo_head, _ = timed(lambda: detector.head_outputs(detector._ego_maps(encoding)), repeats, device)
     x0, y0, _, x1, y1, _ = config.point_range
     mask = torch.ones(1, 1, *maps.shape[2:], dtype=torch.bool, device=device)
     stack, t_warp = maps[:1][None], 0.0

@@ -9,7 +9,7 @@ points and 30 objects each, in each PCD encoding; the baseline reads the same fi
 repeats it with PyYAML's C safe loader, which the reader uses). CODD: one snippet
 like the official release (float16 clouds zero-padded to 50,000 points, 10 vehicles, 5 pedestrians, gzip
 level 9); the baseline is raw h5py slicing of the four datasets for a frame. Ours builds complete
-:class:`~perception.scene.Frame` objects (frame conversion, padding and NaN removal, union of objects,
+:class:`~perception.datasets.scene.Frame` objects (frame conversion, padding and NaN removal, union of objects,
 point counts per box). Each row gives the median of several passes over all frames.
 """
 
@@ -31,8 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from perception.datasets.codd import CODD  # noqa: E402
 from perception.datasets.opv2v import OPV2V, write_frame  # noqa: E402
-from perception.geometry import pose_matrix  # noqa: E402
-from perception.scene import CAV, Frame, Objects  # noqa: E402
+from perception.datasets.scene import CAV, Frame, Objects  # noqa: E402
+from perception.utils.geometry import pose_matrix  # noqa: E402
 
 
 def median_rate(function, count: int, repeats: int) -> float:

@@ -2,7 +2,7 @@
 
 ``prepare(frame, key)`` does the once-per-frame work -- every vehicle encoded in its own frame and its own
 detections decoded -- and ``detect(state, requests)`` fuses for a batch of receivers. ``payload`` sizes the
-messages. :class:`LearnedBackend` wraps a :class:`~perception.detector.CooperativeDetector` (a shipped name,
+messages. :class:`LearnedBackend` wraps a :class:`~perception.models.detector.CooperativeDetector` (a shipped name,
 a checkpoint path or an instance); :class:`OracleBackend` is the visibility detector of :mod:`coopenv.oracle`.
 """
 
@@ -17,17 +17,18 @@ import torch
 
 from coopenv.comm import PayloadSizes
 from coopenv.oracle import OracleDetector
-from perception.config import DetectorConfig, load_preset
-from perception.detector import CooperativeDetector
-from perception.head import Detections
-from perception.resolve import resolve_detector
-from perception.scene import Frame
-from perception.structures import Encoding, Request
+from perception.datasets.scene import Frame
+from perception.models.config import DetectorConfig, load_preset
+from perception.models.detector import CooperativeDetector
+from perception.models.head import Detections
+from perception.models.resolve import resolve_detector
+from perception.models.structures import Encoding, Request
 
 __all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
 
-# The environment's default detector: the shipped lite S-AdaFusion with the ego gate, trained for the default
-# channel's latency and localisation error (perception/weights/; docs/training.md, session 4).
+# The environment's default detector: the shipped lite S-AdaFusion with the ego gate (perception/weights/), the one
+# fine-tuned under the default channel's latency and localisation error; where a late, misplaced partner map
+# disagrees with the receiver's own, the gate keeps the receiver's (docs/training.md, "The environment's detector").
 DEFAULT_DETECTOR = "lite-sada-gate"
 
 
@@ -76,7 +77,10 @@ def _extent(config: DetectorConfig) -> tuple[float, float, float, float]:
 
 
 class OracleBackend(Backend):
-    """The visibility detector, with messages sized as ``preset``'s learned detector would send them."""
+    """The visibility detector, with messages sized as ``preset``'s learned detectors that fuse one map at the
+    backbone's resolution (S-AdaFusion, the default, and the pooling models) would send them: the shrunk map
+    through the channel compressor, on the preset's output grid. Others send other sizes (stage maps, a coarser
+    grid: :attr:`~perception.models.detector.CooperativeDetector.values_per_cell`)."""
 
     name = "oracle"
     batch_invariant = True  # each receiver on its own
@@ -92,7 +96,7 @@ class OracleBackend(Backend):
 
     def prepare(self, frame: Frame, key: int):
         state = self.oracle.prepare(frame, key)
-        return state, self.oracle.solo(state)
+        return state, self.oracle.ego_detections(state)
 
     def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
         return self.oracle.detect(state, requests)
@@ -112,7 +116,7 @@ class LearnedBackend(Backend):
         self.detector = detector.eval()
         self.name = f"{detector.config.name}-{detector.fusion_name}"
         rows, cols = detector.feature_size
-        self.payload = PayloadSizes(rows * cols, _values_per_cell(detector), bytes_per_value)
+        self.payload = PayloadSizes(rows * cols, detector.values_per_cell, bytes_per_value)
         self.extent = _extent(detector.config)
         self._decoded: OrderedDict[tuple[int, int], tuple[_Stored, torch.Tensor]] = OrderedDict()
         self._decoded_capacity = decoded_maps
@@ -136,8 +140,8 @@ class LearnedBackend(Backend):
             stages=None if encoding.stages is None else [s.half() for s in encoding.stages],
             confidence=encoding.confidence.half(), speeds=np.array([c.speed for c in cavs]),
             map_frames=encoding.map_frames)
-        state.solo = list(encoding.solo)
-        return state, state.solo
+        state.ego_detections = list(encoding.ego_detections)
+        return state, state.ego_detections
 
     @torch.no_grad()
     def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
@@ -178,7 +182,7 @@ class LearnedBackend(Backend):
         (``local``) and, as a receiver decodes it, the map of every vehicle asked for one (``received``: the
         channel compressor's output decoded; ``sent`` is left out, as fusion reads only what arrives). Rows past
         the last vehicle a request reads are left out."""
-        encoding = Encoding(state.clouds, state.poses, solo=state.solo, map_frames=state.map_frames)
+        encoding = Encoding(state.clouds, state.poses, ego_detections=state.ego_detections, map_frames=state.map_frames)
         encoding.confidence = state.confidence.float()
         senders = sorted({p for r in requests for p, kind in r.partners.items() if kind in ("full", "sparse")})
         if not senders:
@@ -225,7 +229,7 @@ class LearnedBackend(Backend):
 @dataclass
 class _Stored:
     """A frame's encoding as the learned backend keeps it: maps in float16, clouds only for early fusion;
-    ``map_frames`` its maps' frames (:mod:`perception.orientation`; None: sensor frames). A batch of vehicles
+    ``map_frames`` its maps' frames (:mod:`perception.models.orientation`; None: sensor frames). A batch of vehicles
     drawn from several frames (:meth:`combine`) keeps where each came from (``origins``) instead of its maps."""
 
     clouds: list
@@ -234,7 +238,7 @@ class _Stored:
     stages: list[torch.Tensor] | None
     confidence: torch.Tensor
     speeds: np.ndarray
-    solo: list[Detections] = field(default_factory=list)
+    ego_detections: list[Detections] = field(default_factory=list)
     map_frames: np.ndarray | None = None
     origins: list[tuple[_Stored, int]] | None = None
 
@@ -261,26 +265,10 @@ class _Stored:
             local=None, stages=stages,
             confidence=torch.cat([state.confidence[indices] for state, indices, _ in parts]),
             speeds=np.concatenate([state.speeds[indices] for state, indices, _ in parts]),
-            solo=[state.solo[k] for state, indices, _ in parts for k in indices],
+            ego_detections=[state.ego_detections[k] for state, indices, _ in parts for k in indices],
             map_frames=None if first.map_frames is None else np.concatenate(
                 [state.map_frames[indices] for state, indices, _ in parts]),
             origins=[state.origin(k) for state, indices, _ in parts for k in indices])
-
-
-def _values_per_cell(detector: CooperativeDetector) -> float:
-    """Values a full message carries per cell of the output map (all stage maps, for stage-fusing models)."""
-    c = detector.config
-    if detector.fuses_stages:
-        rows, cols = detector.feature_size
-        h, w = c.grid_size
-        values, stride = 0, 1
-        for s, channels in zip(c.backbone.layer_strides, c.backbone.num_filters, strict=True):
-            stride *= s
-            values += channels * (h // stride) * (w // stride)
-        return values / (rows * cols)
-    if detector.compressor is not None:
-        return detector.compressor.sent_channels
-    return detector.head.cls.in_channels if detector.intermediate else 1
 
 
 def make_backend(detector: str | CooperativeDetector | Backend, device: str | None = None, bytes_per_value: int = 2,

@@ -36,6 +36,7 @@ from gymnasium import spaces
 from coopenv.baselines import Policy, make_policy, policy_names
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.observation import SLOT, slot_features
+from perception.utils.validation import integer
 
 __all__ = ["CLAIRVOYANT", "STARTS", "Clairvoyant"]
 
@@ -53,9 +54,7 @@ class Clairvoyant:
     name = CLAIRVOYANT
 
     def __init__(self, exact_limit: int = 64, starts: Sequence[str] = STARTS):
-        if isinstance(exact_limit, bool) or not isinstance(exact_limit, int) or exact_limit < 1:
-            raise ValueError(f"exact_limit must be a positive integer, got {exact_limit!r}")
-        self.exact_limit = exact_limit
+        self.exact_limit = integer(exact_limit, "exact_limit", 1)
         self.starts = tuple(starts)
         self._baselines: dict[str, list[Policy]] = {}
         self.previews = 0

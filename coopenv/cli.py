@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
-__all__ = ["add_commands", "run", "run_export", "export_arguments", "main"]
+__all__ = ["add_commands", "run", "run_export", "export_arguments"]
 
 
 def add_commands(commands) -> None:
@@ -61,14 +61,6 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
-
-
-def main(argv=None) -> int:
-    """The scene commands on their own."""
-    parser = argparse.ArgumentParser(prog="coopenv")
-    add_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return run(args, parser)
 
 
 def export_arguments(args: argparse.Namespace) -> dict:

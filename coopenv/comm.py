@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = [
     "NOTHING", "BOXES", "MAX_LEVELS", "DEFAULT_SPARSE", "MessageLevels", "LINK_PRESETS", "FRAME_RATE",
-    "budget_bytes", "PayloadSizes", "Allocation", "allocate",
+    "budget_bytes", "Link", "PayloadSizes", "Allocation", "allocate",
 ]
 
 NOTHING, BOXES = 0, 1
@@ -52,6 +52,23 @@ def budget_bytes(budget: str | int | float) -> int:
             or not np.isfinite(budget) or budget < 1:
         raise ValueError(f"budget must be a byte count >= 1 or a link preset name, got {budget!r}")
     return int(budget)
+
+
+@dataclass(frozen=True)
+class Link:
+    """A V2X link as the channel uses it: the bytes it carries per 10 Hz frame (the budget) and the rate in
+    bits/s they stand for, from which a message's airtime follows."""
+
+    frame_bytes: int
+    rate: float
+
+    @classmethod
+    def of(cls, budget: str | int | float) -> Link:
+        """The link of a preset name (its rate, and that over 10 frames per second in bytes) or of a byte budget
+        per frame (the rate that carries it)."""
+        frame_bytes = budget_bytes(budget)
+        rate = LINK_PRESETS[budget] if isinstance(budget, str) else frame_bytes * 8 * FRAME_RATE
+        return cls(frame_bytes, float(rate))
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from perception._validate import non_negative_number
-from perception.geometry import pose_matrix
+from perception.utils.geometry import pose_matrix
+from perception.utils.validation import integer, non_negative_number
 
 __all__ = ["Latency", "Loss", "Conditions", "PRESETS", "make_conditions", "FrameDraws"]
 
@@ -95,12 +95,13 @@ class Conditions:
         for name, value, kind in (("latency", self.latency, Latency), ("loss", self.loss, Loss)):
             if value is not None and not isinstance(value, kind):
                 raise ValueError(f"{name} must be a coopenv.conditions.{kind.__name__} or None, got {value!r}")
-        if isinstance(self.history, bool) or not isinstance(self.history, int | np.integer) or self.history < 1:
-            raise ValueError(f"history must be a positive number of frames, got {self.history!r}")
+        object.__setattr__(self, "history", integer(self.history, "history (frames)", 1))
 
     @property
     def ideal(self) -> bool:
-        """Exact poses, no latency, no loss: what a receiver is served is the partner's current frame."""
+        """Exact poses, no latency, no loss: what a receiver is served is the partner's current frame. The
+        channel then skips :meth:`latency_ms`, :meth:`lost` and the reported poses; a subclass that changes
+        what a message meets through them says False here."""
         return self.pose_noise == (0.0, 0.0) and self.latency is None and self.loss is None
 
     def draw(self, episode_seed: int, frame_index: int, n: int) -> FrameDraws:

@@ -1,32 +1,46 @@
 """The environment's settings, grouped by the stage that reads them and validated here, in one place.
 
 :class:`~coopenv.coop_perception.CoopPerceptionEnv` takes them as flat keyword arguments (the PettingZoo
-convention) and builds an :class:`EnvConfig` from them: ``scene`` (where frames come from), ``detector``
-(which one, on which device), ``agents`` (spaces), ``channel`` (budgets and message sizes), ``scoring``
-(quality) and ``reward``.
+convention). Each keyword is spelled once, as a field of one of the groups below; :meth:`EnvConfig.from_keywords`
+routes every keyword to the group that has a field of its name, and :data:`KEYWORDS` (the environment's
+signature) is read off the same fields. The groups: ``scene`` (where frames come from), ``detector`` (which one,
+on which device), ``agents`` (spaces), ``channel`` (the link, messages and conditions), ``scoring`` (quality),
+``rewarding`` (the reward) and ``memory`` (what is kept between steps and episodes).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import inspect
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field, fields
+from types import MappingProxyType
 
 import numpy as np
 
-from coopenv.comm import FRAME_RATE, MessageLevels, budget_bytes
-from coopenv.conditions import Conditions, make_conditions
-from coopenv.rewards import QUALITIES, Reward
-from perception._validate import flag, integer, non_negative_number
+from coopenv.backends import DEFAULT_DETECTOR
+from coopenv.comm import DEFAULT_SPARSE, Link, MessageLevels
+from coopenv.conditions import Conditions, Latency, Loss, make_conditions
+from coopenv.episode_cache import EpisodeCache
+from coopenv.quality import QUALITIES
+from coopenv.rewards import Reward
+from perception.utils.validation import flag, integer, non_negative_number
 
-__all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "EnvConfig",
-           "RENDER_MODES"]
+__all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "RewardConfig",
+           "MemoryConfig", "EnvConfig", "KEYWORDS", "RENDER_MODES", "DEFAULT_FUSION_MEMO"]
 
 RENDER_MODES = ("rgb_array", "human")
+# Receiver visits the fusion memo keeps by default: one request pattern of every receiver of 25 four-CAV episodes
+# of 100 frames, or several of fewer (an entry is a few kB: the key and the fused boxes).
+DEFAULT_FUSION_MEMO = 10_000
 
 
 @dataclass(frozen=True)
 class SceneConfig:
     """Live highway-env traffic (``scenario``, ``n_cavs`` LiDAR vehicles, ``lidar``) or a recording
-    (``data_dir``); episodes of at most ``max_cycles`` frames, drawn from ``range(episode_seeds)`` when set."""
+    (``data_dir``); episodes of at most ``max_cycles`` frames, drawn from ``range(episode_seeds)`` when set;
+    partners within ``communication_range`` metres; ``source_options``: keywords for the kind of source that
+    serves the scene (live traffic: ``n_pedestrians``, ``substeps``, ``env_config``; see
+    :mod:`coopenv.sources`)."""
 
     scenario: str = "intersection"
     n_cavs: int = 4
@@ -35,15 +49,18 @@ class SceneConfig:
     max_cycles: int = 100
     communication_range: float = 70.0
     episode_seeds: int | None = None
+    source_options: Mapping | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "max_cycles", integer(self.max_cycles, "max_cycles", 1))
         if non_negative_number(self.communication_range, "communication_range") == 0:
             raise ValueError("communication_range must be positive, got 0")
         object.__setattr__(self, "communication_range", float(self.communication_range))
-        if self.episode_seeds is not None and (not isinstance(self.episode_seeds, int | np.integer)
-                                               or self.episode_seeds < 1):
-            raise ValueError(f"episode_seeds must be a positive integer or None, got {self.episode_seeds!r}")
+        if self.episode_seeds is not None:
+            object.__setattr__(self, "episode_seeds", integer(self.episode_seeds, "episode_seeds", 1))
+        if self.source_options is not None and not isinstance(self.source_options, Mapping):
+            raise ValueError(f"source_options must be a dict of keywords, got {type(self.source_options).__name__}")
+        object.__setattr__(self, "source_options", MappingProxyType(dict(self.source_options or {})))
 
 
 @dataclass(frozen=True)
@@ -51,7 +68,7 @@ class DetectorChoice:
     """``detector``: "oracle", a shipped name, a checkpoint path, a CooperativeDetector or a ready backend
     (:func:`coopenv.backends.make_backend` resolves it), on ``device`` (None: where it is, or the CPU)."""
 
-    detector: object = "lite-sada-gate"
+    detector: object = DEFAULT_DETECTOR
     device: str | None = None
 
 
@@ -76,32 +93,41 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class ChannelConfig:
-    """The links: ``budget`` in bytes per frame (from a link preset or a number), per receiver or for all
-    at once (``shared_channel``); the request ``levels`` (:class:`~coopenv.comm.MessageLevels`: the sparse
-    sizes between boxes and the full map), ``bytes_per_value`` each; ``conditions``
-    (:mod:`coopenv.conditions`): localisation noise, latency and loss."""
+    """The links: ``budget`` bytes per frame (a link preset such as "dsrc-27", "cv2x-7.2", "dsrc-3.6", or a
+    number; after checking, the bytes), per receiver or for all links at once (``shared_channel``); the request
+    ``levels`` (the sparse cell fractions between boxes and the full map: :class:`~coopenv.comm.MessageLevels`),
+    ``bytes_per_value`` each; ``conditions`` (a preset name or a :class:`~coopenv.conditions.Conditions`) with
+    ``pose_noise=(metres, degrees)``, ``latency=`` and ``loss=`` overriding its knobs (after checking,
+    ``conditions`` is the resolved :class:`~coopenv.conditions.Conditions`). ``link``: the budget's
+    :class:`~coopenv.comm.Link` (bytes per frame and the rate they stand for)."""
 
-    budget: int
+    budget: str | int = "cv2x-7.2"
     shared_channel: bool = False
-    levels: MessageLevels = MessageLevels()
+    levels: tuple[float, ...] | MessageLevels = DEFAULT_SPARSE
     bytes_per_value: int = 2
-    conditions: Conditions = Conditions("ideal")
+    conditions: str | Conditions = "v2x-vit"
+    pose_noise: tuple[float, float] | None = None
+    latency: bool | Latency | None = None
+    loss: bool | Loss | None = None
+    link: Link = field(init=False)
 
     def __post_init__(self):
+        link = Link.of(self.budget)
+        object.__setattr__(self, "link", link)
+        object.__setattr__(self, "budget", link.frame_bytes)
         object.__setattr__(self, "shared_channel", flag(self.shared_channel, "shared_channel"))
         if not isinstance(self.levels, MessageLevels):
             object.__setattr__(self, "levels", MessageLevels(self.levels))
-
-    @property
-    def link_rate(self) -> float:
-        """Bits per second the budget stands for (its bytes per frame at the frame rate)."""
-        return self.budget * 8.0 * FRAME_RATE
+        object.__setattr__(self, "bytes_per_value", integer(self.bytes_per_value, "bytes_per_value", 1))
+        object.__setattr__(self, "conditions", make_conditions(self.conditions, self.pose_noise, self.latency,
+                                                               self.loss))
 
 
 @dataclass(frozen=True)
 class ScoringConfig:
-    """How detections are scored: ``quality`` at ``iou_threshold``, counting the detections scored at
-    least ``score_threshold`` (F1, recall, precision; AP ranks them all)."""
+    """How detections are scored: ``quality`` ("f1", "recall", "precision", "ap") at ``iou_threshold``, the
+    first three counting the detections scored at least ``score_threshold`` (what a vehicle acts on; AP ranks
+    them all)."""
 
     quality: str = "f1"
     iou_threshold: float = 0.5
@@ -117,36 +143,88 @@ class ScoringConfig:
 
 
 @dataclass(frozen=True)
-class EnvConfig:
-    """Every setting of one environment, by stage."""
+class RewardConfig:
+    """The reward: a :class:`~coopenv.rewards.Reward` given as ``reward``, or the default one from
+    ``cost_weight`` (a price per budget's worth of bytes), ``drop_penalty`` (per dropped request) and
+    ``team_reward`` (every agent gets the mean); after checking, ``reward`` is the one in use."""
 
-    scene: SceneConfig
-    detector: DetectorChoice
-    agents: AgentConfig
-    channel: ChannelConfig
-    scoring: ScoringConfig
-    reward: Reward
+    cost_weight: float = 0.0
+    drop_penalty: float = 0.1
+    team_reward: bool = False
+    reward: Reward | None = None
+
+    def __post_init__(self):
+        reward = self.reward
+        if reward is None:
+            reward = Reward(self.cost_weight, self.drop_penalty, self.team_reward)
+        elif not isinstance(reward, Reward):
+            raise ValueError(f"reward must be a coopenv.rewards.Reward, got {type(reward).__name__}")
+        object.__setattr__(self, "reward", reward)
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """What is kept: ``cache`` pre-rolled episodes (a number, 0 for none, or a shared
+    :class:`~coopenv.episode_cache.EpisodeCache`) and ``fusion_memo`` receiver visits of their fused results."""
+
+    cache: object = 0
+    fusion_memo: int = DEFAULT_FUSION_MEMO
+
+    def __post_init__(self):
+        cache = self.cache
+        if not isinstance(cache, EpisodeCache) and (isinstance(cache, bool) or not isinstance(cache, int | np.integer)
+                                                    or cache < 0):
+            raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
+        object.__setattr__(self, "fusion_memo", integer(self.fusion_memo, "fusion_memo"))
+
+
+_GROUPS = {"scene": SceneConfig, "detector": DetectorChoice, "agents": AgentConfig, "channel": ChannelConfig,
+           "scoring": ScoringConfig, "rewarding": RewardConfig, "memory": MemoryConfig}
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of one environment, by stage; ``render_mode`` None, "rgb_array" or "human"."""
+
+    scene: SceneConfig = SceneConfig()
+    detector: DetectorChoice = DetectorChoice()
+    agents: AgentConfig = AgentConfig()
+    channel: ChannelConfig = ChannelConfig()
+    scoring: ScoringConfig = ScoringConfig()
+    rewarding: RewardConfig = RewardConfig()
+    memory: MemoryConfig = MemoryConfig()
     render_mode: str | None = None
 
     def __post_init__(self):
         if self.render_mode not in (None, *RENDER_MODES):
             raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {self.render_mode!r}")
-        if not isinstance(self.reward, Reward):
-            raise ValueError(f"reward must be a coopenv.rewards.Reward, got {type(self.reward).__name__}")
+
+    @property
+    def reward(self) -> Reward:
+        return self.rewarding.reward
 
     @classmethod
-    def from_keywords(cls, *, scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds,
-                      detector, device, partners, action_mode, observation, bev_size, budget, shared_channel,
-                      levels, bytes_per_value, conditions, pose_noise, latency, loss, quality,
-                      iou_threshold, score_threshold, cost_weight, drop_penalty, team_reward, reward,
-                      render_mode) -> EnvConfig:
-        """The groups from the environment's flat keywords (``reward`` None: the default :class:`Reward`
-        from ``cost_weight``, ``drop_penalty`` and ``team_reward``)."""
-        agents = AgentConfig(partners, action_mode, observation, bev_size)
-        scoring = ScoringConfig(quality, iou_threshold, score_threshold)
-        scene = SceneConfig(scenario, n_cavs, data_dir, lidar, max_cycles, communication_range, episode_seeds)
-        channel = ChannelConfig(budget_bytes(budget), shared_channel, levels, bytes_per_value,
-                                make_conditions(conditions, pose_noise, latency, loss))
-        if reward is None:
-            reward = Reward(cost_weight, drop_penalty, team_reward)
-        return cls(scene, DetectorChoice(detector, device), agents, channel, scoring, reward, render_mode)
+    def from_keywords(cls, **keywords) -> EnvConfig:
+        """The groups from the environment's flat keywords, each keyword to the group with a field of its name."""
+        unknown = sorted(set(keywords) - set(KEYWORDS))
+        if unknown:
+            raise TypeError(f"unknown keyword{'s' * (len(unknown) > 1)} {', '.join(map(repr, unknown))}; "
+                            f"the environment takes {', '.join(KEYWORDS)}")
+        groups = {name: group(**{f.name: keywords[f.name] for f in fields(group) if f.init and f.name in keywords})
+                  for name, group in _GROUPS.items()}
+        return cls(**groups, render_mode=keywords.get("render_mode"))
+
+
+def _keywords() -> dict[str, inspect.Parameter]:
+    """Every keyword of the environment, with its default and annotation, read off the groups' fields."""
+    out = {}
+    for group in (*_GROUPS.values(), EnvConfig):
+        for f in fields(group):
+            if f.init and not (group is EnvConfig and f.name in _GROUPS):
+                default = f.default if f.default is not MISSING else inspect.Parameter.empty
+                out[f.name] = inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                                                annotation=f.type)
+    return out
+
+
+KEYWORDS: dict[str, inspect.Parameter] = _keywords()

@@ -11,7 +11,7 @@ after ``max_cycles`` frames or at the end of a recording.
                               ``levels`` ascending (default 0.5 %, 2 %, 10 % of the cells), last the full
                               map (L = 6 by default)
                               (MultiBinary(partners) with action_mode="whom": 1 = full map)
-    observation_space(agent)  Box(len(OWN) + partners * len(SLOT)) (see coopenv.observation), or
+    observation_space(agent)  Box(len(EGO) + partners * len(SLOT)) (see coopenv.observation), or
                               Dict(vector=Box, bev=Box(0, 1, (3, S, S))) with observation="dict"
 
 One step is a pipeline, one stage per line of :meth:`CoopPerceptionEnv.step` (the first five of ``_serve``):
@@ -24,8 +24,9 @@ Configuration is by keyword (see :class:`CoopPerceptionEnv`; grouped and checked
 
 from __future__ import annotations
 
-from collections import OrderedDict, deque
-from collections.abc import Hashable, Iterable
+import inspect
+from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,10 +34,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec
 
-from coopenv.backends import DEFAULT_DETECTOR, Delivery, make_backend
-from coopenv.comm import DEFAULT_SPARSE, NOTHING, Allocation, allocate
-from coopenv.conditions import Conditions, FrameDraws, Latency, Loss
-from coopenv.config import RENDER_MODES, EnvConfig
+from coopenv.backends import make_backend
+from coopenv.channel import Channel, Requests, Served
+from coopenv.comm import NOTHING
+from coopenv.config import KEYWORDS, RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
 from coopenv.observation import (
     AGE_CAP,
@@ -48,48 +49,15 @@ from coopenv.observation import (
     set_link_delays,
     with_ages,
 )
-from coopenv.rewards import Outcome, Reward, qualities, step_qualities
+from coopenv.quality import qualities, step_qualities
+from coopenv.rewards import Outcome
+from coopenv.sources.base import EpisodicSource
 from coopenv.sources.registry import open_source
-from perception.head import Detections
-from perception.latency import delayed_frame
-from perception.structures import Request
+from perception.models.head import Detections
+from perception.models.structures import Request
+from perception.utils.validation import integer
 
-__all__ = ["CoopPerceptionEnv", "parallel_env", "env", "DEFAULT_FUSION_MEMO"]
-
-# Receiver visits the fusion memo keeps by default: one request pattern of every receiver of 25 four-CAV episodes
-# of 100 frames, or several of fewer (an entry is a few kB: the key and the fused boxes).
-DEFAULT_FUSION_MEMO = 10_000
-
-
-@dataclass
-class Requests:
-    """Stage 1's output: each live agent's levels per slot, and the requests that ask a partner in a slot for
-    something, flattened (frame indices of receiver and sender, level, bytes)."""
-
-    levels: dict[str, np.ndarray]
-    receivers: np.ndarray
-    senders: np.ndarray
-    asked: np.ndarray
-    costs: np.ndarray
-
-
-@dataclass
-class Served:
-    """Stage 2's output: the channel's allocation, per receiver index ``{sender index: level}`` transmitted
-    within the budget, and under non-ideal conditions what arrived (``deliveries``, None when the channel is
-    ideal and every transmitted message arrives as the partner's current data), each link's latency and the lost
-    messages."""
-
-    allocation: Allocation
-    levels: dict[int, dict[int, int]]
-    deliveries: dict[int, dict[int, Delivery]] | None
-    latency_ms: dict[int, dict[int, float]]
-    lost: dict[int, list[int]]
-    draws: FrameDraws
-
-    def arrived(self, receiver: int) -> Iterable[int]:
-        """The senders whose message reached ``receiver``."""
-        return self.levels[receiver] if self.deliveries is None else self.deliveries[receiver]
+__all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
 
 
 @dataclass
@@ -142,41 +110,29 @@ class CoopPerceptionEnv(ParallelEnv):
     exactly what was fused (frame, receiver, each served sender and level, which under the conditions
     determine every delivery's loss, capture frame and reported pose),
     so that a repeated request costs a lookup (0: off; never used for live traffic); results are the same
-    either way. ``env.fusion_memo.stats()`` counts its hits.
+    either way. ``env.fusion_memo.stats()`` counts its hits. ``source_options``: keywords for the kind of source
+    that serves the scene. Each keyword is a field of one group of :mod:`coopenv.config`, which checks it; an
+    unknown keyword is refused with the list of known ones.
     """
 
     metadata = {"name": "coop_perception_v0", "render_modes": list(RENDER_MODES), "render_fps": 10,
                 "is_parallelizable": True}
 
-    def __init__(self, scenario: str = "intersection", n_cavs: int = 4, partners: int | None = None,
-                 detector=DEFAULT_DETECTOR, budget: str | int = "cv2x-7.2", shared_channel: bool = False,
-                 action_mode: str = "levels", levels: tuple[float, ...] = DEFAULT_SPARSE, bytes_per_value: int = 2,
-                 quality: str = "f1", iou_threshold: float = 0.5, score_threshold: float = 0.5,
-                 conditions: str | Conditions = "v2x-vit", pose_noise: tuple[float, float] | None = None,
-                 latency: bool | Latency | None = None, loss: bool | Loss | None = None,
-                 cost_weight: float = 0.0, drop_penalty: float = 0.1, team_reward: bool = False,
-                 reward: Reward | None = None, observation: str = "flat", bev_size: int = 32,
-                 max_cycles: int = 100, data_dir: str | None = None, communication_range: float = 70.0,
-                 lidar="32", cache: int = 0, episode_seeds: int | None = None, device: str | None = None,
-                 fusion_memo: int = DEFAULT_FUSION_MEMO, render_mode: str | None = None):
-        self.config = config = EnvConfig.from_keywords(
-            scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles,
-            communication_range=communication_range, episode_seeds=episode_seeds, detector=detector, device=device,
-            partners=partners, action_mode=action_mode, observation=observation, bev_size=bev_size, budget=budget,
-            shared_channel=shared_channel, levels=levels, bytes_per_value=bytes_per_value,
-            conditions=conditions, pose_noise=pose_noise, latency=latency, loss=loss, quality=quality,
-            iou_threshold=iou_threshold, score_threshold=score_threshold, cost_weight=cost_weight,
-            drop_penalty=drop_penalty, team_reward=team_reward, reward=reward, render_mode=render_mode)
+    def __init__(self, **config):
+        self.config = config = EnvConfig.from_keywords(**config)
         self.reward = config.reward
-        self.render_mode = render_mode
+        self.render_mode = config.render_mode
         self.max_cycles = config.scene.max_cycles  # PettingZoo's API test sets it
         self.backend = make_backend(config.detector.detector, device=config.detector.device,
                                     bytes_per_value=config.channel.bytes_per_value)
-        scene = config.scene
+        scene, channel = config.scene, config.channel
+        self.channel = Channel(channel.link, channel.levels, channel.conditions, self.backend.payload,
+                               channel.shared_channel)
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
-                                                              max_cycles=scene.max_cycles)
-        others = len(self.possible_agents) - 1
+                                                              max_cycles=scene.max_cycles,
+                                                              options=scene.source_options)
+        partners, others = config.agents.partners, len(self.possible_agents) - 1
         if partners is not None and (isinstance(partners, bool) or not isinstance(partners, int | np.integer)
                                      or not 1 <= partners <= others):
             raise ValueError(f"partners must be an integer from 1 to {others} (the scene has "
@@ -186,22 +142,23 @@ class CoopPerceptionEnv(ParallelEnv):
             raise ValueError(f"partners must be >= 1 (the scene has {len(self.possible_agents)} CAVs)")
         vector = flat_space(self.partners)
         self._observation_space = spaces.Dict({"vector": vector, "bev": bev_space(self.bev_size)}) \
-            if observation == "dict" else vector
-        self._action_space = spaces.MultiBinary(self.partners) if action_mode == "whom" else \
+            if self.observation_mode == "dict" else vector
+        self._action_space = spaces.MultiBinary(self.partners) if self.action_mode == "whom" else \
             spaces.MultiDiscrete([self.levels.count] * self.partners)
-        self._cache = _episode_cache(cache)
-        self.fusion_memo = FusionMemo(fusion_memo)
+        cache = config.memory.cache
+        self._cache = cache if isinstance(cache, EpisodeCache) else EpisodeCache(cache) if cache else None
+        self.fusion_memo = FusionMemo(config.memory.fusion_memo)
         self._episode_key: tuple | None = None
         self._level_names = self.levels.names
         if self._cache is not None:
             s = config.scoring
             self._cache.bind((id(self.backend), s.quality, s.iou_threshold, s.score_threshold, scene.data_dir,
-                              scene.scenario, scene.n_cavs, scene.max_cycles, repr(scene.lidar)))
+                              scene.scenario, scene.n_cavs, scene.max_cycles, repr(scene.lidar),
+                              repr(sorted(scene.source_options.items()))))
         self._source = None
         self._views: OrderedDict[tuple, list[FrameView]] = OrderedDict()  # this env's views of cached episodes
         self._episode: list[FrameView] | None = None
         self._current: FrameView | None = None
-        self._history: deque[FrameView] = deque()  # the recent live frames, the current one last (late deliveries)
         self._rng: np.random.Generator | None = None
         self._seed: int | None = None
         self._t = 0
@@ -228,9 +185,8 @@ class CoopPerceptionEnv(ParallelEnv):
         """Start an episode. ``seed`` picks the traffic (or the recorded episode) and seeds the draws of
         later unseeded resets; None continues them (or draws from the OS at first). With a recording,
         ``options={"episode": name}`` replays that episode."""
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
-            raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
         if seed is not None:
+            seed = integer(seed, "seed (or None)")
             self._rng = np.random.default_rng(int(seed))
         elif self._rng is None:
             self._rng = np.random.default_rng()
@@ -240,6 +196,7 @@ class CoopPerceptionEnv(ParallelEnv):
         if episode is not None and self.config.scene.data_dir is None:
             raise ValueError("options['episode'] names a recorded episode; this scene is live traffic")
         self._t = 0
+        self.channel.start(self._seed)
         if self._cache is not None:
             key = (self._seed, episode)
             preps = self._cache.get(key, lambda: self._roll_episode(episode))
@@ -249,11 +206,12 @@ class CoopPerceptionEnv(ParallelEnv):
                     self._views.popitem(last=False)
             self._episode = self._views[key]
             self._episode_key = key
+            self.channel.hold(self._episode)
         else:
             self._episode = None
             self._episode_key = None
             self._current = self._view(self._prepare(self._first_frame(episode), 0), 0)
-            self._history = deque([self._current], maxlen=self.config.channel.conditions.history + 1)
+            self.channel.advance(self._current)
         view = self._now()
         self.agents = list(view.ids)
         self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
@@ -298,7 +256,7 @@ class CoopPerceptionEnv(ParallelEnv):
         """Stages 1-5 on the current frame, shared by :meth:`step` and :meth:`preview`: nothing here changes
         what the environment remembers (the fusion memo, which changes no result, aside)."""
         requests = self._requests(view, actions)
-        served = self._channel(view, requests)
+        served = self.channel.serve(view, requests, [view.index[a] for a in self.agents])
         fused = self._fuse(view, served)
         quality = self._quality(view, fused)
         rewards, terms = self.reward(self._outcome(view, served, quality))
@@ -306,61 +264,22 @@ class CoopPerceptionEnv(ParallelEnv):
 
     def _requests(self, view: FrameView, actions: dict) -> Requests:
         """Requests: every live agent's action as levels per slot, and the requests to partners in a slot."""
-        levels = {agent: self._levels(agent, actions) for agent in self.agents}
+        per_slot = {agent: self._checked_action(agent, actions) for agent in self.agents}
         live = np.array([view.index[a] for a in self.agents], dtype=np.int64)
-        asked = np.stack([levels[a] for a in self.agents]).reshape(len(live), self.partners)
+        asked = np.stack([per_slot[a] for a in self.agents]).reshape(len(live), self.partners)
         slots = view.slots[live]
         wanted = (asked != NOTHING) & (slots >= 0)  # row-major: agent order, then slot order
         receivers = np.broadcast_to(live[:, None], wanted.shape)[wanted]
         senders, asked = slots[wanted], asked[wanted]
-        return Requests(levels, receivers, senders, asked, view.costs[senders, asked].astype(np.int64))
-
-    def _channel(self, view: FrameView, requests: Requests) -> Served:
-        """Channel: serve requests cheapest first within the budget (handshakes first); then, under the
-        conditions, lose some messages and deliver the others late, at the poses their senders reported."""
-        channel = self.config.channel
-        allocation = allocate(requests.receivers, requests.costs, view.handshake_in, channel.budget,
-                              channel.shared_channel)
-        levels: dict[int, dict[int, int]] = {view.index[a]: {} for a in self.agents}
-        served = allocation.served
-        for r, k, level in zip(requests.receivers[served].tolist(), requests.senders[served].tolist(),
-                               requests.asked[served].tolist(), strict=True):
-            levels[r][k] = level
-        conditions = channel.conditions
-        latency = {r: dict.fromkeys(got, 0.0) for r, got in levels.items()}
-        lost: dict[int, list[int]] = {r: [] for r in levels}
-        draws = self._draws(view, self._t)
-        if conditions.ideal:
-            return Served(allocation, levels, None, latency, lost, draws)
-        deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in levels}
-        links = [(r, k, level) for r, got in levels.items() for k, level in got.items()]
-        known = view.links
-        missing = [link for link in links if link not in known]
-        if missing:
-            r_, k_, level_ = (np.array(column, dtype=np.int64) for column in zip(*missing, strict=True))
-            # Every new link's latency at once (elementwise sums and products: the same numbers one at a time).
-            ms = conditions.latency_ms(draws.jitter[r_, k_], view.costs[k_, level_], channel.link_rate).tolist()
-            for (r, k, level), link_ms in zip(missing, ms, strict=True):
-                if conditions.loss is not None and conditions.lost(draws.luck[r, k],
-                                                                   np.linalg.norm(view.relative[r, k, :2, 3])):
-                    known[r, k, level] = None
-                else:
-                    known[r, k, level] = (link_ms, self._delivery(view, k, level, link_ms))
-        for r, k, level in links:
-            outcome = known[r, k, level]
-            if outcome is None:
-                lost[r].append(k)
-            else:
-                latency[r][k], deliveries[r][k] = outcome
-        return Served(allocation, levels, deliveries, latency, lost, draws)
+        return Requests(per_slot, receivers, senders, asked, view.costs[senders, asked].astype(np.int64))
 
     def _fuse(self, view: FrameView, served: Served) -> Fused:
         """Fusion: each live receiver's detections with what reached it (its own where nothing did, scored
         already: its ego-only quality); the receivers that got something are fused in one batch, those the
         fusion memo holds (pre-rolled episodes) looked up instead."""
         live = [view.index[a] for a in self.agents]
-        detections = [view.solo[i] for i in live]
-        quality = view.alone[live].astype(np.float64)
+        detections = [view.ego_detections[i] for i in live]
+        quality = view.ego_quality[live].astype(np.float64)
         got = [j for j, i in enumerate(live) if served.arrived(i)]
         pending: list[tuple[Hashable, list[int]]] = []
         todo = got
@@ -388,8 +307,8 @@ class CoopPerceptionEnv(ParallelEnv):
         if served.deliveries is None:
             levels = self.levels
             return self.backend.detect(view.state, [
-                Request(i, {k: levels.kind(level) for k, level in served.levels[i].items()},
-                        fractions={k: levels.fraction(level) for k, level in served.levels[i].items()
+                Request(i, {k: levels.kind(level) for k, level in served.transmitted[i].items()},
+                        fractions={k: levels.fraction(level) for k, level in served.transmitted[i].items()
                                    if levels.kind(level) == "sparse"})
                 for i in receivers])
         return self.backend.detect_delivered(view.state, receivers,
@@ -402,7 +321,7 @@ class CoopPerceptionEnv(ParallelEnv):
         their latency, the frame their data were captured in and the pose reported with it are pure functions
         of the episode, the frame, the link and the level (the draws are seeded by them, the whole episode is
         held), so the key needs no capture frame or pose."""
-        return tuple(served.levels[receiver].items())
+        return tuple(served.transmitted[receiver].items())
 
     def _quality(self, view: FrameView, fused: Fused) -> np.ndarray:
         """Quality: each live receiver's detections against its ground truth (those not known yet scored in
@@ -421,7 +340,7 @@ class CoopPerceptionEnv(ParallelEnv):
     def _outcome(self, view: FrameView, served: Served, quality: np.ndarray) -> Outcome:
         """What the reward reads, per live receiver."""
         live = [view.index[a] for a in self.agents]
-        return Outcome(quality, view.alone[live], served.allocation.bytes[live], self.budget,
+        return Outcome(quality, view.ego_quality[live], served.allocation.bytes[live], self.budget,
                        served.allocation.dropped[live])
 
     def _infos(self, view: FrameView, requests: Requests, served: Served, detections: list[Detections],
@@ -432,21 +351,21 @@ class CoopPerceptionEnv(ParallelEnv):
         errors = served.draws.pose_errors.tolist()
         names, ids, budget = self._level_names, view.ids, self.budget
         taken, costs = allocation.bytes.tolist(), view.costs.tolist()
-        quality, alone, handshake = quality.tolist(), view.alone.tolist(), view.handshake_in.tolist()
+        quality, ego_quality, handshake = quality.tolist(), view.ego_quality.tolist(), view.handshake_in.tolist()
         terms = {name: np.asarray(term, dtype=np.float64).tolist() for name, term in terms.items()}
         infos = {}
         for j, agent in enumerate(self.agents):
             i = view.index[agent]
-            got = served.levels[i]
+            got = served.transmitted[i]
             slots = view.slots[i].tolist()
-            requested = {ids[k]: names[level] for k, level in zip(slots, requests.levels[agent].tolist(), strict=True)
+            requested = {ids[k]: names[level] for k, level in zip(slots, requests.per_slot[agent].tolist(), strict=True)
                          if level != NOTHING and k >= 0}
             served_names = {ids[k]: names[level] for k, level in got.items()}
             lost = served.lost[i]
             gt_boxes, gt_labels = view.ground_truth[i]
             detections_j = detections[j]
             infos[agent] = {
-                "frame": self._t, "quality": quality[j], "quality_alone": alone[i],
+                "frame": self._t, "quality": quality[j], "quality_ego": ego_quality[i],
                 "bytes": taken[i], "budget": budget, "requested": requested,
                 "served": served_names,
                 "link_bytes": {ids[k]: costs[k][level] for k, level in got.items()},
@@ -472,7 +391,7 @@ class CoopPerceptionEnv(ParallelEnv):
                 if k >= 0 and k in arrived:
                     ages[slot] = 0
         live = [view.index[a] for a in self.agents]
-        kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.levels.items()}
+        kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.transmitted.items()}
         self._last = {"kinds": kinds, "detections": dict(zip(live, detections, strict=True)),
                       "bytes": served.allocation.bytes}
 
@@ -485,7 +404,7 @@ class CoopPerceptionEnv(ParallelEnv):
             self._t += 1
             if self._episode is None:
                 self._current = self._view(self._prepare(self._source.step(), self._t), self._t)
-                self._history.append(self._current)
+            self.channel.advance(self._current if self._episode is None else None)
             next_view = self._now()
         terminations = {a: bool(next_view is not None and a not in next_view.index) for a in before}
         truncations = {a: truncated for a in before}
@@ -522,39 +441,8 @@ class CoopPerceptionEnv(ParallelEnv):
             close(self._renderer)
             self._renderer = None
 
-    # ------------------------------------------------------------------------------------ conditions
-    def _draws(self, view: FrameView, t: int) -> FrameDraws:
-        """The conditions' draws of frame ``t`` of this episode (a pure function of the seed and ``t``), kept
-        with the frame's view."""
-        if view.draws is None:
-            view.draws = self.config.channel.conditions.draw(self._seed, t, len(view.ids))
-        return view.draws
-
-    def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
-        """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at
-        least that long before this one (within the history kept), at the pose it reported then."""
-        cav_id = view.ids[sender]
-        oldest = 0 if self._episode is not None else self._t - len(self._history) + 1  # the oldest frame held
-        first = max(self._t - self.config.channel.conditions.history, oldest, 0)
-        t = delayed_frame(lambda f: self._past(f).frame.timestamp, first, self._t, latency_ms / 1000.0,
-                          lambda f: cav_id in self._past(f).index)
-        past = self._past(t)
-        index = past.index[cav_id]
-        if past.reported is None:  # one report per sender and frame, whoever receives it
-            past.reported = self._draws(past, t).reported_poses(np.stack([past.frame.cavs[i].pose for i in past.ids]))
-        pose = past.reported[index]
-        kind = self.levels.kind(level)
-        return Delivery(kind, past.state, index, pose, self.levels.fraction(level) if kind == "sparse" else None)
-
-    def _past(self, t: int) -> FrameView | None:
-        """Frame ``t`` of this episode, if still held (all of a cached episode; the recent ones live)."""
-        if self._episode is not None:
-            return self._episode[t]
-        back = self._t - t
-        return self._history[-1 - back] if back < len(self._history) else None
-
     # ------------------------------------------------------------------------------------ internals
-    def _levels(self, agent: str, actions: dict) -> np.ndarray:
+    def _checked_action(self, agent: str, actions: dict) -> np.ndarray:
         """The agent's action as request levels per slot, checked against its action space."""
         if agent not in actions:
             raise ValueError(f"no action for live agent {agent!r}; got actions for {sorted(actions)}")
@@ -580,24 +468,21 @@ class CoopPerceptionEnv(ParallelEnv):
     def _prepare(self, frame, t: int) -> FramePrep:
         """The per-frame work, done once: the backend's encoding and own detections, the ground truth and
         the ego-only quality."""
-        state, solo = self.backend.prepare(frame, key=self._seed * 100003 + t)
+        state, ego_detections = self.backend.prepare(frame, key=self._seed * 100003 + t)
         x0, y0, x1, y1 = self.backend.extent
         ground_truth = [(boxes, classes) for boxes, classes, _ in frame.ground_truths((x0, x1), (y0, y1))]
         scoring = self.config.scoring
-        alone = qualities(solo, ground_truth, scoring.quality, scoring.iou_threshold, scoring.score_threshold)
-        return FramePrep(frame, state, solo, ground_truth, alone)
+        ego_quality = qualities(ego_detections, ground_truth, scoring.quality, scoring.iou_threshold,
+                                scoring.score_threshold)
+        return FramePrep(frame, state, ego_detections, ground_truth, ego_quality)
 
     def _view(self, prep: FramePrep, t: int) -> FrameView:
         """Prepared frame ``t`` as this environment sees it (costs against its budget, its slots, and each
         link's delay this frame as the partner's handshake measured it)."""
-        view = build_view(prep.frame, prep.state, prep.solo, prep.ground_truth, prep.alone, self.backend.payload,
-                          self.levels, self.budget, self.partners, self.config.scene.communication_range,
-                          self.backend.extent)
-        channel = self.config.channel
-        if channel.conditions.latency is not None:
-            handshakes = self.backend.payload.handshake(np.array([len(d) for d in view.solo]))
-            delay = channel.conditions.latency_ms(self._draws(view, t).jitter, handshakes[None, :], channel.link_rate)
-            set_link_delays(view, delay)
+        view = build_view(prep.frame, prep.state, prep.ego_detections, prep.ground_truth, prep.ego_quality,
+                          self.backend.payload, self.levels, self.budget, self.partners,
+                          self.config.scene.communication_range, self.backend.extent)
+        set_link_delays(view, self.channel.link_delays(view, t))
         return view
 
     def _now(self) -> FrameView:
@@ -616,7 +501,7 @@ class CoopPerceptionEnv(ParallelEnv):
 
     def _first_frame(self, episode: str | None):
         source = self._live_source()
-        if self.config.scene.data_dir is not None:
+        if isinstance(source, EpisodicSource):
             return source.reset(self._seed, episode=episode)
         return source.reset(self._seed)
 
@@ -637,13 +522,9 @@ def _read_only(detections: Detections) -> Detections:
     return detections
 
 
-def _episode_cache(cache) -> EpisodeCache | None:
-    """``cache=``: a number of episodes (0: none) or a shared :class:`EpisodeCache`."""
-    if isinstance(cache, EpisodeCache):
-        return cache
-    if isinstance(cache, int | np.integer) and not isinstance(cache, bool) and cache >= 0:
-        return EpisodeCache(int(cache)) if cache else None
-    raise ValueError(f"cache must be a number of episodes or an EpisodeCache, got {cache!r}")
+# The keywords as the signature shows them (help(), IDEs), read off the config groups' fields.
+CoopPerceptionEnv.__init__.__signature__ = inspect.Signature(
+    [inspect.Parameter("self", inspect.Parameter.POSITIONAL_OR_KEYWORD), *KEYWORDS.values()])
 
 
 def parallel_env(**config) -> CoopPerceptionEnv:
@@ -662,7 +543,7 @@ class _ActionsCheckedAtOnce(BaseWrapper):
     def step(self, action) -> None:
         agent = self.env.agent_selection
         if action is not None and agent in self._parallel.agents:
-            self._parallel._levels(agent, {agent: action})
+            self._parallel._checked_action(agent, {agent: action})
         self.env.step(action)
 
 

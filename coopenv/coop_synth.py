@@ -1,8 +1,9 @@
 """coop-synth: the cooperative-perception benchmark this project generates, ``coopenv coop-synth --out DIR``.
 
 Every split is a set of ``coopenv export`` runs from fixed seeds (listed in :data:`SPLITS`), written to
-``DIR/<split>/<scenario>/`` as OPV2V folders with their manifests; ``perception.samples.open_frames(DIR/<split>)``
-reads a split as one sequence. Re-running the command resumes (finished episodes are skipped).
+``DIR/<split>/<scenario>/`` as OPV2V folders with their manifests;
+``perception.datasets.samples.open_frames(DIR/<split>)`` reads a split as one sequence. Re-running the command
+resumes (finished episodes are skipped).
 
 - ``train``, ``validate``, ``test``: intersections (buildings and street furniture at the corners,
   pedestrians on the sidewalks and crosswalks, denser traffic than highway-env's default) and highways

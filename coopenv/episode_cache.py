@@ -21,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.head import Detections
-from perception.scene import Frame
+from perception.datasets.scene import Frame
+from perception.models.head import Detections
+from perception.utils.validation import integer
 
 __all__ = ["FramePrep", "EpisodeCache", "FusionMemo"]
 
@@ -34,9 +35,9 @@ class FramePrep:
 
     frame: Frame
     state: object
-    solo: list[Detections]
+    ego_detections: list[Detections]
     ground_truth: list[tuple[np.ndarray, np.ndarray]]
-    alone: np.ndarray
+    ego_quality: np.ndarray
 
 
 class EpisodeCache:
@@ -44,9 +45,7 @@ class EpisodeCache:
     detector and scoring they were computed with; a cache refuses to serve another)."""
 
     def __init__(self, capacity: int):
-        if not isinstance(capacity, int | np.integer) or capacity < 1:
-            raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
-        self.capacity = int(capacity)
+        self.capacity = integer(capacity, "capacity", 1)
         self._episodes: OrderedDict[Hashable, list[FramePrep]] = OrderedDict()
         self.owner: Hashable | None = None
 
@@ -81,9 +80,7 @@ class FusionMemo:
     pre-rolled frame) to what fusing gave. Counts its ``hits`` and ``misses``; ``capacity`` 0 keeps nothing."""
 
     def __init__(self, capacity: int):
-        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) or capacity < 0:
-            raise ValueError(f"fusion_memo must be a non-negative number of entries, got {capacity!r}")
-        self.capacity = int(capacity)
+        self.capacity = integer(capacity, "fusion_memo")
         self._entries: OrderedDict[Hashable, object] = OrderedDict()
         self.hits = 0
         self.misses = 0

@@ -27,7 +27,6 @@ import itertools
 import json
 import os
 import platform
-import re
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping
@@ -39,24 +38,30 @@ from tqdm import tqdm
 
 from coopenv.cluster import ray_session, require_ray
 from coopenv.sources.base import FrameSource
-from perception.datasets.common import DatasetError, inside_root
 from perception.datasets.opv2v import ENCODINGS, TICKS_PER_SECOND, frame_written, write_frame
-from perception.io import atomic_write, remove_temporaries
-from perception.scene import Frame
+from perception.datasets.recordings import EPISODE_NAME, MANIFEST, read_manifest
+from perception.datasets.scene import Frame
+from perception.utils.io import atomic_write, remove_temporaries
+from perception.utils.validation import integer
 
-__all__ = ["MANIFEST", "RAY_TASKS", "ExportError", "export", "export_scenes", "read_manifest", "object_speeds",
-           "episode_name"]
+__all__ = ["RAY_TASKS", "ExportError", "export", "export_scenes", "object_speeds", "episode_name"]
 
-MANIFEST = "manifest.json"
 FORMAT = "opv2v"
 _PACKAGES = ("coopenv", "numpy", "torch", "gymnasium", "highway-env", "embreex", "pypcd4", "h5py", "pyyaml", "tqdm")
 _SETTINGS = ("format", "scenario", "frames_per_episode", "seed", "encoding", "preset")
-_EPISODE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 RAY_TASKS = "exporting episodes as Ray tasks (--ray)"  # what needs Ray, as its error names it
 
 
 class ExportError(ValueError):
     """The export's arguments are invalid or conflict with what the output folder already holds."""
+
+
+def _integer(value, name: str, minimum: int) -> int:
+    """:func:`perception.utils.validation.integer`, its error an :class:`ExportError`."""
+    try:
+        return integer(value, name, minimum)
+    except ValueError as error:
+        raise ExportError(str(error)) from None
 
 
 def episode_name(scenario: str, seed: int) -> str:
@@ -73,29 +78,6 @@ def package_versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             versions[package] = None
     return versions
-
-
-def read_manifest(root: str | os.PathLike) -> dict:
-    """The manifest of an export under ``root``, checked: a mapping with an ``episodes`` list whose names
-    are plain folder names inside ``root`` (a name read from a file never leads outside the dataset)."""
-    path = Path(root) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DatasetError(f"missing export manifest {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise DatasetError(f"{path}: unreadable manifest ({error})") from error
-    episodes = manifest.get("episodes") if isinstance(manifest, dict) else None
-    if not isinstance(episodes, list) or not all(isinstance(e, dict) for e in episodes):
-        raise DatasetError(f"{path}: a manifest must be a mapping with a list of episodes")
-    for episode in episodes:
-        name = episode.get("name")
-        if not isinstance(name, str) or not _EPISODE_NAME.fullmatch(name) or name in (".", ".."):
-            raise DatasetError(f"{path}: episode name {name!r} is not a plain folder name")
-        inside_root(Path(root) / name, root)
-        if not isinstance(episode.get("complete"), bool) or not isinstance(episode.get("seed"), int):
-            raise DatasetError(f"{path}: episode {name!r} needs a boolean 'complete' and an integer 'seed'")
-    return manifest
 
 
 def object_speeds(frame: Frame, before: Frame | None, after: Frame | None) -> dict[int, float]:
@@ -133,13 +115,11 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
     episode) under ``out``; returns the manifest. ``preset`` (JSON-able) records how the source was built.
     ``ray``: the episodes as Ray tasks, on the cluster at ``address`` (None: this machine); ``make_source``
     must then pickle (cloudpickle takes closures)."""
-    if episodes < 1 or frames < 1:
-        raise ExportError(f"episodes and frames must be at least 1, got {episodes} and {frames}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ExportError(f"seed must be an integer >= 0, got {seed!r}")
+    episodes, frames, seed = (_integer(episodes, "episodes", 1), _integer(frames, "frames", 1),
+                              _integer(seed, "seed", 0))
     if encoding not in ENCODINGS:
         raise ExportError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
-    if not _EPISODE_NAME.fullmatch(scenario):
+    if not isinstance(scenario, str) or not EPISODE_NAME.fullmatch(scenario):
         raise ExportError(f"scenario {scenario!r} must be a plain name (letters, digits, _ . -)")
     if address is not None and not ray:
         raise ExportError(f"address {address!r} is the Ray cluster of ray=True; set ray=True or leave it out")
@@ -229,11 +209,11 @@ def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", epi
 
     if scenario not in SCENARIOS:
         raise ExportError(f"scenario must be one of {', '.join(sorted(SCENARIOS))}, got {scenario!r}")
-    for name, value, low in (("episodes", episodes, 1), ("frames", frames, 1), ("cavs", cavs, 1),
-                             ("frame_rate", frame_rate, 1), ("substeps", substeps, 1), ("seed", seed, 0),
-                             ("pedestrians", 0 if pedestrians is None else pedestrians, 0)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ExportError(f"{name} must be an integer >= {low}, got {value!r}")
+    episodes, frames, cavs = _integer(episodes, "episodes", 1), _integer(frames, "frames", 1), _integer(cavs, "cavs", 1)
+    frame_rate, substeps = _integer(frame_rate, "frame_rate", 1), _integer(substeps, "substeps", 1)
+    seed = _integer(seed, "seed", 0)
+    if pedestrians is not None:
+        pedestrians = _integer(pedestrians, "pedestrians", 0)
     if TICKS_PER_SECOND % frame_rate:
         rates = ", ".join(str(rate) for rate in range(1, TICKS_PER_SECOND + 1) if TICKS_PER_SECOND % rate == 0)
         raise ExportError(f"frame_rate must divide {TICKS_PER_SECOND} (one of {rates}): OPV2V file names are "
@@ -269,7 +249,7 @@ def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", epi
 
 def _resume(out: Path, settings: dict) -> dict:
     """The manifest to continue: the existing one if its settings match, a new one if there is none."""
-    if not (out / MANIFEST).exists():
+    if not os.path.lexists(out / MANIFEST):
         if out.exists() and any(out.iterdir()):
             raise ExportError(f"{out} is not empty and holds no {MANIFEST}; choose an empty or new folder")
         return {**settings, "versions": package_versions(), "episodes": []}

@@ -23,8 +23,8 @@ import numpy as np
 from embreex import rtcore, rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
-from perception._validate import as_float_array
-from perception.geometry import as_pose, pose_matrix
+from perception.utils.geometry import as_pose, pose_matrix
+from perception.utils.validation import as_float_array, integer
 
 __all__ = ["LidarSimulator", "LidarScan", "PRESETS", "box_triangles"]
 
@@ -92,12 +92,6 @@ def _fraction(value, name: str) -> float:
     return number
 
 
-def _count(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
 class LidarSimulator:
     """A rotating multi-beam LiDAR. ``channels`` beams evenly spaced over ``vertical_fov`` (degrees,
     lowest, highest), ``azimuth_steps`` headings per sweep, returns up to ``max_range`` metres, mounted
@@ -108,8 +102,8 @@ class LidarSimulator:
                  max_range: float = 120.0, mount_height: float = 1.9, range_noise: float = 0.02,
                  dropout: float = 0.0, attenuation: float = 0.004, ground_reflectivity: float = 0.3,
                  box_reflectivity: float = 0.6, seed: int | None = 0):
-        self.channels = _count(channels, "channels")
-        self.azimuth_steps = _count(azimuth_steps, "azimuth_steps")
+        self.channels = integer(channels, "channels", 1)
+        self.azimuth_steps = integer(azimuth_steps, "azimuth_steps", 1)
         try:
             low, high = (float(v) for v in vertical_fov)
         except (TypeError, ValueError) as error:

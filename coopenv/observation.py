@@ -1,7 +1,7 @@
 """What each agent sees before it requests: its own state and detections, and per partner slot (nearest
 first) the partner's handshake -- computed once per frame in a :class:`FrameView` shared by all agents.
 
-Flat observation (``OWN`` then ``SLOT`` x K, float32):
+Flat observation (``EGO`` then ``SLOT`` x K, float32):
 
     own:  speed / 30 m/s, log(1 + points) / log(1 + 1e5), boxes / 50, mean score, max score,
           handshake bytes / budget
@@ -28,15 +28,14 @@ import numpy as np
 from gymnasium import spaces
 
 from coopenv.comm import FRAME_RATE, MAX_LEVELS, MessageLevels, PayloadSizes
-from coopenv.conditions import FrameDraws
-from perception.geometry import invert_pose
-from perception.head import Detections
-from perception.scene import Frame
+from perception.datasets.scene import Frame
+from perception.models.head import Detections
+from perception.utils.geometry import invert_pose
 
-__all__ = ["OWN", "SLOT", "COSTS", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space",
+__all__ = ["EGO", "SLOT", "COSTS", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space",
            "bev_space", "slot_features", "set_link_delays"]
 
-OWN = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
+EGO = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
 SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
         "age", "latency", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
 COSTS = slice(SLOT.index("cost_1"), len(SLOT))  # the per-level costs of a slot, level 1 first
@@ -44,8 +43,8 @@ AGE_CAP = 10
 _POINTS_SCALE = np.log1p(1e5)
 _COST_CAP = 10.0
 _NEW_BOX_RADIUS = 2.0
-_AGE_COLUMN = len(OWN) + SLOT.index("age")
-_LATENCY_COLUMN = len(OWN) + SLOT.index("latency")
+_AGE_COLUMN = len(EGO) + SLOT.index("age")
+_LATENCY_COLUMN = len(EGO) + SLOT.index("latency")
 _FRAME_MS = 1000.0 / FRAME_RATE  # the latency feature's unit: one frame
 _LATENCY_CAP = 2.0
 
@@ -73,33 +72,29 @@ class FrameView:
     frame: Frame
     ids: list[str]
     state: object
-    solo: list[Detections]
+    ego_detections: list[Detections]
     ground_truth: list[tuple[np.ndarray, np.ndarray]]
-    alone: np.ndarray  # (n,) ego-only quality
+    ego_quality: np.ndarray  # (n,) each vehicle's quality with its own detections alone
     costs: np.ndarray  # (n, levels) bytes per level of each vehicle as a sender
     handshake_in: np.ndarray  # (n,) handshake bytes each takes in from its partners in range
     slots: np.ndarray  # (n, K) partner index per slot, -1 where empty
-    static: np.ndarray  # (n, len(OWN) + K len(SLOT)) observation without the ages
+    static: np.ndarray  # (n, len(EGO) + K len(SLOT)) observation without the ages
     relative: np.ndarray  # (n, n, 4, 4) receiver_from_sender
     index: dict[str, int] = field(init=False)  # each CAV id's index (built once, read every stage)
     valid: np.ndarray = field(init=False)  # (n, K) which slots hold a partner
-    reported: np.ndarray | None = field(init=False, repr=False)  # (n, 4, 4) the poses the senders report (lazy)
-    draws: FrameDraws | None = field(init=False, repr=False)  # the channel conditions' draws of the frame (lazy)
-    # Each link's outcome under the channel's conditions, by (receiver, sender, level): None if lost, else its
-    # latency (ms) and the delivery (lazy; a pure function of the frame).
-    links: dict[tuple[int, int, int], tuple | None] = field(init=False, repr=False)
+    # The channel's record of the frame (coopenv.channel.FrameLinks: its draws, reported poses, each link's outcome),
+    # made on first use and kept with the view.
+    links: object | None = field(init=False, repr=False)
 
     def __post_init__(self):
         self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
         self.valid = self.slots >= 0
-        self.reported = None
-        self.draws = None
-        self.links = {}
+        self.links = None
 
 
-def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth: list, alone: np.ndarray,
-               payload: PayloadSizes, levels: MessageLevels, budget: int, partners: int, communication_range: float,
-               extent: tuple[float, float, float, float]) -> FrameView:
+def build_view(frame: Frame, state: object, ego_detections: list[Detections], ground_truth: list,
+               ego_quality: np.ndarray, payload: PayloadSizes, levels: MessageLevels, budget: int, partners: int,
+               communication_range: float, extent: tuple[float, float, float, float]) -> FrameView:
     """Everything about a frame that does not depend on the agents' actions."""
     ids = list(frame.cavs)
     n = len(ids)
@@ -107,7 +102,7 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
     relative = invert_pose(poses)[:, None] @ poses[None, :]
     offset = relative[:, :, :2, 3]  # (n, n, 2) sender position in the receiver's frame
     distance = np.linalg.norm(offset, axis=-1)
-    n_boxes = np.array([len(d) for d in solo])
+    n_boxes = np.array([len(d) for d in ego_detections])
     costs = levels.cost(payload, n_boxes)
     in_range = (distance <= communication_range) & ~np.eye(n, dtype=bool)
     handshake_in = (in_range * payload.handshake(n_boxes)[None, :]).sum(axis=1)
@@ -120,14 +115,14 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
 
     points = np.array([len(frame.cavs[i].points) for i in ids], dtype=float)
     speed = np.array([frame.cavs[i].speed for i in ids], dtype=float)
-    mean_score = np.array([d.scores.mean() if len(d) else 0.0 for d in solo])
-    max_score = np.array([d.scores.max() if len(d) else 0.0 for d in solo])
+    mean_score = np.array([d.scores.mean() if len(d) else 0.0 for d in ego_detections])
+    max_score = np.array([d.scores.max() if len(d) else 0.0 for d in ego_detections])
     room = np.maximum(budget - handshake_in, 1)
     own = np.stack([np.clip(speed / 30.0, 0, 2), np.log1p(points) / _POINTS_SCALE, np.clip(n_boxes / 50.0, 0, 1),
                     mean_score, max_score, np.clip(handshake_in / budget, 0, _COST_CAP)], axis=1)
 
-    static = np.zeros((n, len(OWN) + partners * len(SLOT)), dtype=np.float32)
-    static[:, :len(OWN)] = own
+    static = np.zeros((n, len(EGO) + partners * len(SLOT)), dtype=np.float32)
+    static[:, :len(EGO)] = own
     for i in range(n):
         for s, k in enumerate(slots[i]):
             if k < 0:
@@ -137,11 +132,13 @@ def build_view(frame: Frame, state: object, solo: list[Detections], ground_truth
             level_costs[:levels.count - 1] = np.clip(costs[k, 1:] / room[i], 0, _COST_CAP)
             row = [1.0, *np.clip(offset[i, k] / communication_range, -1, 1), np.cos(yaw), np.sin(yaw),
                    min(distance[i, k] / communication_range, 1.0), np.log1p(points[k]) / _POINTS_SCALE,
-                   min(n_boxes[k] / 50.0, 1.0), mean_score[k], _novelty(solo[i], solo[k], relative[i, k], extent),
+                   min(n_boxes[k] / 50.0, 1.0), mean_score[k],
+                   _novelty(ego_detections[i], ego_detections[k], relative[i, k], extent),
                    1.0, 0.0, *level_costs]
-            start = len(OWN) + s * len(SLOT)
+            start = len(EGO) + s * len(SLOT)
             static[i, start:start + len(SLOT)] = row
-    return FrameView(frame, ids, state, solo, ground_truth, alone, costs, handshake_in, slots, static, relative)
+    return FrameView(frame, ids, state, ego_detections, ground_truth, ego_quality, costs, handshake_in, slots, static,
+                     relative)
 
 
 def _novelty(own: Detections, theirs: Detections, receiver_from_sender: np.ndarray,
@@ -162,10 +159,10 @@ def _novelty(own: Detections, theirs: Detections, receiver_from_sender: np.ndarr
 def slot_features(observation) -> np.ndarray:
     """(K, len(SLOT)) per-slot features of a flat observation (or of a Dict observation's ``vector``)."""
     vector = np.asarray(observation["vector"] if isinstance(observation, dict) else observation)
-    partners, extra = divmod(vector.shape[-1] - len(OWN), len(SLOT))
+    partners, extra = divmod(vector.shape[-1] - len(EGO), len(SLOT))
     if extra or partners < 1:
-        raise ValueError(f"observation of length {vector.shape[-1]} is not {len(OWN)} + K x {len(SLOT)} features")
-    return vector[..., len(OWN):].reshape(*vector.shape[:-1], partners, len(SLOT))
+        raise ValueError(f"observation of length {vector.shape[-1]} is not {len(EGO)} + K x {len(SLOT)} features")
+    return vector[..., len(EGO):].reshape(*vector.shape[:-1], partners, len(SLOT))
 
 
 def set_link_delays(view: FrameView, delay_ms: np.ndarray) -> None:
@@ -196,11 +193,11 @@ def bev_raster(view: FrameView, agent: int, size: int, extent: tuple[float, floa
         ok = (col >= 0) & (col < size) & (row >= 0) & (row < size)
         return row[ok], col[ok], ok
 
-    own = view.solo[agent]
+    own = view.ego_detections[agent]
     row, col, ok = cells(own.boxes[:, :2])
     np.maximum.at(raster[0], (row, col), own.scores[ok].astype(np.float32))
     for k in view.slots[agent][view.slots[agent] >= 0]:
-        theirs = view.solo[k]
+        theirs = view.ego_detections[k]
         moved = theirs.boxes[:, :2] @ view.relative[agent, k, :2, :2].T + view.relative[agent, k, :2, 3]
         row, col, _ = cells(moved)
         raster[1, row, col] = 1.0

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from perception.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted
-from perception.head import Detections
-from perception.scene import Frame
-from perception.structures import Request
+from perception.datasets.scene import Frame
+from perception.models.head import Detections
+from perception.models.structures import Request
+from perception.utils.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted
 
 __all__ = ["OracleDetector", "OracleFrame"]
 
@@ -50,7 +50,7 @@ class OracleFrame:
     points: np.ndarray
     classes: np.ndarray
     noise: np.ndarray  # (n, M, 4) standard normal draws: x, y, yaw, log-size
-    solo_found: np.ndarray  # (n, M) bool
+    ego_found: np.ndarray  # (n, M) bool
     false_alarms: list[Detections]
     relative: np.ndarray
     poses: np.ndarray
@@ -125,23 +125,23 @@ class OracleDetector:
         settings = self.extent, self.cell_area, self.cells, self.position_noise, self.yaw_noise, self.size_noise
         return _SETTINGS.setdefault(settings, len(_SETTINGS))
 
-    def _solo(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
+    def _ego(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
         """A vehicle's own detections in its frame and their objects (-1 - k for its k-th false alarm)."""
-        key = ("solo", self._signature(), vehicle)
+        key = ("ego", self._signature(), vehicle)
         kept = evidence.kept.get(key)
         if kept is None:
             kept = evidence.kept[key] = _frozen(self._own(evidence, vehicle))
         return kept
 
     def _own(self, evidence: OracleFrame, vehicle: int) -> tuple[Detections, np.ndarray]:
-        found, index = self._found(evidence, vehicle, evidence.points[vehicle], evidence.solo_found[vehicle])
+        found, index = self._found(evidence, vehicle, evidence.points[vehicle], evidence.ego_found[vehicle])
         alarm = evidence.false_alarms[vehicle]
         return _concat([found, alarm]), np.concatenate([index, -1 - np.arange(len(alarm))])
 
-    def solo(self, evidence: OracleFrame) -> list[Detections]:
+    def ego_detections(self, evidence: OracleFrame) -> list[Detections]:
         """Each vehicle's own detections, in its own frame (arrays of their own, apart from what is kept, which
         this fills for the partners' boxes later)."""
-        kept = [self._solo(evidence, k)[0] for k in range(len(evidence.boxes))]
+        kept = [self._ego(evidence, k)[0] for k in range(len(evidence.boxes))]
         return [Detections(d.boxes.copy(), d.scores.copy(), d.labels.copy()) for d in kept]
 
     def _request(self, evidence: OracleFrame, receiver: int) -> np.ndarray:
@@ -223,7 +223,7 @@ class OracleDetector:
         kept = evidence.kept.get(key)
         if kept is None:
             x0, y0, x1, y1 = self.extent
-            theirs, objects = self._solo(evidence, partner)
+            theirs, objects = self._ego(evidence, partner)
             moved = transform_boxes_trusted(theirs.boxes, evidence.relative[receiver, partner])
             inside = (moved[:, 0] >= x0) & (moved[:, 0] <= x1) & (moved[:, 1] >= y0) & (moved[:, 1] <= y1)
             # Not the receiver's own vehicle, which its partners see.
@@ -287,7 +287,7 @@ class OracleDetector:
                              self._request(evidence, receiver), sparse, self.cell_area,
                              max(1, round(delivery.fraction * self.cells)) if sparse else 0)
         else:
-            detections, objects = self._solo(then, k)
+            detections, objects = self._ego(then, k)
             moved, keep, current, stale = _moved_boxes(detections.boxes, objects, now, receiver_from_sender,
                                                        evidence.reportable[receiver], *self.extent)
             kept = (Detections(moved, detections.scores[keep], detections.labels[keep]), current, stale)
@@ -297,7 +297,7 @@ class OracleDetector:
 
 @numba.njit(cache=True, nogil=True)
 def _wrap(angle):  # pragma: no cover - compiled
-    """:func:`perception.geometry.wrap_angle` of one angle."""
+    """:func:`perception.utils.geometry.wrap_angle` of one angle."""
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -380,7 +380,7 @@ def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, spar
     sparse map: only on the objects it covers, best first on the sender's confidence times the receiver's
     ``request_now``, until their footprints fill ``cells``), their weight in the pull (points times the
     request) and the weighted offsets (x, y, yaw) of where the map places it (its box moved by
-    ``receiver_from_sender``) from the truth, with :func:`perception.geometry.transform_boxes_trusted`'s numbers,
+    ``receiver_from_sender``) from the truth, with :func:`perception.utils.geometry.transform_boxes_trusted`'s numbers,
     in one compiled pass."""
     count = boxes.shape[0]
     theirs = points.astype(np.float64)
@@ -417,7 +417,7 @@ def _map_rows(boxes, points, now, receiver_from_sender, truth, request_now, spar
 def _moved_boxes(boxes, objects, now, receiver_from_sender, reportable, x0, y0, x1, y1
                  ):  # pragma: no cover - compiled
     """A sender's detections captured in an earlier frame, as a receiver gets them: moved by
-    ``receiver_from_sender`` (:func:`perception.geometry.transform_boxes_trusted`'s numbers), kept when inside
+    ``receiver_from_sender`` (:func:`perception.utils.geometry.transform_boxes_trusted`'s numbers), kept when inside
     the receiver's range and not on an object it may not report (its own vehicle); with the indices kept, each
     one's current object (-1: none, or gone) and its id in the capture (objects odd, false alarms even)."""
     count = boxes.shape[0]

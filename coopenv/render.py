@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from coopenv.observation import FrameView
-from perception.boxes import bev_corners
+from perception.utils.boxes import bev_corners
 
 __all__ = ["render_view", "show", "close"]
 

@@ -3,7 +3,7 @@ a 32-channel LiDAR; one receiver asks its partners for full maps, sparse maps or
 
     python examples/cooperative_detection.py [--frames 3] [--detector lite-sada] [--warmup 20]
 
-The detector is a shipped one (``python -m perception.pretrained verify`` lists them) or a checkpoint file,
+The detector is a shipped one (``python -m perception.models.pretrained verify`` lists them) or a checkpoint file,
 trained on coop-synth: the pipeline is the field's, encode once per vehicle, fuse per receiver, evaluate.
 An intermediate-fusion model gets one partner of each kind; the others ask every partner for what they fuse.
 """
@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 
 from coopenv.sources.highway import HighwaySource
-from perception.metrics import APEvaluator, format_ap_table
-from perception.resolve import resolve_detector
+from perception.evaluation.metrics import APEvaluator, format_ap_table
+from perception.models.resolve import resolve_detector
 
 
 def main(argv=None) -> None:

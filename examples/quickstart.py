@@ -29,7 +29,7 @@ def main(argv=None) -> None:
         if terminated or truncated:
             break
     print(f"gymnasium: {args.steps} random steps of {env.unwrapped.ego}, reward {total:+.3f}, "
-          f"last frame {info['bytes']} B received, F1 {info['quality']:.2f} (alone {info['quality_alone']:.2f})")
+          f"last frame {info['bytes']} B received, F1 {info['quality']:.2f} (alone {info['quality_ego']:.2f})")
 
     # PettingZoo: every CAV chooses, per partner slot, nothing / boxes / a sparse map / the full map.
     parallel = coopenv.parallel_env(detector=args.detector, budget="cv2x-7.2", max_cycles=args.steps)

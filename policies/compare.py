@@ -27,8 +27,8 @@ from coopenv.backends import make_backend
 from coopenv.comm import FRAME_RATE
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
-from perception.io import atomic_write
-from perception.metrics import APEvaluator
+from perception.evaluation.metrics import APEvaluator
+from perception.utils.io import atomic_write
 
 __all__ = ["Evaluation", "evaluate", "sweep", "t_interval", "markdown_table", "write_csv", "pareto_plot"]
 
@@ -104,7 +104,7 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
                 requests += len(info["requested"])
                 dropped += len(info["dropped"])
                 reward.append(rewards[agent])
-                gain.append(info["quality"] - info["quality_alone"])
+                gain.append(info["quality"] - info["quality_ego"])
         episode_rewards.append(float(np.mean(reward[start:])))
         episode_aps.append(100 * per_episode.result()[0][0.7])
     ap = evaluator.result()

@@ -11,8 +11,8 @@ import json
 from importlib import resources
 from pathlib import Path
 
-from perception.io import atomic_write
-from perception.pretrained import sha256, verify_file
+from perception.models.pretrained import sha256, verify_file
+from perception.utils.io import atomic_write
 
 __all__ = ["DEFAULT_POLICY", "HELD_OUT_SLICE", "policy_names", "load_pretrained_policy", "held_out_reward",
            "register_policy"]

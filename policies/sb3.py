@@ -37,7 +37,7 @@ from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.comm import DEFAULT_SPARSE, MAX_LEVELS, MessageLevels
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
-from perception.io import atomic_write
+from perception.utils.io import atomic_write
 
 __all__ = ["PaddedAgents", "SB3VecEnv", "shared_env_config", "make_vec_env", "train", "save_policy", "save_weights",
            "load_policy", "SB3Policy", "ALGORITHMS"]
@@ -366,7 +366,7 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
     naming the file and the problem if it is not one (checked before anything is built from it)."""
     from stable_baselines3.common.policies import ActorCriticPolicy, MultiInputActorCriticPolicy
 
-    from perception.checkpoint import load_plain
+    from perception.models.checkpoint import load_plain
 
     saved = load_plain(path, "policy file", map_location=device)
     version = saved.get("format") if isinstance(saved, dict) else None

@@ -1,6 +1,6 @@
 """What every frame source provides (see :mod:`coopenv.sources.registry` for how one is chosen).
 
-A source serves episodes of :class:`~perception.scene.Frame`\\ s, one frame at a time:
+A source serves episodes of :class:`~perception.datasets.scene.Frame`\\ s, one frame at a time:
 
 - ``reset(seed=None) -> Frame`` starts an episode and returns its first frame. ``seed`` makes the episode
   reproducible (the same seed gives the same frames, bit for bit); ``None`` moves on to the source's next
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-from perception.scene import Frame
+from perception.datasets.scene import Frame
 
 __all__ = ["FrameSource", "EpisodicSource"]
 

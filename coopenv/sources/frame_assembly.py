@@ -1,4 +1,4 @@
-"""Turn one time step of a scene into a :class:`~perception.scene.Frame`: object boxes, the vehicles that carry
+"""Turn one time step of a scene into a :class:`~perception.datasets.scene.Frame`: object boxes, the vehicles that carry
 LiDARs, static meshes, and a :class:`~coopenv.lidar.LidarSimulator` that scans them. Knows nothing of where
 the scene comes from (highway-env or otherwise).
 
@@ -15,9 +15,9 @@ from typing import NamedTuple
 import numpy as np
 
 from coopenv.lidar import LidarSimulator
-from perception._validate import as_float_array
-from perception.geometry import pose_matrix
-from perception.scene import CAV, VEHICLE, Frame, Objects
+from perception.datasets.scene import CAV, VEHICLE, Frame, Objects
+from perception.utils.geometry import pose_matrix
+from perception.utils.validation import as_float_array
 
 __all__ = ["REFLECTIVITY", "Carrier", "lidar_poses", "boxes_in_reach", "assemble_frame"]
 

@@ -9,7 +9,7 @@ it back in).
 
 What cooperative perception needs and highway-env lacks is added here: static occluders (buildings at the
 intersection's and roundabout's corners, street furniture, trees, noise barriers) that the LiDAR hits but that
-are not :class:`~perception.scene.Objects`, and pedestrians who walk the intersection's sidewalks and cross
+are not :class:`~perception.datasets.scene.Objects`, and pedestrians who walk the intersection's sidewalks and cross
 its crosswalks when no vehicle is near (while crossing they are obstacles highway-env's drivers brake for).
 
 Frames: highway-env's plane has y pointing down the screen, so its right-hand traffic is mirrored in a
@@ -39,7 +39,8 @@ from coopenv.sources.frame_assembly import REFLECTIVITY, Carrier, assemble_frame
 from coopenv.sources.pedestrians import PEDESTRIAN_SIZE, Pedestrians
 from coopenv.sources.registry import FALLBACK, SceneRequest, register_source
 from coopenv.sources.scenarios import SCENARIOS
-from perception.scene import PEDESTRIAN, VEHICLE, Frame
+from perception.datasets.scene import PEDESTRIAN, VEHICLE, Frame
+from perception.utils.validation import integer
 
 __all__ = ["HighwaySource", "SCENARIOS", "VEHICLE_HEIGHT", "TRUCK_HEIGHT", "PEDESTRIAN_SIZE", "open_highway"]
 
@@ -47,12 +48,6 @@ VEHICLE_HEIGHT = 1.5            # cars; highway-env gives length and width only
 TRUCK_HEIGHT = 3.2              # vehicles longer than TRUCK_LENGTH
 TRUCK_LENGTH = 6.0
 _TRAFFIC_DRAWS = 20  # tries to start a scenario with at least n_cavs vehicles
-
-
-def _check_int(value, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 class HighwaySource:
@@ -68,15 +63,15 @@ class HighwaySource:
         if scenario not in SCENARIOS:
             raise ValueError(f"scenario must be one of {sorted(SCENARIOS)}, got {scenario!r}")
         self.scenario = scenario
-        self.n_cavs = _check_int(n_cavs, "n_cavs", 1)
-        self.substeps = _check_int(substeps, "substeps", 1)
+        self.n_cavs = integer(n_cavs, "n_cavs", 1)
+        self.substeps = integer(substeps, "substeps", 1)
         if episode_frames is not None:
-            episode_frames = _check_int(episode_frames, "episode_frames", 1)
+            episode_frames = integer(episode_frames, "episode_frames", 1)
         self.episode_frames = episode_frames
-        frame_rate = _check_int(frame_rate, "frame_rate", 1)   # highway-env needs an integer rate
+        frame_rate = integer(frame_rate, "frame_rate", 1)   # highway-env needs an integer rate
         self.frame_rate = frame_rate
         spec = SCENARIOS[scenario]
-        pedestrians = spec.pedestrians if n_pedestrians is None else _check_int(n_pedestrians, "n_pedestrians", 0)
+        pedestrians = spec.pedestrians if n_pedestrians is None else integer(n_pedestrians, "n_pedestrians", 0)
         if pedestrians and spec.sidewalks is None:
             raise ValueError(f"n_pedestrians must be 0 for {scenario!r}, which has no sidewalks")
         self.n_pedestrians = pedestrians
@@ -93,7 +88,7 @@ class HighwaySource:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.env = gym.make(spec.env_id, config=config, render_mode=None).unwrapped
-        self._seeds = np.random.SeedSequence(None if seed is None else _check_int(seed, "seed", 0))
+        self._seeds = np.random.SeedSequence(None if seed is None else integer(seed, "seed", 0))
         self._frame_index: int | None = None
         self.static_boxes = np.zeros((0, 7))
         self._static_reflectivity = np.zeros(0)
@@ -110,7 +105,7 @@ class HighwaySource:
         """Start an episode (``seed``: reseed; None: the next episode of this source's seed) and return its
         first frame."""
         if seed is not None:
-            self._seeds = np.random.SeedSequence(_check_int(seed, "seed", 0))
+            self._seeds = np.random.SeedSequence(integer(seed, "seed", 0))
         episode = self._seeds.spawn(1)[0]
         env_seed, cav_seed, layout_seed, walk_seed, noise_seed = (int(s) for s in episode.generate_state(5))
         # A scenario may start with fewer vehicles than CAVs (intersection-v0 spawns at random): redraw the
@@ -244,19 +239,25 @@ class HighwaySource:
                               self.static_boxes, self._static_reflectivity, self.lidar, self._noise)
 
 
+# The keywords of HighwaySource that a scene's source_options may set.
+HIGHWAY_OPTIONS = ("n_pedestrians", "substeps", "env_config")
+
+
 @register_source("highway", claims=lambda request: request.data_dir is None, priority=FALLBACK)
 def open_highway(request: SceneRequest):
     """Live ``request.scenario`` traffic with CAVs ``cav0 .. cav{n_cavs - 1}`` (at least two), episodes of
-    ``max_cycles`` frames, the LiDAR a preset name or a :class:`LidarSimulator`. The scenario is checked when
-    the first source is built."""
-    n_cavs = request.n_cavs
-    if not isinstance(n_cavs, int | np.integer) or n_cavs < 2:
-        raise ValueError(f"n_cavs must be an integer >= 2, got {n_cavs!r}")
+    ``max_cycles`` frames, the LiDAR a preset name or a :class:`LidarSimulator`; ``request.options`` may set
+    :class:`HighwaySource`'s ``n_pedestrians``, ``substeps`` and ``env_config``. The scenario is checked when the
+    first source is built."""
+    unknown = sorted(set(request.options) - set(HIGHWAY_OPTIONS))
+    if unknown:
+        raise ValueError(f"source_options {unknown} are not options of live traffic; it takes {list(HIGHWAY_OPTIONS)}")
+    n_cavs = integer(request.n_cavs, "n_cavs", 2)
     lidar = request.lidar
     sensor = lidar if isinstance(lidar, LidarSimulator) else LidarSimulator.preset(str(lidar))
 
     def make():
-        return HighwaySource(scenario=request.scenario, n_cavs=int(n_cavs), lidar=sensor,
-                             episode_frames=request.max_cycles)
+        return HighwaySource(scenario=request.scenario, n_cavs=n_cavs, lidar=sensor,
+                             episode_frames=request.max_cycles, **request.options)
 
-    return make, [f"cav{k}" for k in range(int(n_cavs))]
+    return make, [f"cav{k}" for k in range(n_cavs)]

@@ -1,5 +1,5 @@
 """Static occluders added to highway-env's road layouts: buildings at the corners of crossings, street
-furniture, trees, noise barriers. The LiDAR hits them, but they are not :class:`~perception.scene.Objects`.
+furniture, trees, noise barriers. The LiDAR hits them, but they are not :class:`~perception.datasets.scene.Objects`.
 
 Boxes are ``(x, y, z, l, w, h, yaw)`` in the internal frame, each with a kind naming its reflectivity
 (:data:`coopenv.sources.frame_assembly.REFLECTIVITY`). The layouts keep clear of the lanes: tests check every

@@ -16,12 +16,13 @@ from __future__ import annotations
 import importlib
 import os
 import pkgutil
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from coopenv.sources.base import FrameSource
+from perception.utils.validation import integer
 
 if TYPE_CHECKING:
     from coopenv.lidar import LidarSimulator
@@ -39,13 +40,15 @@ Opened = tuple[Callable[[], FrameSource], list[str]]
 class SceneRequest:
     """What a scene is asked for: a live ``scenario`` with ``n_cavs`` LiDAR vehicles (``lidar``: a preset name
     or a :class:`~coopenv.lidar.LidarSimulator`), or the recording in ``data_dir``; episodes of at most
-    ``max_cycles`` frames."""
+    ``max_cycles`` frames; ``options``: keywords that only the kind serving the scene knows (each kind refuses
+    those it does not know)."""
 
     scenario: str = "intersection"
     n_cavs: int = 4
     data_dir: str | os.PathLike | None = None
     lidar: str | LidarSimulator = "32"
     max_cycles: int = 100
+    options: Mapping[str, object] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -70,8 +73,7 @@ def register_source(name: str, *, claims: Callable[[SceneRequest], bool], priori
         raise ValueError(f"name must be a non-empty string, got {name!r}")
     if not callable(claims):
         raise ValueError(f"claims must be callable, got {type(claims).__name__}")
-    if isinstance(priority, bool) or not isinstance(priority, int):
-        raise ValueError(f"priority must be an integer, got {priority!r}")
+    priority = integer(priority, "priority", minimum=None)
 
     def register(opener: Callable[[SceneRequest], Opened]) -> Callable[[SceneRequest], Opened]:
         known = _KINDS.get(name)
@@ -98,13 +100,16 @@ def source_kinds() -> dict[str, SourceKind]:
 
 
 def open_source(*, scenario: str = "intersection", n_cavs: int = 4, data_dir: str | os.PathLike | None = None,
-                lidar: str | LidarSimulator = "32", max_cycles: int = 100) -> Opened:
+                lidar: str | LidarSimulator = "32", max_cycles: int = 100,
+                options: Mapping[str, object] | None = None) -> Opened:
     """``(factory, agents)`` for a scene: ``factory()`` builds a fresh :class:`~coopenv.sources.base.FrameSource`
     of it, ``agents`` lists the CAV ids its frames can hold. With ``data_dir``, a recording (its CAV ids
     across all episodes); otherwise live ``scenario`` traffic with ``cav0 .. cav{n_cavs - 1}``, at most
-    ``max_cycles`` frames an episode. The kind that serves it is the highest-priority one that claims it;
+    ``max_cycles`` frames an episode; ``options`` go to the kind that serves it. The kind that serves it is the
+    highest-priority one that claims it;
     ``ValueError`` when none or several of the same priority do."""
-    request = SceneRequest(scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles)
+    request = SceneRequest(scenario=scenario, n_cavs=n_cavs, data_dir=data_dir, lidar=lidar, max_cycles=max_cycles,
+                           options=dict(options or {}))
     claimed = [kind for kind in source_kinds().values() if kind.claims(request)]
     if not claimed:
         raise ValueError(f"no source kind serves scenario={scenario!r} with data_dir={data_dir!r}; "

@@ -1,9 +1,9 @@
 """Recorded frames served like live traffic: OPV2V folders, CODD snippets and ``coopenv export`` output.
 
-:class:`ReplaySource` follows :class:`~coopenv.sources.base.EpisodicSource`. Its episodes are the dataset's scenarios
-(OPV2V, exports) or snippets (CODD); ``reset(seed)`` picks one with a generator seeded by ``seed`` (or the
-one asked for) and serves its frames in order. A CAV missing from a frame is gone for the rest of the
-episode, even if the recording has it again later, so the CAV ids of an episode only shrink.
+:class:`ReplaySource` follows :class:`~coopenv.sources.base.EpisodicSource`. Its episodes are the dataset's
+scenarios (OPV2V, the complete ones of exports) or snippets (CODD); ``reset(seed)`` picks one with a generator
+seeded by ``seed`` (or the one asked for) and serves its frames in order. A CAV missing from a frame is gone for
+the rest of the episode, even if the recording has it again later, so the CAV ids of an episode only shrink.
 
 This module registers the ``replay`` source kind (:mod:`coopenv.sources.registry`): every scene with a
 ``data_dir``.
@@ -12,43 +12,14 @@ This module registers the ``replay`` source kind (:mod:`coopenv.sources.registry
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
 from coopenv.sources.registry import FALLBACK, SceneRequest, register_source
-from perception.datasets.codd import CODD, SUFFIXES
-from perception.datasets.common import DatasetError
-from perception.datasets.opv2v import OPV2V
-from perception.scene import Frame, Objects
+from perception.datasets.recordings import open_recording
+from perception.datasets.scene import Frame, Objects
 
-__all__ = ["ReplaySource", "open_recording", "open_replay"]
-
-
-def open_recording(path: str | os.PathLike) -> tuple[str, OPV2V | CODD, list[str]]:
-    """Recognise a recording: ``("codd", reader, snippets)`` for an HDF5 file or a folder of them,
-    ``("export", reader, complete episodes)`` for a folder with a ``coopenv export`` manifest, and
-    ``("opv2v", reader, scenarios)`` for any other folder."""
-    from coopenv.export import MANIFEST, read_manifest
-
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no recording at {path}")
-    if path.is_file() or any(p.suffix in SUFFIXES for p in path.iterdir()):
-        reader = CODD(path)
-        return "codd", reader, reader.episodes
-    if (path / MANIFEST).is_file():
-        manifest = read_manifest(path)
-        names = [episode["name"] for episode in manifest["episodes"] if episode["complete"]]
-        if not names:
-            raise DatasetError(f"{path / MANIFEST}: the export has no complete episode yet")
-        reader = OPV2V(path)
-        missing = sorted(set(names) - set(reader.episodes))
-        if missing:
-            raise DatasetError(f"{path / MANIFEST}: complete episodes without frames on disk: {missing}")
-        return "export", reader, names
-    reader = OPV2V(path)
-    return "opv2v", reader, reader.episodes
+__all__ = ["ReplaySource", "open_replay"]
 
 
 def keep_cavs(frame: Frame, cav_ids) -> Frame:
@@ -62,7 +33,8 @@ def keep_cavs(frame: Frame, cav_ids) -> Frame:
 
 
 class ReplaySource:
-    """Frames of a recording (see :func:`open_recording`), one episode at a time.
+    """Frames of a recording (any that :func:`perception.datasets.recordings.open_recording` recognises), one
+    episode at a time.
 
     ``episode`` (a name or an index into :attr:`episodes`) fixes the episode every ``reset`` serves;
     otherwise each ``reset(seed)`` draws one, reproducibly for a seed.
@@ -131,7 +103,9 @@ class ReplaySource:
 @register_source("replay", claims=lambda request: request.data_dir is not None, priority=FALLBACK)
 def open_replay(request: SceneRequest):
     """The recording in ``request.data_dir``; its agents are the CAV ids of the first frame of every episode,
-    in the order they are first met."""
+    in the order they are first met. A recording takes no ``source_options``."""
+    if request.options:
+        raise ValueError(f"source_options {sorted(request.options)} are not options of a recording; it takes none")
     data_dir = request.data_dir
     probe = ReplaySource(data_dir)
     agents: list[str] = []

@@ -1,1 +1,1 @@
-"""Detector presets as YAML files; load them with perception.config.load_preset."""
+"""Detector presets as YAML files; load them with perception.models.config.load_preset."""

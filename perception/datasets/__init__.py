@@ -1,6 +1,6 @@
 """Recorded datasets: OPV2V folders (:mod:`.opv2v`, reader and writer) and CODD snippets (:mod:`.codd`).
 
-Both readers yield :class:`~perception.scene.Frame` objects in the internal right-handed frame; what they
+Both readers yield :class:`~perception.datasets.scene.Frame` objects in the internal right-handed frame; what they
 share (errors, the frame sequence, the dataset-root check) is in :mod:`.common`.
 """
 

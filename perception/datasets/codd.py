@@ -37,14 +37,14 @@ import numpy as np
 from h5py import h5d
 
 from perception.datasets.common import DatasetError, EpisodeSequence, count_points_in_boxes, finite_points, inside_root
-from perception.geometry import (
+from perception.datasets.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
+from perception.utils.geometry import (
     boxes_from_left_handed,
     invert_pose,
     points_from_left_handed,
     pose_from_carla,
     transform_boxes,
 )
-from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 
 __all__ = ["CODD", "FPS", "MAX_FRAMES", "MAX_VEHICLES", "MAX_PEDESTRIANS", "MAX_FRAME_POINTS", "MAX_CHUNK_BYTES"]
 

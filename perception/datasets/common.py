@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception._validate import as_float_array
+from perception.utils.validation import as_float_array
 
 __all__ = [
     "DatasetError",

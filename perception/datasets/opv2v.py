@@ -57,7 +57,8 @@ from perception.datasets.common import (
     finite_points,
     inside_root,
 )
-from perception.geometry import (
+from perception.datasets.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
+from perception.utils.geometry import (
     boxes_from_left_handed,
     boxes_to_left_handed,
     invert_pose,
@@ -67,8 +68,7 @@ from perception.geometry import (
     pose_to_carla,
     transform_boxes,
 )
-from perception.io import MAX_YAML_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES, atomic_write, read_yaml
-from perception.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
+from perception.utils.io import MAX_YAML_BYTES, MAX_YAML_DEPTH, MAX_YAML_NODES, atomic_write, read_yaml
 
 __all__ = ["OPV2V", "write_frame", "frame_written", "read_pcd", "write_pcd", "TICK", "TICKS_PER_SECOND", "ENCODINGS",
            "MAX_YAML_BYTES", "MAX_YAML_NODES", "MAX_YAML_DEPTH", "MAX_POINT_COUNT", "MAX_PCD_POINTS"]
@@ -403,7 +403,7 @@ class _CAVRecord:
 class OPV2V(EpisodeSequence):
     """OPV2V frames under ``root`` (a split folder or one scenario), in scenario then time order.
 
-    ``len`` / indexing / iteration give :class:`~perception.scene.Frame` objects; :attr:`episodes` lists the
+    ``len`` / indexing / iteration give :class:`~perception.datasets.scene.Frame` objects; :attr:`episodes` lists the
     scenarios and :meth:`frame` reads one frame of one scenario.
     """
 

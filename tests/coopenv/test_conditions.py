@@ -7,9 +7,9 @@ from coopenv.conditions import PRESETS, Conditions, Latency, Loss, make_conditio
 from coopenv.lidar import LidarSimulator
 from coopenv.observation import SLOT, slot_features
 from coopenv.oracle import OracleDetector
-from perception.geometry import pose_matrix
-from perception.scene import CAV, Frame, Objects
-from perception.structures import Request
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.models.structures import Request
+from perception.utils.geometry import pose_matrix
 
 FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 6}
 
@@ -118,8 +118,8 @@ def test_the_observation_carries_each_links_delay_as_its_handshake_measured_it()
     env = coopenv.parallel_env(**FAST, budget="cv2x-7.2")
     observations, _ = env.reset(seed=4)
     view = env.unwrapped._now()
-    rate = env.unwrapped.config.channel.link_rate
-    handshakes = env.unwrapped.backend.payload.handshake([len(d) for d in view.solo])
+    rate = env.unwrapped.config.channel.link.rate
+    handshakes = env.unwrapped.backend.payload.handshake([len(d) for d in view.ego_detections])
     _, _, _, _, infos = env.step({a: np.array([2, 4, 1]) for a in env.agents})
     checked = 0
     for agent, info in infos.items():

@@ -5,7 +5,7 @@ from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parall
 import coopenv
 from coopenv.export import export
 from coopenv.lidar import LidarSimulator
-from coopenv.observation import OWN, SLOT, slot_features
+from coopenv.observation import EGO, SLOT, slot_features
 from coopenv.render import _VEHICLE_COLOURS as VEHICLE_COLOURS
 from coopenv.render import LINK_COLOURS
 from coopenv.sources.highway import HighwaySource
@@ -172,7 +172,7 @@ def test_budget_serves_cheapest_first_and_penalises_drops():
         assert info["bytes"] <= 30_000
         assert "full" not in info["served"].values()
         assert len(info["dropped"]) >= 1
-        expected = info["quality"] - info["quality_alone"] - info["bytes"] / 30_000 - 0.1 * len(info["dropped"])
+        expected = info["quality"] - info["quality_ego"] - info["bytes"] / 30_000 - 0.1 * len(info["dropped"])
         assert rewards[agent] == pytest.approx(expected)
 
 
@@ -194,7 +194,7 @@ def test_more_data_finds_more():
         recall = []
         for _ in range(10):
             _, _, _, _, infos = env.step({a: np.array([level, 0, 0]) for a in env.agents})
-            recall += [i["quality"] - i["quality_alone"] for i in infos.values()]
+            recall += [i["quality"] - i["quality_ego"] for i in infos.values()]
         totals[level] = np.mean(recall)
     assert totals[0] == 0.0
     assert totals[5] >= totals[4] >= totals[3] >= totals[2] >= 0.0 and totals[5] > 0.0
@@ -206,7 +206,7 @@ def test_infos_carry_detections_and_ground_truth():
     _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
     info = infos["cav0"]
     assert info["detections"]["boxes"].shape[1] == 7 and info["ground_truth"]["boxes"].shape[1] == 7
-    assert set(info) >= {"quality", "quality_alone", "bytes", "budget", "requested", "served", "dropped", "frame"}
+    assert set(info) >= {"quality", "quality_ego", "bytes", "budget", "requested", "served", "dropped", "frame"}
 
 
 def test_the_bev_raster_shows_own_detections_and_the_partners():
@@ -219,12 +219,12 @@ def test_the_bev_raster_shows_own_detections_and_the_partners():
     filled = np.zeros(3, dtype=int)
     for agent, observation in observations.items():
         assert env.observation_space(agent).contains(observation)
-        own, bev = observation["vector"][:len(OWN)], observation["bev"]
+        own, bev = observation["vector"][:len(EGO)], observation["bev"]
         assert bev.shape == (3, 32, 32)
-        boxes = round(float(own[OWN.index("boxes")]) * 50)
+        boxes = round(float(own[EGO.index("boxes")]) * 50)
         if boxes:
             assert 0 < np.count_nonzero(bev[0]) <= boxes
-            assert bev[0].max() == pytest.approx(own[OWN.index("max_score")], abs=1e-6)
+            assert bev[0].max() == pytest.approx(own[EGO.index("max_score")], abs=1e-6)
         else:
             assert not bev[0].any()
         slots = slot_features(observation)
@@ -311,8 +311,8 @@ def tiny_detector():
 
     import torch
 
-    from perception.config import BackboneConfig, load_preset
-    from perception.detector import CooperativeDetector
+    from perception.models.config import BackboneConfig, load_preset
+    from perception.models.detector import CooperativeDetector
 
     torch.manual_seed(0)
     config = dataclasses.replace(load_preset("lite"), point_range=(-25.6, -25.6, -3.0, 25.6, 25.6, 1.0),

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import yaml
 
-from coopenv.export import MANIFEST, ExportError, export, object_speeds
+from coopenv.export import ExportError, export, object_speeds
 from perception.datasets.opv2v import OPV2V
-from perception.geometry import pose_matrix
-from perception.scene import CAV, Frame, Objects
+from perception.datasets.recordings import MANIFEST
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.utils.geometry import pose_matrix
 from tests.perception.test_opv2v import assert_frames_match
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -7,7 +7,8 @@ import sys
 import pytest
 
 from coopenv.cluster import RayMissing, ray_session
-from coopenv.export import MANIFEST, ExportError, export
+from coopenv.export import ExportError, export
+from perception.datasets.recordings import MANIFEST
 from tests.coopenv.test_export import FakeSource, files_of
 
 SETTINGS = dict(scenario="fake", episodes=3, frames=3, seed=4, progress=False)

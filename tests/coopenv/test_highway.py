@@ -5,9 +5,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 from coopenv.lidar import LidarSimulator
 from coopenv.sources import FrameSource
 from coopenv.sources.highway import PEDESTRIAN_SIZE, SCENARIOS, HighwaySource
-from perception.boxes import bev_iou
-from perception.geometry import transform_points
-from perception.scene import PEDESTRIAN, VEHICLE
+from perception.datasets.scene import PEDESTRIAN, VEHICLE
+from perception.utils.boxes import bev_iou
+from perception.utils.geometry import transform_points
 
 
 def small_lidar(**kwargs) -> LidarSimulator:

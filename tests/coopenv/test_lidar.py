@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from coopenv.lidar import PRESETS, LidarSimulator, box_triangles
-from perception.geometry import pose_matrix, transform_points
+from perception.utils.geometry import pose_matrix, transform_points
 
 
 def clean(channels=8, azimuth_steps=360, **kwargs) -> LidarSimulator:

@@ -10,8 +10,8 @@ from coopenv.backends import Delivery
 from coopenv.baselines import make_policy
 from coopenv.episode_cache import FusionMemo
 from coopenv.lidar import LidarSimulator
-from coopenv.rewards import qualities, step_qualities
-from perception.head import Detections
+from coopenv.quality import qualities, step_qualities
+from perception.models.head import Detections
 from tests.coopenv.test_env import tiny_detector
 
 SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 10}
@@ -126,7 +126,7 @@ def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():
 def test_receivers_that_send_to_each_other_fuse_as_they_do_apart():
     """The ideal channel fuses a frame's own vehicles: a receiver may be another's sender in the same batch, and
     then fuses its own map, not its map as a receiver decodes it (the compressor's output)."""
-    from perception.structures import Request
+    from perception.models.structures import Request
 
     env = coopenv.parallel_env(detector=sensitive_detector(), cache=1, conditions="ideal",
                                **{**SCENE, "max_cycles": 2})

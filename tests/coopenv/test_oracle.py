@@ -1,9 +1,9 @@
 import numpy as np
 
 from coopenv.oracle import OracleDetector
-from perception.geometry import pose_matrix
-from perception.scene import CAV, Frame, Objects
-from perception.structures import Request
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.models.structures import Request
+from perception.utils.geometry import pose_matrix
 
 
 def frame():
@@ -24,7 +24,7 @@ def oracle(**kw):
 def test_alone_each_finds_what_it_sees():
     detector = oracle()
     evidence = detector.prepare(frame(), key=0)
-    solo = detector.solo(evidence)
+    solo = detector.ego_detections(evidence)
     assert len(solo[0]) == 2 and len(solo[1]) == 2  # the other CAV and its own private object
     assert solo[0].labels.tolist() == [0, 0]
 
@@ -50,9 +50,9 @@ def test_noise_shrinks_with_points_and_is_seeded():
     detector = oracle()
     evidence = detector.prepare(frame(), key=7)
     again = detector.prepare(frame(), key=7)
-    np.testing.assert_array_equal(detector.solo(evidence)[0].boxes, detector.solo(again)[0].boxes)
+    np.testing.assert_array_equal(detector.ego_detections(evidence)[0].boxes, detector.ego_detections(again)[0].boxes)
     other = detector.prepare(frame(), key=8)
-    assert not np.array_equal(detector.solo(evidence)[0].boxes, detector.solo(other)[0].boxes)
+    assert not np.array_equal(detector.ego_detections(evidence)[0].boxes, detector.ego_detections(other)[0].boxes)
     few = oracle(min_points=(1, 1), position_noise=1.0).prepare(frame(), key=0)
     alone, pooled = oracle(min_points=(1, 1), position_noise=1.0).detect(few, [Request(0, {}),
                                                                                Request(0, {1: "full"})])
@@ -99,7 +99,7 @@ def test_what_a_frame_keeps_changes_no_detection():
     assert not np.array_equal(answers(noisier, evidence)[3].boxes, first[3].boxes)
     # What is kept is read-only, and the own detections handed out are not what is kept.
     assert all(not v.flags.writeable for v in evidence.kept.values() if isinstance(v, np.ndarray))
-    solo = detector.solo(evidence)
+    solo = detector.ego_detections(evidence)
     solo[0].boxes[...] = 0.0
     for a, b in zip(answers(detector, evidence), first, strict=True):
         np.testing.assert_array_equal(a.boxes, b.boxes)
@@ -121,7 +121,7 @@ def test_the_compiled_merge_keeps_what_lexsort_keeps():
 
 def _numpy_map_rows(boxes, points, now, transform, truth, request_now, sparse, cell_area, cells):
     """The rows a delivered map adds, the numpy way (the reference of the compiled ``_map_rows``)."""
-    from perception.geometry import transform_boxes_trusted, wrap_angle
+    from perception.utils.geometry import transform_boxes_trusted, wrap_angle
 
     seen = now >= 0
     theirs = points.copy()
@@ -149,7 +149,7 @@ def test_the_compiled_delivery_rows_are_the_numpy_numbers():
     """A delivered map's rows and a partner's moved boxes, compiled, against the numpy reference: the same
     objects, points and weights exactly, the same positions to rounding."""
     from coopenv.oracle import _map_rows, _moved_boxes
-    from perception.geometry import transform_boxes_trusted
+    from perception.utils.geometry import transform_boxes_trusted
 
     rng = np.random.default_rng(5)
     for trial in range(60):
@@ -178,3 +178,13 @@ def test_the_compiled_delivery_rows_are_the_numpy_numbers():
         np.testing.assert_array_equal(found, object_now[inside])
         np.testing.assert_array_equal(stale, np.where(objects >= 0, 2 * objects + 1, -2 * objects)[inside])
         np.testing.assert_allclose(moved, reference[inside], rtol=0, atol=1e-9)
+
+
+def test_the_oracle_backend_sizes_messages_as_the_default_detector_sends_them():
+    """The oracle's payload (from the preset) is the shipped default's (lite S-AdaFusion with the ego gate), cells
+    and values per cell alike: the same bytes for the same requests."""
+    from coopenv.backends import LearnedBackend, OracleBackend
+    from perception.models.detector import CooperativeDetector
+
+    learned = LearnedBackend(CooperativeDetector("lite", "sada", ego_gate=True))
+    assert OracleBackend("lite").payload == learned.payload

@@ -1,14 +1,14 @@
 import json
-import shutil
 
 import numpy as np
 import pytest
 
-from coopenv.export import MANIFEST, export
+from coopenv.export import export
 from coopenv.sources import FrameSource
 from coopenv.sources.replay import ReplaySource
 from perception.datasets.common import DatasetError
 from perception.datasets.opv2v import OPV2V, write_frame
+from perception.datasets.recordings import MANIFEST
 from tests.coopenv.test_export import FakeSource, frames_of
 from tests.perception.test_codd import FRAMES, write_snippet
 from tests.perception.test_opv2v import assert_frames_match
@@ -90,24 +90,19 @@ def test_codd_snippets_and_exports_are_recognised(tmp_path):
 
 
 def test_exports_serve_only_complete_episodes_and_check_their_manifest(tmp_path):
-    out = tmp_path / "export"
+    """The recording reader's checks (tests/perception/test_recordings.py) reach the source."""
+    out = tmp_path / "split" / "export"
     export(lambda: FakeSource(), out, scenario="fake", episodes=2, frames=2, progress=False)
     manifest = json.loads((out / MANIFEST).read_text())
     manifest["episodes"][0]["complete"] = False
     (out / MANIFEST).write_text(json.dumps(manifest))
     assert ReplaySource(out).episodes == ["fake_seed1"]
+    source = ReplaySource(tmp_path / "split")  # a folder of exports (a coop-synth split)
+    assert source.kind == "exports" and source.episodes == ["export/fake_seed1"]
+    assert_frames_match(source.reset(), frames_of(1, 1)[0])
     manifest["episodes"][1]["name"] = "../fake_seed1"
     (out / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(DatasetError, match="plain folder name"):
-        ReplaySource(out)
-    manifest["episodes"][1]["name"] = "fake_seed1"
-    (out / MANIFEST).write_text(json.dumps(manifest))
-    shutil.rmtree(out / "fake_seed1")
-    (out / "fake_seed1").symlink_to(tmp_path, target_is_directory=True)
-    with pytest.raises(DatasetError, match="outside the dataset root"):
-        ReplaySource(out)
-    (out / MANIFEST).write_text("{not json")
-    with pytest.raises(DatasetError, match="unreadable manifest"):
         ReplaySource(out)
     with pytest.raises(FileNotFoundError, match="no recording"):
         ReplaySource(tmp_path / "missing")

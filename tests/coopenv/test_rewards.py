@@ -1,35 +1,7 @@
 import numpy as np
 import pytest
 
-from coopenv.rewards import Outcome, Reward, qualities, rewards
-from perception.head import Detections
-
-
-def car(x):
-    return [x, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]
-
-
-def test_qualities():
-    gt = (np.array([car(0), car(10)]), np.array([0, 0]))
-    found_one = Detections(np.array([car(0.1)]), np.array([0.9]), np.array([0]))
-    both = Detections(np.array([car(0.1), car(10), car(30)]), np.array([0.9, 0.8, 0.3]), np.array([0, 0, 0]))
-    assert qualities([found_one, both], [gt, gt], "recall").tolist() == [0.5, 1.0]
-    assert qualities([found_one, both], [gt, gt], "precision").tolist() == [1.0, pytest.approx(2 / 3)]
-    assert qualities([found_one], [gt], "f1")[0] == pytest.approx(2 / 3)
-    assert qualities([both], [gt], "ap")[0] == pytest.approx(1.0)
-    empty = (np.zeros((0, 7)), np.zeros(0, np.int64))
-    assert qualities([Detections.empty(), both], [empty, empty], "ap").tolist() == [1.0, 0.0]
-    with pytest.raises(ValueError, match="quality"):
-        qualities([both], [gt], "mAP")
-
-
-def test_a_score_threshold_keeps_low_score_boxes_out_of_f1_but_not_out_of_ap():
-    gt = (np.array([car(0), car(10)]), np.array([0, 0]))
-    both = Detections(np.array([car(0.1), car(10), car(30)]), np.array([0.9, 0.8, 0.3]), np.array([0, 0, 0]))
-    assert qualities([both], [gt], "precision", score_threshold=0.5)[0] == 1.0
-    assert qualities([both], [gt], "precision", score_threshold=0.0)[0] == pytest.approx(2 / 3)
-    assert qualities([both], [gt], "recall", score_threshold=0.85)[0] == 0.5
-    assert qualities([both], [gt], "ap", score_threshold=0.85)[0] == pytest.approx(1.0)
+from coopenv.rewards import Outcome, Reward, rewards
 
 
 def test_reward_formula_and_team_mean():

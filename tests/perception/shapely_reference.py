@@ -11,7 +11,7 @@ import shapely
 
 
 def polygons(boxes: np.ndarray) -> np.ndarray:
-    """shapely polygons of (N, 7) boxes, corners computed here independently of perception.boxes."""
+    """shapely polygons of (N, 7) boxes, corners computed here independently of perception.utils.boxes."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     out = []
     for x, y, _, length, width, _, yaw in boxes:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from perception.boxes import axis_aligned_bev_iou, bev_corners, bev_iou, box_corners, iou_3d, nms
+from perception.utils.boxes import axis_aligned_bev_iou, bev_corners, bev_iou, box_corners, iou_3d, nms
 from tests.perception import shapely_reference as ref
 
 
@@ -204,7 +204,7 @@ def test_bad_input_names_the_argument(call, name):
 
 
 def test_sweep_and_dense_candidate_search_agree(monkeypatch):
-    import perception.boxes as boxes_module
+    import perception.utils.boxes as boxes_module
 
     rng = np.random.default_rng(7)
     a, b = random_boxes(rng, 80, spread=20), random_boxes(rng, 70, spread=20)
@@ -217,7 +217,7 @@ def test_sweep_and_dense_candidate_search_agree(monkeypatch):
 
 def test_compiled_clipper_and_torch_path_agree():
     """The CPU uses a compiled polygon clipper, CUDA the batched candidate-vertex method: same areas."""
-    from perception.boxes import _clipped_areas, _intersection_area_chunk
+    from perception.utils.boxes import _clipped_areas, _intersection_area_chunk
 
     rng = np.random.default_rng(8)
     a, b = special_pairs(rng, 200)
@@ -226,20 +226,21 @@ def test_compiled_clipper_and_torch_path_agree():
     np.testing.assert_allclose(_clipped_areas(a, b), torch_path, atol=1e-8)
 
 
-def test_numpy_elementwise_iou_is_bev_iou_to_the_bit():
-    """bev_iou_elementwise64 (bev_iou_pair64, which the environment's reward calls, pair by pair): the numbers
-    of bev_iou(elementwise=True)."""
-    from perception.boxes import bev_iou_elementwise64
+def test_the_compiled_pair_iou_is_bev_iou_to_the_bit():
+    """bev_iou_pair64 (which the environment's reward and the AP matcher call, pair by pair): the numbers of
+    bev_iou(elementwise=True)."""
+    from perception.utils.boxes import bev_iou_pair64
 
     rng = np.random.default_rng(10)
     a, b = special_pairs(rng, 200)
     a, b = np.concatenate([a, random_boxes(rng, 500)]), np.concatenate([b, random_boxes(rng, 500)])
-    np.testing.assert_array_equal(bev_iou_elementwise64(a, b), bev_iou(a, b, elementwise=True))
-    assert bev_iou_elementwise64(np.zeros((0, 7)), np.zeros((0, 7))).shape == (0,)
+    polygon, clipped, corners = np.empty((16, 2)), np.empty((16, 2)), np.empty((4, 2))
+    pairs = [bev_iou_pair64(x, y, polygon, clipped, corners) for x, y in zip(a, b, strict=True)]
+    np.testing.assert_array_equal(np.array(pairs), bev_iou(a, b, elementwise=True))
 
 
 def test_compiled_and_batched_nms_agree():
-    from perception.boxes import _nms_sorted
+    from perception.utils.boxes import _nms_sorted
 
     rng = np.random.default_rng(9)
     centres = random_boxes(rng, 40, spread=30)

@@ -4,8 +4,14 @@ import pytest
 import torch
 from torch import nn
 
-from perception.checkpoint import checkpoint_config, checkpoint_header, load_state, read_checkpoint, write_checkpoint
-from perception.config import load_preset
+from perception.models.checkpoint import (
+    checkpoint_config,
+    checkpoint_header,
+    load_state,
+    read_checkpoint,
+    write_checkpoint,
+)
+from perception.models.config import load_preset
 
 
 def tiny_checkpoint(path, **changes):
@@ -66,7 +72,7 @@ def test_unsafe_or_corrupt_files_are_refused_without_the_unsafe_hint(tmp_path, c
                                               ({"fusion_options": {"colour": "red"}}, "colour")],
                          ids=["unknown-fusion", "unknown-option"])
 def test_a_detector_the_checkpoint_cannot_describe_is_named(tmp_path, changes, message):
-    from perception.detector import CooperativeDetector
+    from perception.models.detector import CooperativeDetector
 
     path = tiny_checkpoint(tmp_path / "bad.pt", **changes)
     with pytest.raises(ValueError, match=f"bad.pt: not a valid detector checkpoint for this project: .*{message}"):

@@ -6,7 +6,7 @@ import pytest
 
 from perception.datasets.codd import CODD
 from perception.datasets.common import DatasetError, DatasetWarning
-from perception.geometry import transform_points
+from perception.utils.geometry import transform_points
 
 VEHICLES, PEDESTRIANS, POINTS, FRAMES = 3, 2, 40, 3
 

@@ -1,5 +1,5 @@
 """Detector presets and configs: every value of the wrong type or out of range is refused with a ValueError
-naming the file and the key, and the YAML reader stays within its bounds (issue 17)."""
+naming the file and the key, and the YAML reader stays within its bounds."""
 
 import dataclasses
 import re
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from perception.config import AnchorClass, BackboneConfig, DetectorConfig, load_preset, preset_names
+from perception.models.config import AnchorClass, BackboneConfig, DetectorConfig, load_preset, preset_names
 from tests.perception.test_opv2v import alias_bomb
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,16 +120,16 @@ def test_a_preset_yaml_past_the_bounds_is_refused_quickly(tmp_path, text, messag
 
 
 def test_an_oversized_preset_file_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
-    import perception.io
+    import perception.utils.io
 
-    monkeypatch.setattr(perception.io, "MAX_YAML_BYTES", 100)
+    monkeypatch.setattr(perception.utils.io, "MAX_YAML_BYTES", 100)
     path = write_preset(tmp_path)
     with pytest.raises(ValueError, match=f"{re.escape(str(path))}: a yaml file of \\d+ bytes, more than the 100"):
         load_preset(path)
 
 
 def test_every_yaml_read_goes_through_the_bounded_reader():
-    """Outside perception/io.py no package module parses YAML itself (benchmarks time the bare loader on
+    """Outside perception/utils/io.py no package module parses YAML itself (benchmarks time the bare loader on
     purpose)."""
     readers = re.compile(r"yaml\.(safe_load|load|full_load|unsafe_load|compose)\b|SafeLoader\(")
     offenders = [str(path.relative_to(ROOT)) for package in ("perception", "coopenv", "policies", "examples")
@@ -139,5 +139,5 @@ def test_every_yaml_read_goes_through_the_bounded_reader():
 
 
 def test_the_config_loads_without_torch():
-    code = "import sys, perception.config; sys.exit('torch' in sys.modules)"
+    code = "import sys, perception.models.config; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0

@@ -4,19 +4,19 @@ import numpy as np
 import pytest
 import torch
 
-from perception.config import BackboneConfig, load_preset
-from perception.detector import CooperativeDetector
-from perception.evaluate import RECALL_IOU, RECALL_MIN_SCORE
-from perception.fusion import fusion_names
-from perception.fusion.pooling import masked_max, masked_mean
-from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
-from perception.head import Detections, decode_detections
-from perception.merging import in_view, merged_cloud
-from perception.metrics import APEvaluator, matched_ground_truth
-from perception.pretrained import pretrained_info, pretrained_names
-from perception.stacking import fusion_stack, plan_slots, pooled_maps
-from perception.structures import Request, Sample
-from perception.synthetic import synthetic_cloud
+from perception.datasets.synthetic import synthetic_cloud
+from perception.evaluation.evaluate import RECALL_IOU, RECALL_MIN_SCORE
+from perception.evaluation.metrics import APEvaluator, matched_ground_truth
+from perception.models.config import BackboneConfig, load_preset
+from perception.models.detector import CooperativeDetector
+from perception.models.fusion import fusion_names
+from perception.models.fusion.pooling import masked_max, masked_mean
+from perception.models.head import Detections, decode_detections
+from perception.models.merging import in_view, merged_cloud
+from perception.models.pretrained import pretrained_info, pretrained_names
+from perception.models.stacking import fusion_stack, plan_slots, pooled_maps
+from perception.models.structures import Request, Sample
+from perception.utils.geometry import invert_pose, pose_matrix, relative, transform_boxes
 
 TINY = dataclasses.replace(
     load_preset("lite"), point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0), pfn_channels=16,
@@ -114,7 +114,7 @@ def test_every_shipped_model_detects(name, traffic):
     detector = CooperativeDetector.from_pretrained(name)
     with torch.no_grad():
         encoding = detector.encode(clouds, poses)
-        assert len(encoding.solo) == len(clouds)
+        assert len(encoding.ego_detections) == len(clouds)
         found = found_objects(detector.detect(encoding, 0), gt_boxes, gt_labels)
         assert found[gt_labels == 0].any() and found[gt_labels == 1].any(), found
         if detector.intermediate:
@@ -149,15 +149,15 @@ def test_no_partners_means_solo_detections(frame):
         detector.head.cls.bias.fill_(0.0)
     encoding = detector.encode(frame, POSES)
     alone = detector.detect(encoding, 1, {})
-    np.testing.assert_array_equal(alone.boxes, encoding.solo[1].boxes)
+    np.testing.assert_array_equal(alone.boxes, encoding.ego_detections[1].boxes)
 
 
 def test_late_fusion_moves_partner_boxes_into_the_receiver_frame(frame):
     detector = CooperativeDetector(TINY, "late").eval()
     encoding = detector.encode(frame, POSES)
     box = np.array([[3.0, 1.0, -1.0, 4.0, 1.7, 1.5, 0.3]])
-    encoding.solo[0] = Detections.empty()
-    encoding.solo[1] = Detections(box, np.array([0.9]), np.array([0]))
+    encoding.ego_detections[0] = Detections.empty()
+    encoding.ego_detections[1] = Detections(box, np.array([0.9]), np.array([0]))
     merged = detector.detect(encoding, 0, {1: "boxes"})
     np.testing.assert_allclose(merged.boxes, transform_boxes(box, relative(POSES[0], POSES[1])), atol=1e-9)
 
@@ -253,8 +253,8 @@ def test_late_fusion_drops_partner_boxes_of_the_receiver_itself(frame):
     encoding = detector.encode(frame, POSES)
     receiver_in_partner = transform_boxes(np.array([[0.5, 0.0, -1.0, 4.0, 1.7, 1.5, 0.0]]),
                                           relative(POSES[1], POSES[0]))
-    encoding.solo[0] = Detections.empty()
-    encoding.solo[1] = Detections(receiver_in_partner, np.array([0.9]), np.array([0]))
+    encoding.ego_detections[0] = Detections.empty()
+    encoding.ego_detections[1] = Detections(receiver_in_partner, np.array([0.9]), np.array([0]))
     assert len(detector.detect(encoding, 0, {1: "boxes"})) == 0
 
 
@@ -326,3 +326,51 @@ def test_the_pooling_models_fuse_from_the_sent_cells_as_from_the_stack(fusion, g
         stacked = detector._fused(stack, mask, None)
     assert not torch.equal(stack[:, 0], stacked)  # the partners changed the maps (else the test tells nothing)
     torch.testing.assert_close(fast, stacked, rtol=0, atol=0)
+
+
+def test_a_fusion_model_opts_into_the_pooled_inputs_by_its_hook(frame):
+    """A model that sets ``pooled_inputs`` (without subclassing PoolingFusion) is fed the max and mean from the
+    sent cells at inference, and the stack in training; the numbers agree."""
+    from perception.models.fusion import FUSION_MODELS, FusionModel, register
+
+    calls = []
+
+    @register("_pooled_probe")
+    class Probe(FusionModel):
+        pooled_inputs = True
+
+        def __init__(self, channels, max_cav):
+            super().__init__()
+
+        def forward(self, features, mask, priors=None):
+            return masked_max(features, mask)
+
+        def from_pooled(self, pooled):
+            calls.append(pooled.shape)
+            return pooled[:, 0]
+
+    try:
+        detector = CooperativeDetector(TINY, "_pooled_probe").eval()
+        requests = [Request(0, {1: "full", 2: "sparse"}, 0.3)]
+        with torch.no_grad():
+            encoding = detector.encode(frame, POSES)
+            calls.clear()  # encode's solo maps go through the stack (one slot each)
+            fast = detector.fuse(encoding, requests)
+        assert len(calls) == 1
+        stacked = detector.fuse(encoding, requests)  # with gradients: the stack
+        assert len(calls) == 1
+        torch.testing.assert_close(fast, stacked, rtol=0, atol=0)
+    finally:
+        del FUSION_MODELS["_pooled_probe"]
+
+
+@pytest.mark.parametrize("fusion, cells, values", [
+    ("sada", (80, 80), 16), ("max", (80, 80), 16),  # the 64-channel shrunk map through the 4:1 compressor
+    ("v2vnet", (40, 40), 16), ("v2xvit", (40, 40), 16),  # the same at the shrink header's stride 2
+    ("att", (80, 80), (32 * 80 * 80 + 64 * 40 * 40 + 96 * 20 * 20) / (80 * 80)),  # every stage map, uncompressed
+    ("none", (80, 80), 1), ("late", (80, 80), 1), ("early", (80, 80), 1),  # no maps sent
+])
+def test_values_per_cell_is_what_a_full_message_of_the_lite_preset_carries(fusion, cells, values):
+    detector = CooperativeDetector("lite", fusion)
+    assert detector.feature_size == cells and detector.values_per_cell == values
+    assert CooperativeDetector(TINY, "sada").values_per_cell == TINY.shrink_channels  # no compressor

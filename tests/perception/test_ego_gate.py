@@ -6,10 +6,10 @@ import dataclasses
 import pytest
 import torch
 
-from perception.detector import CooperativeDetector
-from perception.fusion import build_fusion
-from perception.fusion._ego_gate import conv3x3_to_one
-from perception.train import load_matching_weights, model_parts
+from perception.models.detector import CooperativeDetector
+from perception.models.fusion import build_fusion
+from perception.models.fusion._ego_gate import conv3x3_to_one
+from perception.training.train import load_matching_weights, model_parts
 from tests.perception.test_samples import TINY
 
 

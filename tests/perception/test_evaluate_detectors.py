@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from perception.datasets.common import count_points_in_boxes
-from perception.detector import CooperativeDetector
-from perception.evaluate import evaluate, format_by_cavs, format_table, main
-from perception.geometry import invert_pose, pose_matrix, transform_boxes, transform_points
-from perception.head import Detections
-from perception.samples import open_frames
-from perception.scene import CAV, Frame, Objects
-from perception.synthetic import surface_points
+from perception.datasets.samples import open_frames
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.datasets.synthetic import surface_points
+from perception.evaluation.evaluate import evaluate, format_by_cavs, format_table, main
+from perception.models.detector import CooperativeDetector
+from perception.models.head import Detections
+from perception.utils.geometry import invert_pose, pose_matrix, transform_boxes, transform_points
 from tests.perception.test_samples import TINY, write_recording
 
 # Ego at the origin, partners 1 (8 m ahead) and 2 (8 m to the left). Vehicles 0-3 and pedestrian 4 lie in
@@ -103,8 +103,8 @@ def test_the_command_evaluates_a_checkpoint_and_writes_json(recording, tmp_path,
 
 def test_checkpoints_and_shipped_names_resolve_the_same_everywhere(tmp_path):
     from coopenv.backends import make_backend
-    from perception.evaluate import load_detector
-    from perception.resolve import resolve_detector
+    from perception.evaluation.evaluate import load_detector
+    from perception.models.resolve import resolve_detector
 
     CooperativeDetector(TINY, "none").save(tmp_path / "tiny.pt")
     assert resolve_detector(tmp_path / "tiny.pt").fusion_name == "none"
@@ -121,7 +121,7 @@ def test_checkpoints_and_shipped_names_resolve_the_same_everywhere(tmp_path):
 
 
 def test_a_shipped_name_means_the_shipped_detector_whatever_the_working_directory_holds(tmp_path, monkeypatch):
-    from perception.resolve import resolve_detector
+    from perception.models.resolve import resolve_detector
 
     monkeypatch.chdir(tmp_path)
     CooperativeDetector(TINY, "none").save(tmp_path / "lite-late")  # a stranger's file under a shipped name
@@ -131,7 +131,7 @@ def test_a_shipped_name_means_the_shipped_detector_whatever_the_working_director
 
 
 def test_the_plot_draws_every_run_with_a_sweep(recording, tmp_path):
-    from perception.plots import plot_ap_vs_cavs
+    from perception.evaluation.plots import plot_ap_vs_cavs
 
     runs = [{"checkpoint": name, "data": str(recording), **evaluate(VisibilityOracle(kind), open_frames(recording),
                                                                      progress=False)}
@@ -143,8 +143,8 @@ def test_the_plot_draws_every_run_with_a_sweep(recording, tmp_path):
 
 
 def test_recall_on_the_objects_only_partners_see(recording):
-    from perception.evaluate import partner_only_mask
-    from perception.samples import SceneLayout, fixed_group
+    from perception.datasets.samples import SceneLayout, fixed_group
+    from perception.evaluation.evaluate import partner_only_mask
 
     frame = occluded_frame(0.0)
     layout = SceneLayout.from_frame(frame)
@@ -170,7 +170,7 @@ def test_recall_on_the_objects_only_partners_see(recording):
 
 
 def test_matched_ground_truth_uses_the_ap_matching_rule():
-    from perception.metrics import matched_ground_truth
+    from perception.evaluation.metrics import matched_ground_truth
 
     gt = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0], [0, 5, 0, 0.6, 0.6, 1.7, 0]])
     labels = np.array([0, 0, 1])

@@ -2,9 +2,9 @@ import pytest
 import torch
 from torch import nn
 
-from perception.fusion import FusionModel, build_fusion, fusion_names
-from perception.fusion.pooling import masked_max, masked_mean
-from perception.fusion.registry import FUSION_MODELS, register
+from perception.models.fusion import FusionModel, build_fusion, fusion_names
+from perception.models.fusion.pooling import masked_max, masked_mean
+from perception.models.fusion.registry import FUSION_MODELS, register
 
 PAPER = ["max", "avg", "sada", "c3d", "cada", "att"]
 SYMMETRIC = ["max", "avg", "sada"]  # no slot is special
@@ -34,6 +34,16 @@ def test_registry_lists_the_paper_models():
         build_fusion("nope", 4, 5)
 
 
+def test_the_single_vehicle_modes_are_no_registered_model():
+    """Every fusion name is a single-vehicle mode or an intermediate model, never both; the ego-only modes are
+    single-vehicle ones."""
+    from perception.models.modes import EGO_ONLY_MODES, SINGLE_VEHICLE_MODES, is_intermediate
+
+    assert not set(SINGLE_VEHICLE_MODES) & set(fusion_names()) and set(EGO_ONLY_MODES) <= set(SINGLE_VEHICLE_MODES)
+    assert all(is_intermediate(name) for name in fusion_names())
+    assert not any(is_intermediate(name) for name in SINGLE_VEHICLE_MODES)
+
+
 def test_every_registered_model_is_a_fusion_model_and_register_refuses_others():
     assert all(issubclass(FUSION_MODELS[name], FusionModel) for name in fusion_names())
     with pytest.raises(TypeError, match="must subclass"):
@@ -54,8 +64,8 @@ def test_a_registered_model_enters_the_registry_and_the_contract_tests():
 
     try:
         assert "_probe" in fusion_names()
-        assert (Probe.fuses_stages, Probe.uses_shrink_header, Probe.shrink_kernel, Probe.shrink_stride) == \
-            (False, True, 1, 1)
+        assert (Probe.fuses_stages, Probe.uses_shrink_header, Probe.shrink_kernel, Probe.shrink_stride,
+                Probe.pooled_inputs) == (False, True, 1, 1, False)
         features, mask = inputs()
         torch.testing.assert_close(model("_probe")(features, mask), masked_max(features, mask))
     finally:
@@ -149,7 +159,7 @@ def test_gradients_flow():
 def test_depth_tap_conv3d_equals_conv3d(in_channels, kernel_size):
     import torch.nn.functional as F
 
-    from perception.fusion._conv3d import SingleOutputConv3d
+    from perception.models.fusion._conv3d import SingleOutputConv3d
 
     torch.manual_seed(0)
     conv = SingleOutputConv3d(in_channels, kernel_size)
@@ -161,7 +171,7 @@ def test_depth_tap_conv3d_equals_conv3d(in_channels, kernel_size):
 
 
 def test_untrained_cada_starts_at_the_identity_for_the_receiver():
-    """Issue 12: a fresh C-AdaFusion returns the receiver's (non-negative) map, alone, with padded slots and
+    """A fresh C-AdaFusion returns the receiver's (non-negative) map, alone, with padded slots and
     with partners, whose weights start at 0 but get gradients."""
     features, mask = inputs(n=3)
     fusion = model("cada")
@@ -187,7 +197,7 @@ def test_cada_identity_init_draws_the_same_random_numbers():
 
 
 def test_untrained_c3d_starts_as_the_sum_of_the_slots():
-    """Issue 12: a fresh C-3DFusion passes the receiver's map alone unchanged and adds every partner's sent
+    """A fresh C-3DFusion passes the receiver's map alone unchanged and adds every partner's sent
     cells to it, so an object only a partner sees reaches the head; every present slot gets a gradient."""
     features, mask = inputs(n=3)
     fusion = model("c3d")

@@ -7,9 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from perception.fusion import build_fusion
-from perception.fusion._agent_attention import HeterogeneousAgentAttention
-from perception.fusion._window_attention import WindowAttention
+from perception.models.fusion import build_fusion
+from perception.models.fusion._agent_attention import HeterogeneousAgentAttention
+from perception.models.fusion._window_attention import WindowAttention
 
 C = 8
 TINY = {

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from perception import geometry as g
+from perception.utils import geometry as g
 
 coordinate = st.floats(-500, 500, allow_nan=False)
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
@@ -53,7 +53,7 @@ def test_points_round_trip_between_frames(a, b):
 @settings(max_examples=100, deadline=None)
 @given(coordinate, coordinate, angle, coordinate, coordinate, angle)
 def test_boxes_move_with_their_corners(x, y, yaw, tx, ty, turn):
-    from perception.boxes import box_corners
+    from perception.utils.boxes import box_corners
 
     boxes = np.array([[x, y, 1.0, 4.0, 2.0, 1.5, yaw], [0.0, 3.0, -1.0, 0.6, 0.6, 1.7, 0.3]])
     transform = g.pose_matrix(tx, ty, 0.5, 0.0, 0.0, turn)

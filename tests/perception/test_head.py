@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from perception.config import load_preset
-from perception.head import AnchorGrid, AnchorHead, BoxCoder, assign_targets, decode_detections
-from perception.loss import box_regression_loss, detection_loss, focal_loss
+from perception.models.config import load_preset
+from perception.models.head import AnchorGrid, AnchorHead, BoxCoder, assign_targets, decode_detections
+from perception.training.loss import box_regression_loss, detection_loss, focal_loss
 
 CONFIG = dataclasses.replace(load_preset("lite"), point_range=(-6.4, -6.4, -3.0, 6.4, 6.4, 1.0))  # 16 x 16 cells
 

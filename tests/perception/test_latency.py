@@ -6,13 +6,13 @@ import pytest
 import torch
 
 from perception.datasets.common import DatasetError
-from perception.detector import CooperativeDetector
-from perception.evaluate import _delayed_members
-from perception.geometry import pose_matrix
-from perception.latency import delay_pair, delayed_frame
-from perception.samples import CachedStageDataset, StageCache, fixed_group, group_poses, open_frames
-from perception.scene import Frame
-from perception.train import TrainSettings
+from perception.datasets.latency import delay_pair, delayed_frame
+from perception.datasets.samples import CachedStageDataset, StageCache, fixed_group, group_poses, open_frames
+from perception.datasets.scene import Frame
+from perception.evaluation.evaluate import _delayed_members
+from perception.models.detector import CooperativeDetector
+from perception.training.train import TrainSettings
+from perception.utils.geometry import pose_matrix
 from tests.perception.test_samples import TINY, synthetic_frame, write_recording
 
 STAMPS = [0.0, 0.1, 0.2, 0.3]

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from perception.metrics import APEvaluator, FrameQuality, format_ap_table, frame_quality, voc_ap
+from perception.evaluation.metrics import (
+    APEvaluator,
+    FrameQuality,
+    format_ap_table,
+    frame_quality,
+    greedy_match,
+    voc_ap,
+)
 from tests.perception import shapely_reference as ref
 
 
@@ -131,17 +138,25 @@ def test_accepts_torch_tensors_and_resets():
     assert len(evaluator) == 0
 
 
-def test_many_frames_batched_in_chunks_agree(monkeypatch):
-    import perception.metrics as evaluation
-
+def test_greedy_match_rows_are_independent_and_stay_in_their_frame_and_class():
     rng = np.random.default_rng(2)
-    frames = random_frames(rng, 50)
-    whole = APEvaluator(iou_thresholds=(0.5,))
-    for f in frames:
-        whole.add(*f)
-    expected = whole.result()
-    monkeypatch.setattr(evaluation, "_PADDED_ELEMENTS", 64)  # forces many small chunks
-    assert whole.result() == expected
+    frames = random_frames(rng, 50, labels=True)
+    pred, scores, gt, pred_labels, gt_labels = (np.concatenate(column) for column in zip(*frames, strict=True))
+    counts, gt_counts = np.array([len(f[1]) for f in frames]), np.array([len(f[2]) for f in frames])
+    thresholds = np.stack([np.full(len(scores), 0.3), np.where(pred_labels == 0, 0.5, np.inf),
+                           np.where(scores >= 0.5, 0.7, np.inf)])
+    matches = greedy_match(pred, scores, pred_labels, counts, gt, gt_labels, gt_counts, thresholds)
+    assert matches.shape == thresholds.shape and (matches >= 0).sum() > 20
+    for t in range(3):
+        np.testing.assert_array_equal(matches[t], greedy_match(pred, scores, pred_labels, counts, gt, gt_labels,
+                                                               gt_counts, thresholds[t:t + 1])[0])
+        hit = matches[t] >= 0
+        assert not hit[np.isinf(thresholds[t])].any()  # inf keeps a detection out
+        assert len(np.unique(matches[t, hit])) == hit.sum()  # a box is taken once
+        assert (gt_labels[matches[t, hit]] == pred_labels[hit]).all()
+        frame_of = np.repeat(np.arange(len(frames)), counts)
+        np.testing.assert_array_equal(np.searchsorted(np.cumsum(gt_counts), matches[t, hit], side="right"),
+                                      frame_of[hit])
 
 
 def test_voc_ap_by_hand():
@@ -195,7 +210,7 @@ def test_bad_settings(kwargs, name):
 
 
 def test_frame_qualities_batch_equals_one_at_a_time():
-    from perception.metrics import frame_qualities
+    from perception.evaluation.metrics import frame_qualities
 
     rng = np.random.default_rng(5)
     frames = [(p, s, g, pl, gl) for p, s, g, pl, gl in random_frames(rng, 30, labels=True)]

@@ -10,8 +10,8 @@ import yaml
 
 from perception.datasets.common import DatasetError, DatasetWarning, count_points_in_boxes
 from perception.datasets.opv2v import OPV2V, read_pcd, write_frame, write_pcd
-from perception.geometry import pose_matrix, transform_points
-from perception.scene import CAV, Frame, Objects
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.utils.geometry import pose_matrix, transform_points
 
 
 def synthetic_frame(timestamp=0.3, seed=0) -> Frame:

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from perception.config import BackboneConfig, load_preset
-from perception.detector import CooperativeDetector
-from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes
-from perception.orientation import (
+from perception.datasets.synthetic import synthetic_cloud
+from perception.models.config import BackboneConfig, load_preset
+from perception.models.detector import CooperativeDetector
+from perception.models.orientation import (
     from_map_frame,
     into_map_frames,
     lattice_offsets,
@@ -20,8 +20,8 @@ from perception.orientation import (
     maps_relative,
     to_map_frame,
 )
-from perception.structures import Request, Sample
-from perception.synthetic import synthetic_cloud
+from perception.models.structures import Request, Sample
+from perception.utils.geometry import invert_pose, pose_matrix, relative, transform_boxes
 
 ALIGNED = dataclasses.replace(
     load_preset("lite"), point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0), pfn_channels=16,
@@ -143,7 +143,7 @@ def test_the_lattice_centres_every_map_on_a_world_cell():
 
 def test_a_lattice_warp_copies_a_partners_cells_exactly():
     """Between maps on the lattice the warp is a whole-cell shift: every cell a copy, no interpolation."""
-    from perception.warp import bev_affine, warp
+    from perception.models.warp import bev_affine, warp
 
     transform = maps_relative(POSES, map_frames(ALIGNED, POSES), [0], [1])
     x0, y0, _, x1, y1, _ = ALIGNED.point_range
@@ -158,7 +158,7 @@ def test_a_lattice_warp_copies_a_partners_cells_exactly():
 
 
 def test_group_poses_keep_every_sensors_offset_from_the_lattice():
-    from perception.samples import group_poses
+    from perception.datasets.samples import group_poses
 
     far = POSES.copy()
     far[:, :2, 3] += [1234.37, -987.65]  # a world origin far away

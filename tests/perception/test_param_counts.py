@@ -1,4 +1,4 @@
-from perception.param_counts import PAPER_TABLE_1, main, parameter_table
+from perception.evaluation.param_counts import PAPER_TABLE_1, main, parameter_table
 
 
 def test_paper_opv2v_parameter_counts_match_table_1(capsys):

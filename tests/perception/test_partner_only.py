@@ -1,21 +1,21 @@
-"""Issue 12: a shipped intermediate-fusion model must find an object that only a partner has LiDAR points on,
+"""A shipped intermediate-fusion model must find an object that only a partner has LiDAR points on,
 as late fusion does with the partner's boxes.
 
 The frame is live highway-env traffic with coop-synth's validation settings (intersection, 5 CAVs, 2 Hz, 5
 substeps, seed 10000, the 7th frame); the object is a car 30 m ahead of the ego, which none of the ego's beams
-reach and its partners see. S-AdaFusion and F-Cooper, retrained on lattice maps with a fitted compressor
-(docs/training.md, "Session 3"), and C-3DFusion, retrained on them in session 6, find it.
+reach and its partners see. The shipped S-AdaFusion, F-Cooper and C-3DFusion, retrained on lattice maps with a
+fitted compressor (docs/training.md, "The recipe of the shipped weights"), find it.
 """
 
 import numpy as np
 import pytest
 import torch
 
-from perception.evaluate import RECALL_IOU, RECALL_MIN_SCORE, partner_only_mask
-from perception.metrics import matched_ground_truth
-from perception.resolve import resolve_detector
-from perception.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth
-from perception.structures import Request
+from perception.datasets.samples import SceneLayout, crop_to_range, fixed_group, group_ground_truth
+from perception.evaluation.evaluate import RECALL_IOU, RECALL_MIN_SCORE, partner_only_mask
+from perception.evaluation.metrics import matched_ground_truth
+from perception.models.resolve import resolve_detector
+from perception.models.structures import Request
 
 SEED, STEPS = 10000, 6
 TARGET_XY = (30.4, 4.0)  # the car's centre in the ego's frame, metres

@@ -1,4 +1,4 @@
-"""``--partner-only-weight`` (issue 12): the focal and regression terms of the anchors assigned to objects only
+"""``--partner-only-weight``: the focal and regression terms of the anchors assigned to objects only
 partners see count W times; W = 1 is the unweighted loss exactly."""
 
 import dataclasses
@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from perception.detector import CooperativeDetector
-from perception.evaluate import partner_only_mask
-from perception.head import AnchorGrid, assign_targets, assign_weighted_targets
-from perception.loss import box_regression_loss, detection_loss, focal_loss
-from perception.samples import CachedStageDataset, StageCache, fixed_group, group_partner_only, open_frames
-from perception.scene import Objects
-from perception.train import TrainSettings, loss_from_stages
+from perception.datasets.samples import CachedStageDataset, StageCache, fixed_group, group_partner_only, open_frames
+from perception.datasets.scene import Objects
+from perception.evaluation.evaluate import partner_only_mask
+from perception.models.detector import CooperativeDetector
+from perception.models.head import AnchorGrid, assign_targets, assign_weighted_targets
+from perception.training.loss import box_regression_loss, detection_loss, focal_loss
+from perception.training.train import TrainSettings, loss_from_stages
 from tests.perception.test_samples import TINY, synthetic_frame, write_recording
 
 CONFIG = dataclasses.replace(TINY, compression_ratio=2)

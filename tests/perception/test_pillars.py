@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from perception.config import load_preset
-from perception.pillars import PillarEncoder, PillarGrid, pillarize
+from perception.models.config import load_preset
+from perception.models.pillars import PillarEncoder, PillarGrid, pillarize
 
 CONFIG = dataclasses.replace(load_preset("lite"), point_range=(-8.0, -6.4, -3.0, 8.0, 6.4, 1.0),
                              max_pillars_test=5, max_pillars_train=5, max_points_per_pillar=3,
@@ -108,7 +108,7 @@ def test_cuda_matches_cpu():
 
 @pytest.mark.parametrize("limits", [(32, 100000), (3, 100000), (32, 40), (2, 25)])
 def test_compiled_and_torch_paths_agree(limits):
-    from perception.pillars import _pillarize_cpu, _pillarize_torch
+    from perception.models.pillars import _pillarize_cpu, _pillarize_torch
 
     rng = np.random.default_rng(4)
     clouds = [torch.from_numpy(np.column_stack([rng.normal(0, 3, n), rng.normal(0, 2, n), rng.uniform(-3.5, 1.5, n),

@@ -9,12 +9,19 @@ import pytest
 import torch
 
 import perception
-from perception.config import BackboneConfig, load_preset
-from perception.detector import CooperativeDetector
-from perception.evaluate import evaluate
-from perception.pack import pack
-from perception.pretrained import PRETRAINED_DIR, ChecksumError, main, pretrained_info, pretrained_path, verify_file
-from perception.samples import open_frames
+from perception.datasets.samples import open_frames
+from perception.evaluation.evaluate import evaluate
+from perception.models.config import BackboneConfig, load_preset
+from perception.models.detector import CooperativeDetector
+from perception.models.pretrained import (
+    PRETRAINED_DIR,
+    ChecksumError,
+    main,
+    pretrained_info,
+    pretrained_path,
+    verify_file,
+)
+from perception.training.pack import pack
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
            "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet", "lite-v2xvit"]
@@ -51,8 +58,8 @@ def test_the_shipped_files_verify_without_the_detector(capsys):
     assert main(["verify"]) == 0
     assert "lite-sada: ok" in capsys.readouterr().out
     # the manifest and checkpoint modules stand alone: loading them does not load the detector
-    code = ("import sys, perception.pretrained, perception.checkpoint; "
-            "sys.exit(any(m in sys.modules for m in ('perception.detector', 'perception.evaluate')))")
+    code = ("import sys, perception.models.pretrained, perception.models.checkpoint; "
+            "sys.exit(any(m in sys.modules for m in ('perception.models.detector', 'perception.evaluation.evaluate')))")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
@@ -74,7 +81,7 @@ def test_pack_ships_a_checkpoint_in_float16(tmp_path):
 
 
 def test_rescore_records_every_shipped_ap_on_a_new_slice_and_leaves_the_weights(tmp_path):
-    from perception.pack import rescore, slice_ap
+    from perception.training.pack import rescore, slice_ap
     from tests.perception.test_samples import TINY, synthetic_frame, write_recording
 
     torch.manual_seed(0)
@@ -124,7 +131,7 @@ def test_a_shipped_detector_reproduces_its_recorded_ap(name, fixed_slice):
 @pytest.mark.parametrize("name", ["lite-max", "lite-sada", "lite-sada-gate"])
 def test_the_retrained_fusion_models_beat_no_fusion_on_the_slice(name):
     """Quality, not only regression: on the recorded slice (36 frames of coop-synth's test intersections), the
-    models retrained in issue 12 are above the ego alone at vehicle AP@0.7 (the slice tells models apart)."""
+    models trained to use partners' maps are above the ego alone at vehicle AP@0.7 (the slice tells models apart)."""
     alone = pretrained_info("lite-none")["slice_ap"]["vehicle"]["0.7"]
     assert pretrained_info(name)["slice_ap"]["vehicle"]["0.7"] > alone + 0.03
     shipped = {json.dumps(pretrained_info(n)["slice_ap"], sort_keys=True) for n in SHIPPED}

@@ -5,14 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from perception.boxes import box_corners
-from perception.config import BackboneConfig, load_preset
 from perception.datasets.common import DatasetError, count_points_in_boxes
 from perception.datasets.opv2v import write_frame
-from perception.detector import CooperativeDetector
-from perception.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
-from perception.orientation import headings, into_map_frames, lattice_offsets, map_frames
-from perception.samples import (
+from perception.datasets.samples import (
     Augmentation,
     CachedStageDataset,
     CooperativeDataset,
@@ -24,8 +19,13 @@ from perception.samples import (
     open_frames,
     random_group,
 )
-from perception.scene import CAV, Frame, Objects
-from perception.synthetic import synthetic_cloud
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.datasets.synthetic import synthetic_cloud
+from perception.models.config import BackboneConfig, load_preset
+from perception.models.detector import CooperativeDetector
+from perception.models.orientation import headings, into_map_frames, lattice_offsets, map_frames
+from perception.utils.boxes import box_corners
+from perception.utils.geometry import invert_pose, pose_matrix, relative, transform_boxes, transform_points
 
 TINY = dataclasses.replace(
     load_preset("lite"), name="tiny", point_range=(-12.8, -12.8, -3.0, 12.8, 12.8, 1.0), pfn_channels=16,

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from perception.geometry import pose_matrix
-from perception.scene import CAV, Frame, Objects
+from perception.datasets.scene import CAV, Frame, Objects
+from perception.utils.geometry import pose_matrix
 
 
 def make_frame():

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from perception.boxes import bev_iou
-from perception.synthetic import DetectorProfile, evaluate_profile, simulate_detections, synthetic_scene
+from perception.datasets.synthetic import DetectorProfile, evaluate_profile, simulate_detections, synthetic_scene
+from perception.utils.boxes import bev_iou
 
 
 def test_scene_has_no_overlapping_boxes():

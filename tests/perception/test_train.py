@@ -5,9 +5,9 @@ import pytest
 import torch
 import yaml
 
-from perception.detector import CooperativeDetector
-from perception.samples import CachedStageDataset, CooperativeDataset, StageCache, open_frames, random_group
-from perception.train import (
+from perception.datasets.samples import CachedStageDataset, CooperativeDataset, StageCache, open_frames, random_group
+from perception.models.detector import CooperativeDetector
+from perception.training.train import (
     Trainer,
     TrainSettings,
     epoch_order,
@@ -138,7 +138,7 @@ def test_schedule_and_epoch_order():
     assert not np.array_equal(order, epoch_order(5, 12, seed=0, epoch=4))
 
 
-# ------------------------------------------------------------------------------------------------ issue 12
+# ------------------------------------------------------------------------------ what partners alone see
 
 COMPRESSED = dataclasses.replace(TINY, name="tiny-compressed", compression_ratio=4)
 
@@ -152,7 +152,7 @@ def compressed_preset(tmp_path_factory):
 
 def _old_random_group(layout, max_cav, communication_range, rng):
     """random_group as it was before min_cav (the default must draw exactly this)."""
-    from perception.samples import _in_range
+    from perception.datasets.samples import _in_range
 
     ego = int(rng.integers(len(layout)))
     candidates = _in_range(layout, ego, communication_range)
@@ -175,7 +175,7 @@ def test_default_loss_is_the_detection_loss_and_reconstruction_trains_only_the_c
                                + 0.5 * weighted["reconstruction"])
     detector.zero_grad()
     encoding = detector.encode([c for s in batch for c in s.clouds], np.concatenate([s.poses for s in batch]),
-                               solo=False)
+                               with_ego=False)
     detector.reconstruction_loss(encoding.local).backward()  # the maps are detached: only the compressor learns
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in detector.compressor.parameters()
                if p.requires_grad and p.ndim > 1)
@@ -276,7 +276,7 @@ def test_new_settings_are_checked(recording, preset, compressed_preset, tmp_path
 
 
 def test_min_cav_draws_larger_groups_and_defaults_to_the_old_draw():
-    from perception.samples import SceneLayout
+    from perception.datasets.samples import SceneLayout
 
     rng = np.random.default_rng(4)
     frame = synthetic_frame(rng, n_cavs=5, n_cars=7, spread=20.0)
@@ -401,7 +401,7 @@ def test_reconstruction_only_trains_the_compressor_on_every_map(recording, compr
         local = trainer.detector.encode_stages(stages, np.concatenate([s.poses for s in batch])).local
     else:
         local = trainer.detector.encode([c for s in batch for c in s.clouds],
-                                        np.concatenate([s.poses for s in batch]), solo=False).local
+                                        np.concatenate([s.poses for s in batch]), with_ego=False).local
     assert len(local) == sum(len(s.poses) for s in batch) > 2  # the partners' maps too
     torch.testing.assert_close(losses["loss"], trainer.detector.reconstruction_loss(local))
     trainer.fit()

@@ -1,4 +1,4 @@
-"""Detector training under torch DDP (issue 16): two gloo processes started by torchrun compute what one process
+"""Detector training under torch DDP: two gloo processes started by torchrun compute what one process
 computes with the doubled batch, only rank 0 writes, and a killed run resumes."""
 
 import contextlib
@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from perception.distributed import process_group
-from perception.train import Trainer
+from perception.training.distributed import process_group
+from perception.training.train import Trainer
 from tests.perception.test_train import compressed_preset, recording, settings  # noqa: F401 (fixtures)
 
 ROOT = Path(__file__).resolve().parents[2]

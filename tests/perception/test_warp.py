@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from perception.backbone import BEVBackbone
-from perception.config import BackboneConfig, load_preset
-from perception.geometry import pose_matrix
-from perception.pillars import PillarEncoder
-from perception.warp import bev_affine, warp, warp_cells
+from perception.models.backbone import BEVBackbone
+from perception.models.config import BackboneConfig, load_preset
+from perception.models.pillars import PillarEncoder
+from perception.models.warp import bev_affine, warp, warp_cells
+from perception.utils.geometry import pose_matrix
 
 EXTENT = (-8.0, -8.0, 8.0, 8.0)  # a 20 x 20 map of 0.8 m cells
 

@@ -3,7 +3,7 @@ import pytest
 
 from coopenv.baselines import make_policy
 from coopenv.lidar import LidarSimulator
-from coopenv.observation import OWN, SLOT
+from coopenv.observation import EGO, SLOT
 from policies.imitation import clone, demonstrations
 from policies.sb3 import train
 
@@ -14,7 +14,7 @@ BUDGETS = [{"budget": "dsrc-3.6"}, {"budget": "cv2x-7.2"}]
 def test_demonstrations_hold_every_agent_step_with_discounted_returns():
     teacher = make_policy("where2comm-fresh")
     bandit = demonstrations(teacher, FAST, BUDGETS, seeds=[0, 1], gamma=0.0)
-    assert len(bandit) == 2 * 2 * 12 * 4 and bandit.observations.shape[1] == len(OWN) + 3 * len(SLOT)
+    assert len(bandit) == 2 * 2 * 12 * 4 and bandit.observations.shape[1] == len(EGO) + 3 * len(SLOT)
     assert bandit.actions.shape == (len(bandit), 3) and bandit.actions.max() > 0
     discounted = demonstrations(teacher, FAST, BUDGETS[:1], seeds=[0], gamma=0.5)
     same = demonstrations(teacher, FAST, BUDGETS[:1], seeds=[0], gamma=0.0)

@@ -117,7 +117,7 @@ def test_padded_agents_keep_a_leaving_cav(tmp_path):
 
 
 def test_a_short_ppo_run_beats_requesting_nothing_boxes_and_random_on_held_out_seeds():
-    """Issue 14: with the oracle and the default 32-channel LiDAR (where maps pay), 4,096 steps of parameter-shared
+    """With the oracle and the default 32-channel LiDAR (where maps pay), 4,096 steps of parameter-shared
     PPO on 4 pre-rolled scenes beat requesting nothing, boxes from everyone and random requests on two seeds it
     never saw, and come within 0.01 of the best fixed rule (where2comm there, about 0.04 above boxes)."""
     config = {"detector": "oracle", "max_cycles": 20, "cache": 4, "episode_seeds": 4}

@@ -1,0 +1,67 @@
+"""Late and early fusion: what a receiver merges outside the network.
+
+- Late: :func:`merge_boxes`, the partners' own detections moved into the receiver's frame, cropped to its
+  view (:func:`in_view`) and merged with its own by NMS.
+- Early: :func:`merged_cloud`, the partners' raw clouds (each without its own vehicle's points) moved into
+  the receiver's frame and appended to its cloud, before encoding.
+
+Functions of the preset (:class:`~perception.models.config.DetectorConfig`); the detector calls them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from perception.models.config import DetectorConfig
+from perception.models.head import Detections
+from perception.utils.boxes import nms
+from perception.utils.geometry import relative, transform_boxes
+
+__all__ = ["in_view", "merge_boxes", "merged_cloud"]
+
+
+def in_view(config: DetectorConfig, detections: Detections) -> Detections:
+    """What a receiver reports: boxes centred inside its range and not on its own footprint (partners' maps and
+    boxes show the receiver itself, which it never detects)."""
+    b = detections.boxes
+    keep = config.in_range(b) & ~config.on_own_vehicle(b)
+    if keep.all():
+        return detections
+    return Detections(b[keep], detections.scores[keep], detections.labels[keep])
+
+
+def merge_boxes(config: DetectorConfig, own: Detections,
+                partners: Sequence[tuple[Detections, np.ndarray]]) -> Detections:
+    """Late fusion: ``own`` detections and, per partner, its detections and its (4, 4) ``receiver_from_partner``
+    transform; the partners' boxes are moved into the receiver's frame, those in its view kept, and all merged
+    by NMS (at most ``max_detections``). Without partners, ``own`` as it is."""
+    if not partners:
+        return own
+    parts = [own]
+    for theirs, receiver_from_partner in partners:
+        moved = transform_boxes(theirs.boxes, receiver_from_partner)
+        parts.append(in_view(config, Detections(moved, theirs.scores, theirs.labels)))
+    boxes = np.concatenate([d.boxes for d in parts])
+    scores = np.concatenate([d.scores for d in parts])
+    labels = np.concatenate([d.labels for d in parts])
+    keep = nms(boxes, scores, config.nms_threshold, labels=labels)[:config.max_detections]
+    return Detections(boxes[keep], scores[keep], labels[keep])
+
+
+def merged_cloud(config: DetectorConfig, clouds: Sequence[torch.Tensor], poses: np.ndarray, receiver: int,
+                 partners: Sequence[int]) -> torch.Tensor:
+    """Early fusion: the receiver's cloud plus its partners' (each without its own vehicle's points), moved by
+    the ``world_from_sensor`` ``poses`` into the receiver's frame."""
+    parts = [clouds[receiver]]
+    for p in partners:
+        cloud = clouds[p]
+        if config.own_vehicle is not None:
+            cloud = cloud[~config.on_own_vehicle(cloud)]
+        transform = torch.as_tensor(relative(poses[receiver], poses[p]), dtype=torch.float32, device=cloud.device)
+        moved = cloud.clone()
+        moved[:, :3] = cloud[:, :3] @ transform[:3, :3].T + transform[:3, 3]
+        parts.append(moved)
+    return torch.cat(parts)
