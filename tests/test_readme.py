@@ -27,7 +27,7 @@ def test_the_rl_quickstart_runs():
 
 
 def test_the_baselines_and_training_snippet_runs_shortened():
-    code = snippet("from coopenv.baselines import")
+    code = snippet("policies.sweep(")
     for written, run in SHORTER:
         assert written in code, f"the README's training snippet no longer says {written!r}"
         code = code.replace(written, run)
