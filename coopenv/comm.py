@@ -19,9 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.utils.validation import real_number
+
 __all__ = [
     "NOTHING", "BOXES", "MAX_LEVELS", "DEFAULT_SPARSE", "MessageLevels", "LINK_PRESETS", "FRAME_RATE",
-    "budget_bytes", "Link", "PayloadSizes", "Allocation", "allocate",
+    "MAX_BUDGET", "budget_bytes", "Link", "PayloadSizes", "Allocation", "allocate",
 ]
 
 NOTHING, BOXES = 0, 1
@@ -29,6 +31,7 @@ MAX_LEVELS = 8  # nothing, boxes, at most five sparse sizes, full
 # Sparse sizes (fractions of the map's cells): the smallest about as many bytes as a partner's boxes.
 DEFAULT_SPARSE = (0.005, 0.02, 0.1)
 FRAME_RATE = 10  # Hz: a link's budget per frame is its rate / 10
+MAX_BUDGET = 10 ** 9  # bytes per frame (80 Gbit/s at 10 Hz): far above any V2X link, well within int64 sums
 
 # Effective V2X link rates (bits/s): DSRC 802.11p at 27 Mbit/s (V2X-ViT's assumption), LTE-V2X / C-V2X
 # 7.2 Mbit/s and DSRC at 3.6 Mbit/s (the rates simulators use), 3GPP's extended-sensor 25 Mbit/s.
@@ -43,14 +46,15 @@ REQUEST_BLOCK = 4  # a request map bit covers 4 x 4 cells of the feature map
 
 def budget_bytes(budget: str | int | float) -> int:
     """Bytes per frame a receiver may take in: a link preset's rate over 10 frames per second (``dsrc-27``
-    337,500; ``cv2x-7.2`` 90,000; ``dsrc-3.6`` 45,000) or a byte count."""
+    337,500; ``cv2x-7.2`` 90,000; ``dsrc-3.6`` 45,000) or a byte count from 1 to :data:`MAX_BUDGET`."""
     if isinstance(budget, str):
         if budget not in LINK_PRESETS:
             raise ValueError(f"budget must be a byte count or one of {sorted(LINK_PRESETS)}, got {budget!r}")
         return LINK_PRESETS[budget] // 8 // FRAME_RATE
     if isinstance(budget, bool) or not isinstance(budget, int | float | np.integer | np.floating) \
-            or not np.isfinite(budget) or budget < 1:
-        raise ValueError(f"budget must be a byte count >= 1 or a link preset name, got {budget!r}")
+            or not 1 <= budget <= MAX_BUDGET:  # NaN and infinities fail the comparison
+        raise ValueError(f"budget must be a byte count from 1 to {MAX_BUDGET:,} or a link preset name "
+                         f"({', '.join(LINK_PRESETS)}), got {budget!r}")
     return int(budget)
 
 
@@ -80,8 +84,10 @@ class MessageLevels:
 
     def __post_init__(self):
         try:
-            sparse = tuple(float(f) for f in self.sparse)
-        except (TypeError, ValueError):
+            if isinstance(self.sparse, str | bytes):
+                raise TypeError
+            sparse = tuple(real_number(f, f"levels[{k}]") for k, f in enumerate(self.sparse))
+        except TypeError:
             raise ValueError(f"levels must be a sequence of sparse cell fractions, got {self.sparse!r}") from None
         if not all(0 < f < 1 for f in sparse) or list(sparse) != sorted(set(sparse)):
             raise ValueError(f"levels must be distinct ascending fractions in (0, 1), got {self.sparse!r}")

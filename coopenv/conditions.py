@@ -21,13 +21,12 @@ the frame index and the vehicles' positions in the frame, so cached and live run
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from perception.utils.geometry import pose_matrix
-from perception.utils.validation import integer, non_negative_number
+from perception.utils.validation import integer, non_negative_number, real_number
 
 __all__ = ["Latency", "Loss", "Conditions", "PRESETS", "make_conditions", "FrameDraws"]
 
@@ -35,12 +34,16 @@ _SEED = 0x5EED_C0DE  # keeps the conditions' draws apart from the detector's and
 
 
 def _pair(name: str, value) -> tuple[float, float]:
+    """``value``, two finite real numbers (not strings or bools), as a pair of floats."""
     try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair of numbers, got {value!r}") from None
-    if not (math.isfinite(a) and math.isfinite(b)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+        if isinstance(value, str | bytes):
+            raise TypeError
+        items = list(value)
+    except TypeError:
+        items = None
+    if items is None or len(items) != 2:
+        raise ValueError(f"{name} must be a pair of numbers, got {value!r}")
+    a, b = (real_number(v, f"{name}[{k}]") for k, v in enumerate(items))
     return a, b
 
 

@@ -23,23 +23,28 @@ from coopenv.conditions import Conditions, Latency, Loss, make_conditions
 from coopenv.episode_cache import EpisodeCache
 from coopenv.quality import QUALITIES
 from coopenv.rewards import Reward
-from perception.utils.validation import flag, integer, non_negative_number
+from perception.utils.validation import flag, integer, non_negative_number, real_number
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "RewardConfig",
-           "MemoryConfig", "EnvConfig", "KEYWORDS", "RENDER_MODES", "DEFAULT_FUSION_MEMO"]
+           "MemoryConfig", "EnvConfig", "KEYWORDS", "RENDER_MODES", "DEFAULT_FUSION_MEMO", "MAX_EPISODE_SEEDS",
+           "MAX_BEV_SIZE", "MAX_BYTES_PER_VALUE", "MAX_CACHED_FRAMES"]
 
 RENDER_MODES = ("rgb_array", "human")
 # Receiver visits the fusion memo keeps by default: one request pattern of every receiver of 25 four-CAV episodes
 # of 100 frames, or several of fewer (an entry is a few kB: the key and the fused boxes).
 DEFAULT_FUSION_MEMO = 10_000
+MAX_EPISODE_SEEDS = 2 ** 31  # the pool unseeded resets draw from when episode_seeds is not set
+MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of float32 per agent and frame
+MAX_BYTES_PER_VALUE = 8  # a float64
+MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
 
 
 @dataclass(frozen=True)
 class SceneConfig:
     """Live highway-env traffic (``scenario``, ``n_cavs`` LiDAR vehicles, ``lidar``) or a recording
-    (``data_dir``); episodes of at most ``max_cycles`` frames, drawn from ``range(episode_seeds)`` when set;
-    partners within ``communication_range`` metres; ``source_options``: keywords for the kind of source that
-    serves the scene (live traffic: ``n_pedestrians``, ``substeps``, ``env_config``; see
+    (``data_dir``); episodes of at most ``max_cycles`` frames, drawn from ``range(episode_seeds)`` when set
+    (at most 2**31); partners within ``communication_range`` metres; ``source_options``: keywords for the kind
+    of source that serves the scene (live traffic: ``n_pedestrians``, ``substeps``, ``env_config``; see
     :mod:`coopenv.sources`)."""
 
     scenario: str = "intersection"
@@ -57,7 +62,10 @@ class SceneConfig:
             raise ValueError("communication_range must be positive, got 0")
         object.__setattr__(self, "communication_range", float(self.communication_range))
         if self.episode_seeds is not None:
-            object.__setattr__(self, "episode_seeds", integer(self.episode_seeds, "episode_seeds", 1))
+            seeds = integer(self.episode_seeds, "episode_seeds", 1)
+            if seeds > MAX_EPISODE_SEEDS:
+                raise ValueError(f"episode_seeds must be an integer from 1 to 2**31, got {seeds!r}")
+            object.__setattr__(self, "episode_seeds", seeds)
         if self.source_options is not None and not isinstance(self.source_options, Mapping):
             raise ValueError(f"source_options must be a dict of keywords, got {type(self.source_options).__name__}")
         object.__setattr__(self, "source_options", MappingProxyType(dict(self.source_options or {})))
@@ -76,7 +84,7 @@ class DetectorChoice:
 class AgentConfig:
     """What an agent sees and does: ``partners`` slots (None: every other CAV), ``action_mode`` "levels"
     (nothing / boxes / sparse / full per slot) or "whom" (full map or nothing), ``observation`` "flat" or
-    "dict" (adds a ``bev_size`` raster)."""
+    "dict" (adds a ``bev_size`` raster, at most :data:`MAX_BEV_SIZE` cells a side)."""
 
     partners: int | None = None
     action_mode: str = "levels"
@@ -88,15 +96,18 @@ class AgentConfig:
             raise ValueError(f"action_mode must be 'levels' or 'whom', got {self.action_mode!r}")
         if self.observation not in ("flat", "dict"):
             raise ValueError(f"observation must be 'flat' or 'dict', got {self.observation!r}")
-        object.__setattr__(self, "bev_size", integer(self.bev_size, "bev_size", 1))
+        if integer(self.bev_size, "bev_size", 1) > MAX_BEV_SIZE:
+            raise ValueError(f"bev_size must be an integer from 1 to {MAX_BEV_SIZE}, got {self.bev_size!r}")
+        object.__setattr__(self, "bev_size", int(self.bev_size))
 
 
 @dataclass(frozen=True)
 class ChannelConfig:
     """The links: ``budget`` bytes per frame (a link preset such as "dsrc-27", "cv2x-7.2", "dsrc-3.6", or a
-    number; after checking, the bytes), per receiver or for all links at once (``shared_channel``); the request
-    ``levels`` (the sparse cell fractions between boxes and the full map: :class:`~coopenv.comm.MessageLevels`),
-    ``bytes_per_value`` each; ``conditions`` (a preset name or a :class:`~coopenv.conditions.Conditions`) with
+    number of bytes up to :data:`~coopenv.comm.MAX_BUDGET`; after checking, the bytes), per receiver or for all
+    links at once (``shared_channel``); the request ``levels`` (the sparse cell fractions between boxes and the
+    full map: :class:`~coopenv.comm.MessageLevels`), ``bytes_per_value`` (1 to :data:`MAX_BYTES_PER_VALUE`)
+    each; ``conditions`` (a preset name or a :class:`~coopenv.conditions.Conditions`) with
     ``pose_noise=(metres, degrees)``, ``latency=`` and ``loss=`` overriding its knobs (after checking,
     ``conditions`` is the resolved :class:`~coopenv.conditions.Conditions`). ``link``: the budget's
     :class:`~coopenv.comm.Link` (bytes per frame and the rate they stand for)."""
@@ -118,7 +129,10 @@ class ChannelConfig:
         object.__setattr__(self, "shared_channel", flag(self.shared_channel, "shared_channel"))
         if not isinstance(self.levels, MessageLevels):
             object.__setattr__(self, "levels", MessageLevels(self.levels))
-        object.__setattr__(self, "bytes_per_value", integer(self.bytes_per_value, "bytes_per_value", 1))
+        if integer(self.bytes_per_value, "bytes_per_value", 1) > MAX_BYTES_PER_VALUE:
+            raise ValueError(f"bytes_per_value must be an integer from 1 to {MAX_BYTES_PER_VALUE}, "
+                             f"got {self.bytes_per_value!r}")
+        object.__setattr__(self, "bytes_per_value", int(self.bytes_per_value))
         object.__setattr__(self, "conditions", make_conditions(self.conditions, self.pose_noise, self.latency,
                                                                self.loss))
 
@@ -136,8 +150,10 @@ class ScoringConfig:
     def __post_init__(self):
         if self.quality not in QUALITIES:
             raise ValueError(f"quality must be one of {QUALITIES}, got {self.quality!r}")
+        if real_number(self.iou_threshold, "iou_threshold", 0.0, 1.0) == 0.0:
+            raise ValueError(f"iou_threshold must be in (0, 1], got {self.iou_threshold!r}")
         object.__setattr__(self, "iou_threshold", float(self.iou_threshold))
-        if not 0.0 <= float(self.score_threshold) < 1.0:
+        if real_number(self.score_threshold, "score_threshold", 0.0, 1.0) == 1.0:
             raise ValueError(f"score_threshold must be in [0, 1), got {self.score_threshold!r}")
         object.__setattr__(self, "score_threshold", float(self.score_threshold))
 
@@ -146,7 +162,8 @@ class ScoringConfig:
 class RewardConfig:
     """The reward: a :class:`~coopenv.rewards.Reward` given as ``reward``, or the default one from
     ``cost_weight`` (a price per budget's worth of bytes), ``drop_penalty`` (per dropped request) and
-    ``team_reward`` (every agent gets the mean); after checking, ``reward`` is the one in use."""
+    ``team_reward`` (every agent gets the mean), checked even when ``reward`` is given; after checking,
+    ``reward`` is the one in use."""
 
     cost_weight: float = 0.0
     drop_penalty: float = 0.1
@@ -154,10 +171,9 @@ class RewardConfig:
     reward: Reward | None = None
 
     def __post_init__(self):
-        reward = self.reward
-        if reward is None:
-            reward = Reward(self.cost_weight, self.drop_penalty, self.team_reward)
-        elif not isinstance(reward, Reward):
+        default = Reward(self.cost_weight, self.drop_penalty, self.team_reward)  # checks the three
+        reward = default if self.reward is None else self.reward
+        if not isinstance(reward, Reward):
             raise ValueError(f"reward must be a coopenv.rewards.Reward, got {type(reward).__name__}")
         object.__setattr__(self, "reward", reward)
 
@@ -165,7 +181,8 @@ class RewardConfig:
 @dataclass(frozen=True)
 class MemoryConfig:
     """What is kept: ``cache`` pre-rolled episodes (a number, 0 for none, or a shared
-    :class:`~coopenv.episode_cache.EpisodeCache`) and ``fusion_memo`` receiver visits of their fused results."""
+    :class:`~coopenv.episode_cache.EpisodeCache`; with live traffic, episodes of at most :data:`MAX_CACHED_FRAMES`
+    frames) and ``fusion_memo`` receiver visits of their fused results."""
 
     cache: object = 0
     fusion_memo: int = DEFAULT_FUSION_MEMO
@@ -184,7 +201,8 @@ _GROUPS = {"scene": SceneConfig, "detector": DetectorChoice, "agents": AgentConf
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Every setting of one environment, by stage; ``render_mode`` None, "rgb_array" or "human"."""
+    """Every setting of one environment, by stage; ``render_mode`` None, "rgb_array" or "human". A cache of live
+    traffic (no ``data_dir``) takes episodes of at most :data:`MAX_CACHED_FRAMES` frames."""
 
     scene: SceneConfig = SceneConfig()
     detector: DetectorChoice = DetectorChoice()
@@ -198,6 +216,12 @@ class EnvConfig:
     def __post_init__(self):
         if self.render_mode not in (None, *RENDER_MODES):
             raise ValueError(f"render_mode must be one of {list(RENDER_MODES)} or None, got {self.render_mode!r}")
+        cache, scene = self.memory.cache, self.scene
+        cached = isinstance(cache, EpisodeCache) or cache > 0
+        if cached and scene.data_dir is None and scene.max_cycles > MAX_CACHED_FRAMES:
+            raise ValueError(f"max_cycles must be at most {MAX_CACHED_FRAMES:,} with a cache of live traffic (the "
+                             f"cache pre-rolls whole episodes at reset), got {scene.max_cycles:,}; "
+                             f"use cache=0 for longer episodes")
 
     @property
     def reward(self) -> Reward:

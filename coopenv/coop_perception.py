@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import inspect
 from collections import OrderedDict
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,7 +50,7 @@ from coopenv.observation import (
     with_ages,
 )
 from coopenv.quality import qualities, step_qualities
-from coopenv.rewards import Outcome
+from coopenv.rewards import Outcome, checked
 from coopenv.sources.base import EpisodicSource
 from coopenv.sources.registry import open_source
 from perception.models.head import Detections
@@ -259,11 +259,18 @@ class CoopPerceptionEnv(ParallelEnv):
         served = self.channel.serve(view, requests, [view.index[a] for a in self.agents])
         fused = self._fuse(view, served)
         quality = self._quality(view, fused)
-        rewards, terms = self.reward(self._outcome(view, served, quality))
+        rewards, terms = checked(self.reward, self.reward(self._outcome(view, served, quality)), len(self.agents))
         return Stages(requests, served, fused, quality, rewards, terms)
 
     def _requests(self, view: FrameView, actions: dict) -> Requests:
         """Requests: every live agent's action as levels per slot, and the requests to partners in a slot."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict of the live agents' actions (agent name: action), "
+                             f"got {type(actions).__name__}")
+        unknown = [key for key in actions if key not in self.possible_agents]
+        if unknown:
+            raise ValueError(f"actions name no agent of this scene: {', '.join(sorted(map(repr, unknown)))}; "
+                             f"the live agents are {self.agents}")
         per_slot = {agent: self._checked_action(agent, actions) for agent in self.agents}
         live = np.array([view.index[a] for a in self.agents], dtype=np.int64)
         asked = np.stack([per_slot[a] for a in self.agents]).reshape(len(live), self.partners)

@@ -23,7 +23,7 @@ import os
 import shlex
 import time
 from collections.abc import Sequence
-from contextlib import nullcontext
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,21 +73,40 @@ SPLITS: dict[str, tuple[Part, ...]] = {
 }
 
 
+def _not_a_benchmark(out: Path) -> str | None:
+    """Why the non-empty folder ``out`` is no coop-synth benchmark (None: it holds only split folders of part
+    folders, each part an export that ``coopenv export`` checks in turn)."""
+    for split in out.iterdir():
+        if split.name not in SPLITS or not split.is_dir():
+            return f"holds {split.name!r}, which is no split of coop-synth ({', '.join(SPLITS)})"
+        parts = {part.scenario for part in SPLITS[split.name]}
+        for part in split.iterdir():
+            if part.name not in parts or not part.is_dir():
+                return f"holds {split.name}/{part.name}, which is no part of split {split.name!r}"
+    return None
+
+
 def generate(out: str | os.PathLike, splits: Sequence[str] | None = None, ray: bool = False,
              address: str | None = None) -> None:
     """Write (or resume) the given splits (default all) of coop-synth under ``out``; with ``ray``, each part's
-    episodes as Ray tasks in one Ray session (on the cluster at ``address``, None: this machine)."""
-    from coopenv.cluster import RayMissing, ray_session, require_ray
-    from coopenv.export import RAY_TASKS, ExportError, export_scenes
+    episodes as Ray tasks in one Ray session (on the cluster at ``address``, None: this machine). ``out`` must be
+    new, empty or a coop-synth benchmark, and ``address`` must answer, or SystemExit says why before anything is
+    written."""
+    from coopenv.cluster import RayAddressError, RayMissing, check_address, ray_session, require_ray
+    from coopenv.export import RAY_TASKS, ExportError, check_out, export_scenes
 
     start = time.perf_counter()
     on_ray = {"ray": True} if ray else {}  # the session below holds the address; serial parts as their argv says
-    if ray:
-        try:
+    try:
+        check_out(out, _not_a_benchmark)  # as coopenv export checks its --out, before anything is written
+        if ray:
             require_ray(RAY_TASKS)
-        except RayMissing as error:
-            raise SystemExit(f"coopenv coop-synth: {error}") from None
-    with ray_session(address, RAY_TASKS) if ray else nullcontext():
+            check_address(address)
+    except (ExportError, RayMissing, RayAddressError) as error:
+        raise SystemExit(f"coopenv coop-synth: {error}") from None
+    with ExitStack() as session:
+        if ray:
+            session.enter_context(ray_session(address, RAY_TASKS))
         for split in splits or SPLITS:
             for part in SPLITS[split]:
                 print(f"coop-synth {split}: coopenv {shlex.join(part.argv(Path(out) / split))}", flush=True)

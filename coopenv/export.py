@@ -8,7 +8,10 @@ Layout: ``<out>/<scenario>_seed<seed>/<cav>/<tick>.pcd|.yaml`` (see :mod:`percep
 Episode ``k`` is reset with ``seed + k``.
 
 Arguments are checked, and the first unfinished episode's source is built and reset, before anything is
-written: settings the source refuses leave no manifest behind, so the corrected command starts afresh.
+written: settings the source refuses leave no manifest behind, so the corrected command starts afresh. So is
+``out`` (:func:`check_out`): a file, a non-empty folder without a manifest, or a folder holding a symbolic link
+anywhere below it (a resumed export would write through it, outside ``out``) is refused; and so is a Ray
+``address`` that is not HOST:PORT or that nothing answers at within a few seconds.
 Every file is written atomically (temp file, then rename) and each CAV's yaml comes after its cloud, so a
 frame is complete when every CAV of it has its yaml. A re-run with the same settings skips finished
 episodes, replays the unfinished one from its seed (traffic is deterministic for a seed), skips its
@@ -36,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from coopenv.cluster import ray_session, require_ray
+from coopenv.cluster import RayAddressError, check_address, ray_session, require_ray
 from coopenv.sources.base import FrameSource
 from perception.datasets.opv2v import ENCODINGS, TICKS_PER_SECOND, frame_written, write_frame
 from perception.datasets.recordings import EPISODE_NAME, MANIFEST, read_manifest
@@ -44,7 +47,7 @@ from perception.datasets.scene import Frame
 from perception.utils.io import atomic_write, remove_temporaries
 from perception.utils.validation import integer
 
-__all__ = ["RAY_TASKS", "ExportError", "export", "export_scenes", "object_speeds", "episode_name"]
+__all__ = ["RAY_TASKS", "ExportError", "export", "export_scenes", "object_speeds", "episode_name", "check_out"]
 
 FORMAT = "opv2v"
 _PACKAGES = ("coopenv", "numpy", "torch", "gymnasium", "highway-env", "embreex", "pypcd4", "h5py", "pyyaml", "tqdm")
@@ -103,6 +106,38 @@ def _episode_frames(source: FrameSource, seed: int, frames: int, first: Frame | 
         yield source.step()
 
 
+def _not_an_export(out: Path) -> str | None:
+    """Why the non-empty folder ``out`` is no export (None: it holds a manifest)."""
+    return None if os.path.lexists(out / MANIFEST) else f"holds no {MANIFEST}"
+
+
+def check_out(out: str | os.PathLike, unrelated: Callable[[Path], str | None] = _not_an_export) -> Path:
+    """``out`` as a Path, after checking that a run may write there: a new or empty folder, or one that is its own
+    (``unrelated(out)`` says why a non-empty folder is not, None if it is), holding only plain files and folders:
+    a symbolic link (or a FIFO, a device) below it is refused, since a resumed run would write through it,
+    outside ``out``. ``ExportError`` naming the path otherwise; nothing is written."""
+    out = Path(out)
+    if os.path.lexists(out) and not out.is_dir():
+        raise ExportError(f"--out {out} is not a folder; choose an empty or new folder")
+    if not out.exists():
+        return out
+    if any(out.iterdir()) and (reason := unrelated(out)) is not None:
+        raise ExportError(f"{out} is not empty and {reason}; choose an empty or new folder")
+    pending = [out]
+    while pending:
+        with os.scandir(pending.pop()) as entries:
+            for entry in entries:
+                if entry.is_symlink():
+                    raise ExportError(f"{entry.path} is a symbolic link: an output folder may hold only its own "
+                                      f"files and folders (a resumed run would write through it, outside {out})")
+                if entry.is_dir(follow_symlinks=False):
+                    pending.append(Path(entry.path))
+                elif not entry.is_file(follow_symlinks=False):
+                    raise ExportError(f"{entry.path} is neither a regular file nor a folder: an output folder may "
+                                      "hold only its own files and folders")
+    return out
+
+
 def _write_manifest(out: Path, manifest: dict) -> None:
     text = (json.dumps(manifest, indent=2) + "\n").encode()
     atomic_write(out / MANIFEST, lambda handle: handle.write(text))
@@ -125,7 +160,11 @@ def export(make_source: Callable[[], FrameSource], out: str | os.PathLike, *, sc
         raise ExportError(f"address {address!r} is the Ray cluster of ray=True; set ray=True or leave it out")
     if ray:
         require_ray(RAY_TASKS)
-    out = Path(out)
+        try:
+            check_address(address)  # seconds, not the minutes ray.init waits on an address nobody answers at
+        except RayAddressError as error:
+            raise ExportError(str(error)) from None
+    out = check_out(out)
     settings = {"format": FORMAT, "scenario": scenario, "frames_per_episode": frames, "seed": seed,
                 "encoding": encoding, "preset": json.loads(json.dumps(dict(preset or {})))}
     manifest = _resume(out, settings)
@@ -249,9 +288,7 @@ def export_scenes(out: str | os.PathLike, *, scenario: str = "intersection", epi
 
 def _resume(out: Path, settings: dict) -> dict:
     """The manifest to continue: the existing one if its settings match, a new one if there is none."""
-    if not os.path.lexists(out / MANIFEST):
-        if out.exists() and any(out.iterdir()):
-            raise ExportError(f"{out} is not empty and holds no {MANIFEST}; choose an empty or new folder")
+    if not os.path.lexists(out / MANIFEST):  # check_out has refused a non-empty folder without one
         return {**settings, "versions": package_versions(), "episodes": []}
     manifest = read_manifest(out)
     differing = [key for key in _SETTINGS if manifest.get(key) != settings[key]]

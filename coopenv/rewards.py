@@ -15,13 +15,14 @@ every term in ``infos[agent]["reward_terms"]``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from perception.utils.validation import non_negative_number
 
-__all__ = ["Outcome", "Reward", "rewards"]
+__all__ = ["Outcome", "Reward", "checked", "rewards"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,28 @@ class Reward:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(cost_weight={self.cost_weight}, drop_penalty={self.drop_penalty}, "
                 f"team={self.team})")
+
+
+def checked(reward: Reward, result, agents: int) -> tuple[np.ndarray, Mapping[str, np.ndarray]]:
+    """``reward``'s ``(rewards, terms)`` for ``agents`` live agents, after checking that the rewards and each
+    term hold one finite number per agent (``ValueError`` naming the reward's class otherwise)."""
+    name = type(reward).__name__
+    if not isinstance(result, tuple) or len(result) != 2:
+        raise ValueError(f"{name} must return (rewards, terms), got {type(result).__name__}")
+    rewards, terms = result
+    if not isinstance(terms, Mapping):
+        raise ValueError(f"{name} must return its terms as a dict of name -> one value per agent, "
+                         f"got {type(terms).__name__}")
+    for what, values in (("rewards", rewards), *((f"term {key!r}", term) for key, term in terms.items())):
+        array = np.asarray(values)
+        if array.shape != (agents,):
+            raise ValueError(f"{name} gave {what} of shape {array.shape}; the step has {agents} live agents, "
+                             f"one value each")
+        if array.dtype.kind not in "biuf":
+            raise ValueError(f"{name} gave {what} that are not numbers (dtype {array.dtype})")
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} gave {what} with NaN or infinite values: {array.tolist()}")
+    return np.asarray(rewards), terms
 
 
 def rewards(fused: np.ndarray, ego_quality: np.ndarray, taken_bytes: np.ndarray, budget: int, dropped: np.ndarray,

@@ -16,9 +16,10 @@ training and evaluation use the policies; the scene commands come from :mod:`coo
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from coopenv import cli as scene_commands
 from coopenv.backends import DEFAULT_DETECTOR
@@ -27,6 +28,33 @@ from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
 
 __all__ = ["main"]
+
+
+def _number(low: float, high: float = math.inf, low_open: bool = False) -> Callable[[str], float]:
+    """An argparse ``type``: a finite float from ``low`` (excluded if ``low_open``) to ``high``; argparse names the
+    option in its error, before anything runs (a NaN discount would otherwise crash training midway)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not math.isfinite(value) or value < low or (low_open and value == low) or value > high:
+            span = f"{'(' if low_open else '['}{low:g}, {high:g}]" if math.isfinite(high) else \
+                f"{'>' if low_open else '>='} {low:g}"
+            raise argparse.ArgumentTypeError(f"must be a finite number {span}, got {text!r}")
+        return value
+    return parse
+
+
+def _count(text: str) -> int:
+    """An argparse ``type``: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def _add_policy_commands(commands) -> None:
@@ -80,12 +108,13 @@ def _add_policy_commands(commands) -> None:
                        help="environment copies (default: one per budget, >= 2); rllib: per env runner (default: "
                             "enough for one per budget)")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--n-steps", type=int, default=128,
+    train.add_argument("--n-steps", type=_count, default=128,
                        help="PPO rollout length per agent slot (default 128; SB3's 2048 times every slot is huge)")
-    train.add_argument("--gamma", type=float, default=0.99,
-                       help="discount; requests do not change later rewards, so 0 (a contextual bandit) is exact")
-    train.add_argument("--learning-rate", type=float, default=3e-4)
-    train.add_argument("--ent-coef", type=float, default=0.0, help="entropy bonus")
+    train.add_argument("--gamma", type=_number(0.0, 1.0), default=0.99,
+                       help="discount in [0, 1]; requests do not change later rewards, so 0 (a contextual bandit) is "
+                            "exact")
+    train.add_argument("--learning-rate", type=_number(0.0, low_open=True), default=3e-4, help="> 0")
+    train.add_argument("--ent-coef", type=_number(0.0), default=0.0, help="entropy bonus, >= 0")
     train.add_argument("--init", default=None,
                        help="sb3: start from this policy's weights (a shipped name or a policy file for the same "
                             "spaces): fine-tuning, or going on from an earlier run's policy.pt")
@@ -101,12 +130,18 @@ def _add_policy_commands(commands) -> None:
 
 
 def _policy(name: str):
+    """The policy ``--policy`` names; a file that is not a valid policy ends the command with its named error."""
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.pretrained import load_pretrained_policy
 
     if name == CLAIRVOYANT:
         return Clairvoyant()
-    return make_policy(name) if name in baseline_names() else load_pretrained_policy(name)
+    if name in baseline_names():
+        return make_policy(name)
+    try:
+        return load_pretrained_policy(name)
+    except (ValueError, OSError) as error:
+        raise SystemExit(f"coopenv: --policy: {error}") from None
 
 
 def _run_demo(args) -> int:
@@ -119,7 +154,12 @@ def _run_demo(args) -> int:
     if policy == DEFAULT_POLICY and DEFAULT_POLICY not in policy_names():
         print(f"No PPO policy is shipped yet ({DEFAULT_POLICY!r}); comparing the baselines only.")
         policy = None
-    results = run_demo(args.detector, policy, episodes=args.episodes, frames=args.frames, out=args.out)
+    from policies.sb3 import PolicyMismatchError
+
+    try:
+        results = run_demo(args.detector, policy, episodes=args.episodes, frames=args.frames, out=args.out)
+    except PolicyMismatchError as error:
+        raise SystemExit(f"coopenv demo: --policy: {error}") from None
     print(f"\nDetector {args.detector}, intersection, 4 CAVs, {args.episodes} episodes x {args.frames} frames "
           f"(seeds 1000-{999 + args.episodes}); AP in percent, kB and Mbit/s received per vehicle per frame:\n")
     print(markdown_table(results))
@@ -130,6 +170,7 @@ def _run_demo(args) -> int:
 def _run_evaluate(args) -> int:
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
+    from policies.sb3 import PolicyMismatchError
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     if args.all:
@@ -142,8 +183,11 @@ def _run_evaluate(args) -> int:
     if args.clairvoyant:
         policies[CLAIRVOYANT] = Clairvoyant()
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
-    results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
-                    max_cycles=args.frames, conditions=args.conditions, **scene)
+    try:
+        results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
+                        max_cycles=args.frames, conditions=args.conditions, **scene)
+    except PolicyMismatchError as error:
+        raise SystemExit(f"coopenv evaluate: --policy: {error}") from None
     print(markdown_table(results))
     if args.csv:
         write_csv(results, args.csv)

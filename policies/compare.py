@@ -85,6 +85,8 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
     if env is None:
         config = {"cache": 1, **env_config} if hasattr(policy, "act_all") else env_config
         env = CoopPerceptionEnv(budget=budget, **config)
+    if hasattr(policy, "check_env"):  # a policy file for other levels or partner slots: refused before it acts
+        policy.check_env(env)
     evaluator = APEvaluator(iou_thresholds=AP_THRESHOLDS)
     frames = requests = dropped = 0
     taken, link, reward, gain, episode_rewards, episode_aps = [], [], [], [], [], []

@@ -30,17 +30,19 @@ import numpy as np
 import supersuit as ss
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.vec_env import VecEnv
 from supersuit.vector import ConcatVecEnv
 
 from coopenv.backends import DEFAULT_DETECTOR, make_backend
 from coopenv.comm import DEFAULT_SPARSE, MAX_LEVELS, MessageLevels
+from coopenv.config import MAX_BEV_SIZE
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
 from perception.utils.io import atomic_write
 
 __all__ = ["PaddedAgents", "SB3VecEnv", "shared_env_config", "make_vec_env", "train", "save_policy", "save_weights",
-           "load_policy", "SB3Policy", "ALGORITHMS"]
+           "load_policy", "SB3Policy", "ALGORITHMS", "MAX_POLICY_BYTES", "PolicyMismatchError"]
 
 
 class PaddedAgents(ParallelEnv):
@@ -253,7 +255,7 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
     starts (:mod:`policies.imitation`), on the episodes of ``imitate_seeds`` (default: the training pool,
     ``episode_seeds``) in every copy's configuration; ``model.imitation_match`` is then the share of those
     agent-steps it acts on as the baseline does. Returns the model (also saved to ``save_path``)."""
-    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+    from stable_baselines3.common.callbacks import EvalCallback
 
     algorithms = _algorithms()
     if algo not in ALGORITHMS:
@@ -274,7 +276,7 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
         log_dir.mkdir(parents=True, exist_ok=True)
         tensorboard = str(log_dir / "tensorboard")
         if checkpoint_every:
-            callbacks.append(CheckpointCallback(max(checkpoint_every // env.num_envs, 1), str(log_dir / "checkpoints"),
+            callbacks.append(_AtomicCheckpoints(max(checkpoint_every // env.num_envs, 1), str(log_dir / "checkpoints"),
                                                 name_prefix=algo))
         if eval_every:
             evaluation = make_vec_env(1, env_configs, **{**env_config, "cache": 0, "episode_seeds": None})
@@ -290,6 +292,8 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
             raise ValueError(f"init: the policy was trained for observations {start.observation_space} and actions "
                              f"{start.action_space}, this environment has {env.observation_space} and "
                              f"{env.action_space}")
+        for variant in env_configs or [{}]:
+            init.check_config({**env_config, **variant})
         algo_kwargs["policy_kwargs"] = {**algo_kwargs.get("policy_kwargs", {}), "net_arch": _net_arch(start)}
     model = algorithms[algo](policy, env, seed=seed, tensorboard_log=tensorboard, verbose=0, **algo_kwargs)
     if init is not None:
@@ -302,9 +306,19 @@ def train(algo: str = "ppo", total_timesteps: int = 100_000, env_config: Mapping
         model.imitation_match = clone(model.policy, demos, seed=seed)
     model.learn(total_timesteps=total_timesteps, callback=callbacks or None, progress_bar=progress_bar)
     if save_path is not None:
-        model.save(save_path)
+        atomic_write(save_path, model.save)
     env.close()
     return model
+
+
+class _AtomicCheckpoints(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` writing each checkpoint atomically (a temp file in the same folder, then a
+    rename): a run killed mid-write leaves the earlier checkpoints and no empty or truncated zip."""
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            atomic_write(self._checkpoint_path(extension="zip"), self.model.save)
+        return True
 
 
 POLICY_FORMAT = "coopenv-policy/3"
@@ -312,8 +326,8 @@ POLICY_FORMAT = "coopenv-policy/3"
 _RETIRED_FORMATS = {"coopenv-policy/1": "four request levels and the observation layout before channel conditions",
                     "coopenv-policy/2": "the observation layout before each slot's link delay"}
 # Bounds on what a policy file may describe, checked before any space or network is built from it.
+MAX_POLICY_BYTES = 64 << 20  # the file on disk and its zip entries inflated; the shipped policy has 76 kB
 MAX_PARTNERS = 256  # partner slots (a scene's CAVs but one)
-MAX_BEV_SIZE = 256  # cells a side of the dict observation's raster
 _MAX_LAYERS = 16  # hidden layers of each of net_arch's pi and vf
 _DESCRIPTION = ("partners", "levels", "action_mode", "observation", "bev_size", "net_arch", "state_dict")
 
@@ -368,7 +382,7 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
 
     from perception.models.checkpoint import load_plain
 
-    saved = load_plain(path, "policy file", map_location=device)
+    saved = load_plain(path, "policy file", map_location=device, max_bytes=MAX_POLICY_BYTES)
     version = saved.get("format") if isinstance(saved, dict) else None
     if version in _RETIRED_FORMATS:
         raise ValueError(f"{path}: a policy for {_RETIRED_FORMATS[version]} ({version}); retrain it with "
@@ -385,7 +399,14 @@ def load_policy(path: str | os.PathLike, device: str = "cpu") -> SB3Policy:
     except (RuntimeError, TypeError, ValueError) as error:
         raise ValueError(f"{path}: weights do not fit the described policy: {error}") from error
     policy.set_training_mode(False)
-    return SB3Policy(policy, name=saved.get("extra", {}).get("name", "ppo"))
+    description = {key: saved[key] for key in ("partners", "action_mode", "observation", "bev_size")}
+    description["levels"] = MessageLevels(tuple(saved["levels"])).sparse
+    return SB3Policy(policy, name=saved.get("extra", {}).get("name", "ppo"), path=path, description=description)
+
+
+class PolicyMismatchError(ValueError):
+    """A policy file used in an environment other than the one it was trained for (other request levels, action
+    mode, partner slots or observation): its actions would mean other messages there."""
 
 
 def _invalid(path, problem: str) -> ValueError:
@@ -430,6 +451,9 @@ def _check_description(saved: dict, path) -> None:
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):
         raise _invalid(path, "state_dict must map parameter names to tensors")
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and tensor.numel() and not bool(tensor.isfinite().all()):
+            raise _invalid(path, f"weight {name!r} holds NaN or infinite values")
     extra = saved.get("extra", {})
     if not isinstance(extra, dict) or not isinstance(extra.get("name", "ppo"), str):
         raise _invalid(path, "extra must be a mapping whose 'name' is a string")
@@ -452,16 +476,62 @@ def _check_weight_count(saved: dict, observation: spaces.Space, path) -> None:
                              f"{stored}")
 
 
+def _description(env) -> dict:
+    """What a policy file records of the environment ``env`` (a :class:`CoopPerceptionEnv`) it acts in."""
+    return {"partners": env.partners, "levels": tuple(env.levels.sparse), "action_mode": env.action_mode,
+            "observation": env.observation_mode, "bev_size": env.bev_size}
+
+
 class SB3Policy:
     """An SB3 model or policy network acting for one agent at a time: ``act(observation) -> action``
-    (deterministic)."""
+    (deterministic). Loaded from a file, it keeps the file's ``path`` and the ``description`` of the environment it
+    was trained for, which :meth:`check_env` compares with the environment it is used in."""
 
-    def __init__(self, model, name: str = "ppo"):
-        self.model, self.name = model, name
+    def __init__(self, model, name: str = "ppo", path: str | os.PathLike | None = None,
+                 description: Mapping | None = None):
+        self.model, self.name, self.path = model, name, path
+        self.description = dict(description) if description is not None else None
+
+    def check_env(self, env) -> None:
+        """Raise :class:`PolicyMismatchError`, naming the file and each difference (levels, action mode, partners,
+        observation), unless ``env`` is an environment this policy was trained for; before it acts there."""
+        if self.description is None:
+            agent = env.possible_agents[0]
+            if self.model.observation_space != env.observation_space(agent) \
+                    or self.model.action_space != env.action_space(agent):
+                raise PolicyMismatchError(f"policy {self.name!r} was trained for observations "
+                                          f"{self.model.observation_space} and actions {self.model.action_space}; "
+                                          f"this environment has {env.observation_space(agent)} and "
+                                          f"{env.action_space(agent)}")
+            return
+        self._compare(_description(env))
+
+    def check_config(self, config: Mapping) -> None:
+        """:meth:`check_env` for an environment config's request levels and action mode (the parts its spaces do
+        not show), e.g. a training run started from this policy."""
+        if self.description is not None:
+            levels = MessageLevels(tuple(config.get("levels", DEFAULT_SPARSE))).sparse
+            self._compare({"levels": levels, "action_mode": config.get("action_mode", "levels")})
+
+    def _compare(self, current: Mapping) -> None:
+        """Raise :class:`PolicyMismatchError` for every entry of ``current`` that differs from the description."""
+        differences = [f"{key} {_shown(self.description[key])} vs {_shown(value)}" for key, value in current.items()
+                       if not (key == "bev_size" and self.description["observation"] != "dict")
+                       and _shown(self.description[key]) != _shown(value)]
+        if differences:
+            raise PolicyMismatchError(f"{self.path}: the policy was trained for another environment; its file vs "
+                                      f"this environment: {'; '.join(differences)} (its actions would mean other "
+                                      "messages here)")
 
     def act(self, observation):
+        """The deterministic action for one agent's ``observation``."""
         action, _ = self.model.predict(observation, deterministic=True)
         return action
 
     def __call__(self, observation, action_space=None):
         return self.act(observation)
+
+
+def _shown(value) -> str:
+    """``value`` as a difference shows it: a sequence of fractions as a tuple of floats."""
+    return str(tuple(float(f) for f in value)) if isinstance(value, list | tuple) else str(value)

@@ -16,13 +16,14 @@ CAV's speed is its LiDAR's horizontal displacement to the previous frame (the ne
 frame period. ``num_points`` counts each CAV's points inside each box.
 
 Bad input: a missing, truncated or corrupt file, a missing dataset, inconsistent shapes or a dtype that is not
-real numbers (compound, complex, strings) raise :class:`DatasetError` naming the file; NaN or infinite
-points are dropped with a :class:`DatasetWarning`; a NaN pose or box raises. A snippet must hold its own
-data: a dataset with external storage, a virtual dataset or one reached through an external link (or a
-soft link through one) is refused before anything is read, since it would read files outside the dataset
-root. Sizes are checked before anything is allocated: at most :data:`MAX_FRAMES` frames,
-:data:`MAX_VEHICLES` vehicles, :data:`MAX_PEDESTRIANS` pedestrians and :data:`MAX_FRAME_POINTS` points (all
-vehicles' padded clouds together) in a frame, and HDF5 chunks of at most :data:`MAX_CHUNK_BYTES` bytes.
+real numbers (compound, complex, strings) raise :class:`DatasetError` naming the file; a snippet that is not a
+regular file (a FIFO would block the reader) is refused before it is opened; NaN or infinite points are
+dropped with a :class:`DatasetWarning`; a NaN pose or box raises. A snippet must hold its own data: a dataset
+with external storage, a virtual dataset or one reached through an external link (or a soft link through one)
+is refused before anything is read, since it would read files outside the dataset root. Sizes are checked
+before anything is allocated: at most :data:`MAX_FRAMES` frames, :data:`MAX_VEHICLES` vehicles,
+:data:`MAX_PEDESTRIANS` pedestrians and :data:`MAX_FRAME_POINTS` points (all vehicles' padded clouds together)
+in a frame, and HDF5 chunks of at most :data:`MAX_CHUNK_BYTES` bytes.
 """
 
 from __future__ import annotations
@@ -36,7 +37,13 @@ import h5py
 import numpy as np
 from h5py import h5d
 
-from perception.datasets.common import DatasetError, EpisodeSequence, count_points_in_boxes, finite_points, inside_root
+from perception.datasets.common import (
+    DatasetError,
+    EpisodeSequence,
+    count_points_in_boxes,
+    finite_points,
+    regular_file,
+)
 from perception.datasets.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 from perception.utils.geometry import (
     boxes_from_left_handed,
@@ -81,11 +88,12 @@ class CODD(EpisodeSequence):
 
     def __init__(self, path: str | os.PathLike, *, fps: float = FPS):
         path = Path(path)
-        if path.is_file():
-            self.root, files = path.parent, [path]
-        elif path.is_dir():
+        if path.is_dir():
             self.root = path
             files = sorted(p for p in path.iterdir() if p.suffix in SUFFIXES and not p.name.startswith("."))
+        elif path.exists():
+            regular_file(path)  # a FIFO is refused, not opened
+            self.root, files = path.parent, [path]
         else:
             raise FileNotFoundError(f"CODD path {path} is neither a snippet file nor a folder")
         if not files:
@@ -110,7 +118,7 @@ class CODD(EpisodeSequence):
             self._handles.move_to_end(key)
             return self._handles[key]
         try:
-            handle = h5py.File(inside_root(path, self.root), "r")
+            handle = h5py.File(regular_file(path, self.root), "r")
         except OSError as error:
             raise DatasetError(f"{path}: not a readable HDF5 file ({error})") from error
         self._handles[key] = handle

@@ -1,5 +1,6 @@
 """What the dataset readers share: the errors a bad file raises, the episode-indexed frame sequence, the
-check that keeps every path inside the dataset root, finite-point filtering and a vectorised count of points
+check that keeps every path inside the dataset root, the check that a file is a regular one before any reader
+opens it (a FIFO would block the open forever), finite-point filtering and a vectorised count of points
 inside boxes."""
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 import bisect
 import functools
 import os
+import stat
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -20,6 +22,7 @@ __all__ = [
     "DatasetWarning",
     "EpisodeSequence",
     "inside_root",
+    "regular_file",
     "finite_points",
     "count_points_in_boxes",
 ]
@@ -89,6 +92,24 @@ def inside_root(path: str | os.PathLike, root: str | os.PathLike) -> Path:
     resolved, resolved_root = Path(path).resolve(), Path(root).resolve()
     if resolved != resolved_root and resolved_root not in resolved.parents:
         raise DatasetError(f"{path} points outside the dataset root {root} (to {resolved})")
+    return resolved
+
+
+def regular_file(path: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
+    """``path`` (resolved inside ``root`` when given, see :func:`inside_root`), after ``os.stat`` says it is a
+    regular file: every reader calls this before opening a dataset file, since opening a FIFO blocks until
+    someone writes to it and a device may never end. ``DatasetError`` naming ``path`` otherwise."""
+    resolved = inside_root(path, root) if root is not None else Path(path)
+    try:
+        mode = os.stat(resolved).st_mode
+    except FileNotFoundError:
+        raise DatasetError(f"missing file {path}") from None
+    except OSError as error:
+        raise DatasetError(f"{path}: cannot be read ({error})") from error
+    if not stat.S_ISREG(mode):
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+                "a socket" if stat.S_ISSOCK(mode) else "a device")
+        raise DatasetError(f"{path}: must be a regular file, not {kind}")
     return resolved
 
 

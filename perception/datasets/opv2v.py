@@ -26,7 +26,8 @@ What the writer adds (OpenCOOD-style tools ignore keys and PCD fields they do no
 Bad input: a missing, truncated or corrupt file raises :class:`DatasetError` naming it; points with NaN or
 infinite coordinates are dropped with a :class:`DatasetWarning` giving their number; an empty cloud gives a
 CAV without points; a CAV folder without yaml files is skipped with a warning; a file or folder that
-resolves outside the root (a symbolic link) is refused. A PCD header must agree with itself (one SIZE, TYPE
+resolves outside the root (a symbolic link) is refused, and so is a yaml or PCD that is not a regular file (a
+FIFO would block the reader), before it is opened. A PCD header must agree with itself (one SIZE, TYPE
 and COUNT entry per field, WIDTH x HEIGHT = POINTS) and with its data (exactly POINTS points, at most
 :data:`MAX_PCD_POINTS`). Sizes are checked before anything is built: a yaml file over
 :data:`MAX_YAML_BYTES` bytes, or whose nodes (aliases expanded) exceed :data:`MAX_YAML_NODES` or nest
@@ -56,6 +57,7 @@ from perception.datasets.common import (
     count_points_in_boxes,
     finite_points,
     inside_root,
+    regular_file,
 )
 from perception.datasets.scene import CAV, PEDESTRIAN, VEHICLE, Frame, Objects
 from perception.utils.geometry import (
@@ -101,6 +103,9 @@ def read_pcd(path: str | os.PathLike) -> np.ndarray:
     Intensity comes from an ``intensity`` field, else from the red channel of ``rgb`` / ``rgba`` (how
     OPV2V stores it), else it is 0. Points with NaN or infinite coordinates are dropped with a warning.
     """
+    if not os.path.lexists(path):
+        raise DatasetError(f"missing point cloud {path}")
+    regular_file(path)  # before any open: a FIFO would block it
     try:
         _check_pcd_header(path)
         cloud = PointCloud.from_path(path)
@@ -478,9 +483,10 @@ class OPV2V(EpisodeSequence):
     def _read_cav(self, folder_path: Path, folder: str, stamp: str) -> _CAVRecord:
         yaml_path = folder_path / f"{stamp}.yaml"
         pcd_path = folder_path / f"{stamp}.pcd"
-        content = read_yaml(inside_root(yaml_path, self.root), DatasetError)
-        if not pcd_path.exists():
+        content = read_yaml(regular_file(yaml_path, self.root), DatasetError)
+        if not os.path.lexists(pcd_path):
             raise DatasetError(f"missing point cloud {pcd_path} (its yaml {yaml_path.name} exists)")
+        regular_file(pcd_path, self.root)  # named as listed (a link to a FIFO is refused as the link)
         points = points_from_left_handed(read_pcd(inside_root(pcd_path, self.root)))
         if "lidar_pose" not in content:
             raise DatasetError(f"{yaml_path}: no lidar_pose")

@@ -14,12 +14,11 @@ from __future__ import annotations
 import json
 import os
 import re
-import stat
 from collections.abc import Sequence
 from pathlib import Path
 
 from perception.datasets.codd import CODD, SUFFIXES
-from perception.datasets.common import DatasetError, EpisodeSequence, inside_root
+from perception.datasets.common import DatasetError, EpisodeSequence, inside_root, regular_file
 from perception.datasets.opv2v import OPV2V
 from perception.datasets.scene import Frame
 from perception.utils.validation import flag, integer
@@ -68,11 +67,9 @@ def _manifest_text(root: Path) -> str:
     path = root / MANIFEST
     if not os.path.lexists(path):
         raise DatasetError(f"missing export manifest {path}")
-    resolved = inside_root(path, root)
+    resolved = regular_file(path, root)  # checked before opening: a FIFO would block the open
     try:
         info = resolved.stat()
-        if not stat.S_ISREG(info.st_mode):  # checked before opening: a FIFO would block the open
-            raise DatasetError(f"{path}: a manifest must be a regular file")
         if info.st_size > MAX_MANIFEST_BYTES:
             raise DatasetError(f"{path}: manifest of {info.st_size} bytes, over the limit of {MAX_MANIFEST_BYTES}")
         with open(resolved, "rb") as handle:
@@ -138,6 +135,8 @@ def open_recording(path: str | os.PathLike) -> tuple[str, EpisodeSequence, list[
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no recording at {path}")
+    if not path.is_dir():
+        regular_file(path)  # a FIFO (or a device) is refused before anything opens it
     if path.is_file() or any(p.suffix in SUFFIXES for p in path.iterdir()):
         reader = CODD(path)
         return "codd", reader, reader.episodes

@@ -9,8 +9,12 @@ detector itself; :class:`perception.models.detector.CooperativeDetector` saves a
 
 from __future__ import annotations
 
+import io
 import os
+import pickletools
 import re
+import stat
+import zipfile
 from pathlib import Path
 
 import torch
@@ -20,9 +24,12 @@ from perception.models.config import DetectorConfig
 from perception.utils.io import atomic_write
 
 __all__ = ["CHECKPOINT_FORMAT", "checkpoint_header", "read_checkpoint", "write_checkpoint", "checkpoint_config",
-           "check_compatible", "load_state", "config_differences", "load_plain"]
+           "check_compatible", "load_state", "config_differences", "load_plain", "MAX_DETECTOR_BYTES"]
 
 CHECKPOINT_FORMAT = "coopenv-detector/1"
+# The most a detector checkpoint may hold, on disk and inflated: the shipped ones are under 2 MB (float16, lite),
+# a paper-opv2v checkpoint in float32 some 40 MB; the config's MAX_BACKBONE_WEIGHTS alone is 256 MB.
+MAX_DETECTOR_BYTES = 512 << 20
 
 
 def checkpoint_header(config: DetectorConfig, fusion: str, fusion_options: dict) -> dict:
@@ -36,17 +43,59 @@ def write_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
-def load_plain(path: str | os.PathLike, what: str, map_location="cpu"):
+def load_plain(path: str | os.PathLike, what: str, map_location="cpu", max_bytes: int | None = None):
     """``torch.load(weights_only=True)`` of a file that should be a ``what`` (plain tensors and containers, never
-    unpickled objects). ``FileNotFoundError`` if it is missing; otherwise ``ValueError`` naming the file and
-    torch's reason, without torch's advice to retry with ``weights_only=False`` (that would run whatever code
-    the file holds)."""
+    unpickled objects), after checking that it is a regular file of at most ``max_bytes`` (default
+    :data:`MAX_DETECTOR_BYTES`) whose zip entries are stored uncompressed and add up to at most that: torch.save
+    never compresses, so a compressed entry is a crafted file that would be inflated in memory. ``FileNotFoundError``
+    if it is missing; otherwise ``ValueError`` naming the file and the reason (torch's without its advice to retry
+    with ``weights_only=False``, which would run whatever code the file holds)."""
+    limit = MAX_DETECTOR_BYTES if max_bytes is None else max_bytes
+    # O_NONBLOCK: opening a FIFO returns at once (instead of waiting for a writer), and fstat then refuses it.
+    with os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as handle:
+        problem = _unsafe_file(handle, limit)
+        if problem is not None:
+            raise ValueError(f"{path}: not a valid {what} for this project: {problem}")
+        handle.seek(0)
+        try:
+            return torch.load(handle, map_location=map_location, weights_only=True)
+        except Exception as error:  # torch raises many kinds for a corrupt or foreign file
+            raise ValueError(f"{path}: not a valid {what} for this project ({_load_failure(error)})") from None
+
+
+def _unsafe_file(handle: io.BufferedReader, limit: int) -> str | None:
+    """Why the open file ``handle`` must not reach ``torch.load`` (not a regular file, over ``limit`` bytes on disk
+    or inflated, compressed entries, torch's legacy format whose storages are sized by the file's word), or None."""
+    info = os.fstat(handle.fileno())
+    if not stat.S_ISREG(info.st_mode):
+        return "not a regular file"
+    if info.st_size > limit:
+        return f"a file of {info.st_size} bytes, more than the {limit} bytes allowed"
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as error:  # torch raises many kinds for a corrupt or foreign file
-        raise ValueError(f"{path}: not a valid {what} for this project ({_load_failure(error)})") from None
+        with zipfile.ZipFile(handle) as archive:
+            entries = archive.infolist()
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError):
+        handle.seek(0)
+        return "torch's legacy (pre-zip) format, which this project does not read" if _legacy(handle) else None
+    compressed = [e.filename for e in entries if e.compress_type != zipfile.ZIP_STORED]
+    if compressed:
+        return f"its entry {compressed[0]!r} is compressed (torch.save stores entries as they are)"
+    inflated = sum(e.file_size for e in entries)
+    if inflated > limit:
+        return f"its entries hold {inflated} bytes, more than the {limit} bytes allowed"
+    return None
+
+
+def _legacy(handle: io.BufferedReader) -> bool:
+    """Whether the file opens with a pickled number (torch's legacy magic number), read as opcodes, never unpickled:
+    that format sizes its storages by what the file says before reading them. Other non-zip files go to
+    ``torch.load``, whose weights-only unpickler names what they hold."""
+    try:
+        names = [op.name for op, _, _ in pickletools.genops(handle)]
+    except Exception:  # not a pickle at all: torch.load names it
+        return False
+    return [n for n in names if n not in ("PROTO", "FRAME")] in (["LONG1", "STOP"], ["LONG4", "STOP"],
+                                                                   ["LONG", "STOP"], ["INT", "STOP"])
 
 
 def _load_failure(error: Exception) -> str:
@@ -85,6 +134,11 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     if not all(isinstance(value, torch.Tensor) for value in checkpoint["state_dict"].values()):
         raise ValueError(f"{path}: not a valid detector checkpoint for this project: 'state_dict' holds values "
                          "that are not tensors")
+    for name, tensor in checkpoint["state_dict"].items():
+        if tensor.is_floating_point() and tensor.numel() and not bool(tensor.isfinite().all()):
+            raise ValueError(f"{path}: not a valid detector checkpoint for this project: weight {name!r} holds NaN or "
+                             "infinite values (a diverged run?)")
+    checkpoint_config(checkpoint, path)  # every size bounded here, so that no caller builds a detector that is not
     return checkpoint
 
 

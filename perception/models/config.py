@@ -19,9 +19,25 @@ import numpy as np
 from perception.utils.io import read_yaml
 from perception.utils.validation import flag, integer, positive_number, real_number, real_numbers
 
-__all__ = ["AnchorClass", "BackboneConfig", "DetectorConfig", "load_preset", "preset_names", "MAX_GRID_CELLS"]
+__all__ = ["AnchorClass", "BackboneConfig", "DetectorConfig", "load_preset", "preset_names", "MAX_GRID_CELLS",
+           "MAX_CHANNELS", "MAX_BLOCKS", "MAX_BACKBONE_WEIGHTS", "MAX_ANCHORS", "SIZE_BOUNDS"]
 
+# Bounds on every size a preset or a stranger's checkpoint sets, checked before any tensor is made: far above the
+# shipped presets (paper-opv2v: 704 x 200 pillars, 256 filters, 3 blocks of up to 8 convs, 2 yaws), far below
+# what would take gigabytes to build.
 MAX_GRID_CELLS = 1 << 22  # pillars of the BEV grid: 2048 x 2048; paper-opv2v has 704 x 200
+MAX_CHANNELS = 2048  # any layer's channels (pfn, filters, upsampling, shrink); paper-opv2v's widest has 384
+MAX_BLOCKS = 8  # blocks of the backbone pyramid; the presets have 3
+MAX_BACKBONE_WEIGHTS = 1 << 26  # 64 M weights (256 MB in float32) of backbone, shrink and head; paper-opv2v: 7.3 M
+MAX_ANCHORS = 1 << 22  # anchors of the output map (cells x yaws x classes, 56 bytes each); paper-opv2v has 70400
+MAX_ANCHOR_CLASSES, MAX_YAWS = 64, 64  # the presets have 2 classes of 2 yaws
+# (low, high) of each integer field, by its name in the YAML presets and in a checkpoint's config.
+SIZE_BOUNDS = {"max_points_per_pillar": (1, 4096), "max_pillars_train": (1, MAX_GRID_CELLS),
+               "max_pillars_test": (1, MAX_GRID_CELLS), "pfn_channels": (1, MAX_CHANNELS),
+               "shrink_channels": (0, MAX_CHANNELS), "compression_ratio": (0, MAX_CHANNELS), "max_cav": (1, 256),
+               "nms_top_k": (1, 1 << 20), "max_detections": (1, 1 << 16),
+               "layer_nums": (0, 64), "layer_strides": (1, 64), "num_filters": (1, MAX_CHANNELS),
+               "upsample_strides": (1, 64), "num_upsample_filters": (1, MAX_CHANNELS)}
 PRESETS_DIR = Path(str(resources.files("perception.configs")))
 
 
@@ -46,6 +62,8 @@ class AnchorClass:
         _set(self, "label", integer(self.label, f"{where} label"))
         _set(self, "size", _positive_numbers(self.size, f"{where} size", 3))
         _set(self, "z", real_number(self.z, f"{where} z"))
+        if isinstance(self.yaws, list | tuple) and len(self.yaws) > MAX_YAWS:
+            raise ValueError(f"{where} yaws: at most {MAX_YAWS}, got {len(self.yaws)}")
         _set(self, "yaws", real_numbers(self.yaws, f"{where} yaws"))
         _set(self, "positive", real_number(self.positive, f"{where} positive", 0.0, 1.0))
         _set(self, "negative", real_number(self.negative, f"{where} negative", 0.0, self.positive))
@@ -64,14 +82,30 @@ class BackboneConfig:
 
     def __post_init__(self):
         for key in (f.name for f in dataclasses.fields(self)):
-            _set(self, key, _integers(getattr(self, key), f"backbone.{key}", 0 if key == "layer_nums" else 1))
+            value = getattr(self, key)
+            if isinstance(value, list | tuple) and len(value) > MAX_BLOCKS:
+                raise ValueError(f"backbone.{key}: at most {MAX_BLOCKS} blocks, got {len(value)}")
+            _set(self, key, _integers(value, f"backbone.{key}", *SIZE_BOUNDS[key]))
         lengths = {len(v) for v in dataclasses.astuple(self)}
         if len(lengths) != 1:
             raise ValueError(f"backbone lists must have equal lengths, got {dataclasses.asdict(self)}")
+        if self.weights_at_least(1) > MAX_BACKBONE_WEIGHTS:
+            raise ValueError(f"backbone: its convolutions need more than {MAX_BACKBONE_WEIGHTS} weights "
+                             f"({self.weights_at_least(1)} from one input channel); fewer or thinner layers")
         strides = [math.prod(self.layer_strides[:k + 1]) / up for k, up in enumerate(self.upsample_strides)]
         if len(set(strides)) != 1 or strides[0] != int(strides[0]):
             raise ValueError(f"backbone.upsample_strides {self.upsample_strides} must bring every block of "
                              f"layer_strides {self.layer_strides} to one whole stride, got {strides}")
+
+    def weights_at_least(self, in_channels: int) -> int:
+        """Weights of the pyramid's convolutions and deconvolutions from ``in_channels`` (biases and norms aside):
+        what building it allocates at the least, computed before it is built."""
+        total, previous = 0, in_channels
+        for layers, filters, up, up_filters in zip(self.layer_nums, self.num_filters, self.upsample_strides,
+                                                   self.num_upsample_filters, strict=True):
+            total += 9 * filters * (previous + layers * filters) + up * up * filters * up_filters
+            previous = filters
+        return total
 
     @property
     def out_channels(self) -> int:
@@ -139,6 +173,13 @@ class DetectorConfig:
                              "too wide or pillar_size too small")
         if not self.anchors or sorted(a.label for a in self.anchors) != list(range(len(self.anchors))):
             raise ValueError("anchors must list one class per label 0, 1, ...")
+        cells = self.feature_size[0] * self.feature_size[1]
+        if self.num_anchors_per_cell * cells > MAX_ANCHORS:
+            raise ValueError(f"anchors: {self.num_anchors_per_cell} per cell of the {self.feature_size} output map "
+                             f"make more than {MAX_ANCHORS} anchors")
+        if self.weights_at_least() > MAX_BACKBONE_WEIGHTS:
+            raise ValueError(f"pfn_channels, backbone, shrink_channels and anchors: their layers would need "
+                             f"{self.weights_at_least()} weights, more than {MAX_BACKBONE_WEIGHTS}")
         compressed = (self.backbone.out_channels, *([self.shrink_channels] if self.shrink_channels else []))
         if self.compression_ratio and any(c % self.compression_ratio for c in compressed):
             raise ValueError(f"compression_ratio {self.compression_ratio} must divide the channels it compresses "
@@ -153,15 +194,16 @@ class DetectorConfig:
         _set(self, "pillar_size", _positive_numbers(self.pillar_size, "pillar_size", 2))
         if not isinstance(self.anchors, tuple | list) or not all(isinstance(a, AnchorClass) for a in self.anchors):
             raise ValueError(f"anchors must be a list of AnchorClass, got {self.anchors!r}")
+        if len(self.anchors) > MAX_ANCHOR_CLASSES:
+            raise ValueError(f"anchors: at most {MAX_ANCHOR_CLASSES} classes, got {len(self.anchors)}")
         _set(self, "anchors", tuple(self.anchors))
         if not isinstance(self.backbone, BackboneConfig):
             raise ValueError(f"backbone must be a BackboneConfig, got {self.backbone!r}")
         if self.own_vehicle is not None:
             _set(self, "own_vehicle", real_numbers(self.own_vehicle, "own_vehicle", 4))
-        for key, minimum in (("max_points_per_pillar", 1), ("max_pillars_train", 1), ("max_pillars_test", 1),
-                             ("pfn_channels", 1), ("shrink_channels", 0), ("compression_ratio", 0), ("max_cav", 1),
-                             ("nms_top_k", 1), ("max_detections", 1)):
-            _set(self, key, integer(getattr(self, key), key, minimum))
+        for key in ("max_points_per_pillar", "max_pillars_train", "max_pillars_test", "pfn_channels", "shrink_channels",
+                    "compression_ratio", "max_cav", "nms_top_k", "max_detections"):
+            _set(self, key, _bounded_integer(getattr(self, key), key, *SIZE_BOUNDS[key]))
         _set(self, "align_to_world", flag(self.align_to_world, "align_to_world"))
         _set(self, "map_lattice", real_number(self.map_lattice, "map_lattice", 0.0, math.inf))
         if self.map_lattice and not self.align_to_world:
@@ -199,6 +241,13 @@ class DetectorConfig:
         x0, y0, x1, y1 = self.own_vehicle
         return (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
 
+    def weights_at_least(self) -> int:
+        """Weights the backbone, the shrink header and the anchor head of any fusion model need at the least (the
+        fusion model's own aside), computed from the sizes before anything is built."""
+        out, shrink = self.backbone.out_channels, self.shrink_channels
+        head = 8 * self.num_anchors_per_cell * min(out, shrink or out)
+        return self.backbone.weights_at_least(self.pfn_channels) + shrink * (out + 9 * shrink) + head
+
     @property
     def num_anchors_per_cell(self) -> int:
         return sum(len(a.yaws) for a in self.anchors)
@@ -235,11 +284,19 @@ def _set(config, key: str, value) -> None:
     object.__setattr__(config, key, value)
 
 
-def _integers(value, name: str, minimum: int) -> tuple[int, ...]:
-    """``value``, a non-empty list or tuple of integers >= ``minimum``, as a tuple of ints."""
+def _bounded_integer(value, name: str, low: int, high: int) -> int:
+    """``value`` as an int, after checking that it is an integer from ``low`` to ``high`` (a size bound)."""
+    number = integer(value, name, low)
+    if number > high:
+        raise ValueError(f"{name} must be an integer from {low} to {high}, got {number}")
+    return number
+
+
+def _integers(value, name: str, low: int, high: int) -> tuple[int, ...]:
+    """``value``, a non-empty list or tuple of integers from ``low`` to ``high``, as a tuple of ints."""
     if not isinstance(value, list | tuple) or not value:
         raise ValueError(f"{name} must be a list of one or more integers, got {value!r}")
-    return tuple(integer(v, f"{name}[{k}]", minimum) for k, v in enumerate(value))
+    return tuple(_bounded_integer(v, f"{name}[{k}]", low, high) for k, v in enumerate(value))
 
 
 def _positive_numbers(value, name: str, length: int) -> tuple[float, ...]:

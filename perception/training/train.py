@@ -14,8 +14,10 @@ and TensorBoard logs (``<out>/tensorboard``).
 Checkpoints: ``<out>/best.pt`` (a detector checkpoint, the best validation score so far) and
 ``<out>/state.pt`` (everything needed to resume: weights, optimizer, epoch and position inside it, best
 score, early-stopping counter, RNG state), written atomically at every epoch end and every
-``--checkpoint-every`` steps. Re-running the same command resumes from ``state.pt``; every sample is drawn
-from (seed, epoch, index), so a resumed run continues exactly as an uninterrupted one would.
+``--checkpoint-every`` steps. Re-running the same command resumes from ``state.pt`` (after removing the temp
+files a run killed mid-write left in ``<out>``; a ``state.pt`` that a weights-only load refuses is reported,
+never unpickled); every sample is drawn from (seed, epoch, index), so a resumed run continues exactly as an
+uninterrupted one would.
 
 ``--freeze-backbone`` keeps the pillar encoder and the backbone stages of ``--init`` fixed (eval mode, no
 gradients) and trains the rest; with ``--cache`` their outputs are computed once for every CAV of every
@@ -76,7 +78,7 @@ from perception.models.detector import CooperativeDetector
 from perception.models.modes import EGO_ONLY_MODES, SINGLE_VEHICLE_MODES
 from perception.models.structures import Request, Sample
 from perception.training.distributed import Ranks, backward_anchor, norm_outputs, process_group, synchronise_batchnorm
-from perception.utils.io import atomic_write
+from perception.utils.io import atomic_write, remove_temporaries
 
 __all__ = ["TrainSettings", "Trainer", "PARTS", "model_parts", "loss_from_stages", "partner_only_box_weights",
            "load_matching_weights", "backbone_fingerprint", "validation_score", "main"]
@@ -349,6 +351,7 @@ class Trainer:
         self.out = Path(s.out)
         if self.ranks.main:
             self.out.mkdir(parents=True, exist_ok=True)
+            remove_temporaries(self.out)  # what a run killed mid-write (state.pt, settings.json) left behind
             self._claim_folder()
         torch.set_num_threads(s.threads)
         torch.manual_seed(s.seed)
@@ -482,10 +485,11 @@ class Trainer:
             return None
         try:
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # torch raises many kinds for a corrupt file
-            raise ValueError(f"{path}: unreadable training state ({error})") from error
+        except Exception as error:  # torch raises many kinds; its message may advise unpickling, never repeated here
+            raise ValueError(f"{path} is not a valid training state: it is corrupt, or holds more than tensors and "
+                             f"plain values ({type(error).__name__})") from None
         if not isinstance(checkpoint, dict) or checkpoint.get("format") != STATE_FORMAT:
-            raise ValueError(f"{path}: not a training state (format {STATE_FORMAT!r} expected)")
+            raise ValueError(f"{path} is not a valid training state (format {STATE_FORMAT!r} expected)")
         return checkpoint
 
     def _load_state(self) -> dict:
@@ -535,7 +539,8 @@ class Trainer:
                    "trainable_parameters": sum(p.numel() for p in self.parameters),
                    "init": self.init_report, "world_size": self.ranks.world_size}
         if self.ranks.main:
-            (self.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            text = (json.dumps(summary, indent=2) + "\n").encode()
+            atomic_write(self.out / "summary.json", lambda handle: handle.write(text))
         return summary
 
     def _run_epoch(self, state: dict, writer, loader_class, tqdm) -> None:

@@ -55,9 +55,17 @@ def real_number(value, name: str, low: float = -math.inf, high: float = math.inf
     """``value`` as a float, after checking that it is a finite real number (not a bool, not a string) from
     ``low`` to ``high``."""
     real = not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
-    if not real or not np.isfinite(value) or not low <= value <= high:
+    if not real or not _finite(value) or not low <= value <= high:
         raise ValueError(f"{name} must be a finite number{_bounds(low, high)}, got {value!r}")
     return float(value)
+
+
+def _finite(value) -> bool:
+    """Whether a real number is finite; a Python int of any size too (numpy's test refuses those past int64)."""
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 def _bounds(low: float, high: float) -> str:

@@ -58,3 +58,16 @@ def test_allocation_on_a_shared_channel():
 def test_no_requests():
     allocation = allocate(np.zeros(0, np.int64), np.zeros(0, np.int64), np.array([10, 20]), 100)
     assert allocation.bytes.tolist() == [10, 20] and allocation.dropped.tolist() == [0, 0]
+
+
+def test_budgets_and_levels_are_bounded_numbers_not_strings():
+    from coopenv.comm import MAX_BUDGET, Link
+
+    assert MAX_BUDGET == 10 ** 9 and budget_bytes(MAX_BUDGET) == MAX_BUDGET and budget_bytes(np.float64(5e4)) == 50_000
+    for bad in (2 ** 70, 1e300, MAX_BUDGET + 1, float("inf"), np.int64(2 ** 62), "90000", None):
+        with pytest.raises(ValueError, match="budget must be a byte count"):
+            Link.of(bad)
+    assert MessageLevels(np.array([0.01, 0.1])).sparse == (0.01, 0.1)
+    for bad in (("0.1", "0.2"), (True,), "0.5", (0.1, None)):
+        with pytest.raises(ValueError, match="levels"):
+            MessageLevels(bad)

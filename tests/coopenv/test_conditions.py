@@ -239,3 +239,138 @@ def test_the_reported_poses_are_each_senders_pose_with_its_error():
     for k, (dx, dy, dyaw) in enumerate(draws.pose_errors):
         np.testing.assert_allclose(reported[k], poses[k] @ pose_matrix(dx, dy, 0.0, yaw=np.radians(dyaw)), atol=1e-12)
     assert not reported.flags.writeable and np.abs(reported - poses).max() > 0.01
+
+
+# ---------------------------------------------------------------------------------------- through the environment
+def spied(env) -> list:
+    """``env``'s channel, recording each step's (view, Served) as the environment got it."""
+    record, serve = [], env.channel.serve
+
+    def spy(view, requests, receivers):
+        served = serve(view, requests, receivers)
+        record.append((view, served))
+        return served
+
+    env.channel.serve = spy
+    return record
+
+
+def test_under_v2x_vit_every_delivered_message_is_an_earlier_frames_data_at_its_reported_pose():
+    """What the environment delivers, not what it drew: each message carries the sender's data of the latest frame
+    captured at least its latency before (an earlier frame: latency is at least 10 ms, frames 100 ms apart), and
+    the sender's true pose of that frame moved by the error drawn for it."""
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 6}, conditions="v2x-vit", budget="dsrc-27")
+    record = spied(env)
+    env.reset(seed=3)
+    for _ in range(5):
+        env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    views = [view for view, _ in record]
+    checked = older = 0
+    for t, (view, served) in enumerate(record):
+        for r, got in served.deliveries.items():
+            for k, delivery in got.items():
+                past = next(p for p, v in enumerate(views) if v.state is delivery.state)
+                assert past <= t
+                deadline = view.frame.timestamp - served.latency_ms[r][k] / 1000.0 + 1e-9
+                if t > 0:
+                    assert past < t and delivery.state is not view.state  # never the current frame's data
+                    older += 1
+                assert views[past].frame.timestamp <= deadline or past == 0  # captured at least that long before
+                assert past == t or views[past + 1].frame.timestamp > deadline  # the latest such frame
+                sender = views[past].ids[delivery.sender]
+                assert sender == view.ids[k] and delivery.kind == env.levels.kind(served.transmitted[r][k])
+                true = views[past].frame.cavs[sender].pose
+                dx, dy, dyaw = views[past].links.draws.pose_errors[delivery.sender]
+                assert np.abs(np.array([dx, dy, dyaw])).max() > 0
+                np.testing.assert_allclose(delivery.pose, true @ pose_matrix(dx, dy, 0.0, yaw=np.radians(dyaw)),
+                                           atol=1e-9)
+                assert np.abs(delivery.pose[:2, 3] - true[:2, 3]).max() > 1e-6  # not the true pose
+                checked += 1
+    assert checked >= 20 and older >= 15
+    assert any(served.latency_ms[r][k] > 100.0 for _, served in record for r in served.deliveries
+               for k in served.deliveries[r])  # some two frames old
+
+
+def test_under_harsh_the_long_links_lose_messages_and_a_receiver_that_lost_all_fuses_nothing():
+    """The messages lost are those whose luck falls under the loss curve at the link's distance (computed here from
+    the curve, not asked of the conditions); a receiver whose every message was lost keeps its own detections and
+    its ego-only quality, one that got some fuses them."""
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 8}, conditions="harsh", budget="dsrc-27")
+    record = spied(env)
+    env.reset(seed=0)
+    lost = kept = all_lost = fused = 0
+    for _ in range(7):
+        _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+        view, served = record[-1]
+        for r, got in served.transmitted.items():
+            for k in got:
+                distance = np.linalg.norm(view.relative[r, k, :2, 3])
+                p = 1.0 - 1.0 / (1.0 + np.exp((distance - 60.0) / 10.0))
+                expected = view.links.draws.luck[r, k] < p
+                assert (k in served.lost[r]) == expected and (k in served.deliveries[r]) != expected
+                lost, kept = lost + expected, kept + (not expected)
+        for agent, info in infos.items():
+            r = view.index[agent]
+            assert set(info["lost"]) == {view.ids[k] for k in served.lost[r]}
+            if info["served"] and not served.deliveries[r]:
+                all_lost += 1
+                assert info["quality"] == info["quality_ego"]
+                np.testing.assert_array_equal(info["detections"]["boxes"], view.ego_detections[r].boxes)
+                np.testing.assert_array_equal(info["detections"]["scores"], view.ego_detections[r].scores)
+            elif served.deliveries[r]:
+                fused += not np.array_equal(info["detections"]["scores"], view.ego_detections[r].scores)
+    assert lost >= 5 and kept >= 5 and all_lost >= 3 and fused >= 3
+
+
+class MovingSource:
+    """:func:`moving_frames` as a frame source for the environment."""
+
+    def __init__(self, steps: int):
+        self.frames = moving_frames(steps=steps)
+        self._t = None
+
+    @property
+    def remaining(self):
+        return 0 if self._t is None else len(self.frames) - 1 - self._t
+
+    def reset(self, seed=None):
+        self._t = 0
+        return self.frames[0]
+
+    def step(self):
+        if self._t is None or self.remaining == 0:
+            raise RuntimeError("no frame to step to")
+        self._t += 1
+        return self.frames[self._t]
+
+
+@pytest.fixture
+def moving_scene():
+    from coopenv.sources.registry import register_source, unregister_source
+
+    @register_source("moving-car-test", claims=lambda request: request.scenario == "moving-car-test")
+    def open_moving(request):
+        return (lambda: MovingSource(request.max_cycles)), ["a", "b"]
+
+    yield {"scenario": "moving-car-test", "max_cycles": 6}
+    unregister_source("moving-car-test")
+
+
+def test_a_moving_car_only_a_partner_sees_is_placed_where_it_was_when_the_message_left(moving_scene):
+    """Through the environment: the receiver sees nothing, its partner sees a car driving past at 10 m/s; with a
+    fixed 150 ms latency the partner's boxes arrive from two frames before (the car 2 m behind), at every step."""
+    backend = OracleBackend(false_alarms=0.0, min_points=(5, 3), position_noise=0.0, yaw_noise=0.0, size_noise=0.0)
+    lag = Conditions("lag", latency=Latency((150.0, 150.0), 0.0))
+    env = coopenv.parallel_env(detector=backend, conditions=lag, budget="dsrc-27", **moving_scene)
+    env.reset(seed=0)
+    assert env.levels.kind(1) == "boxes" and env.partners == 1
+    places = []
+    for _ in range(5):
+        _, _, _, _, infos = env.step({a: np.array([1]) for a in env.agents})
+        info = infos["a"]
+        assert info["served"] == {"b": "boxes"} and info["lost"] == []
+        found = info["detections"]["boxes"]
+        car = found[np.abs(found[:, 1] - 8) < 1]
+        assert len(car) == 1
+        places.append(car[0, 0])
+    np.testing.assert_allclose(places, [10.0, 10.0, 10.0, 11.0, 12.0], atol=1e-6)  # frame max(t - 2, 0)

@@ -415,3 +415,17 @@ def test_the_aec_view_checks_each_action_when_its_agent_steps():
     first = aec.agent_selection
     with pytest.raises(ValueError, match=f"action of {first!r}"):
         aec.step(np.array([9, 0, 0]))
+
+
+def test_a_cached_recording_may_ask_for_any_number_of_frames_and_a_finished_agents_action_is_ignored(recording):
+    env = coopenv.parallel_env(detector="oracle", data_dir=str(recording), max_cycles=10 ** 12, cache=1)
+    env.reset(seed=0)
+    assert len(env._episode) == 6  # the recording's length bounds the pre-roll
+    agents, steps = list(env.agents), 0
+    while env.agents:
+        env.step({a: np.zeros(env.partners, dtype=np.int64) for a in agents})  # every agent, finished or not
+        steps += 1
+    assert steps == 6
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="no agent of this scene: 'cav99'"):
+        env.step({**{a: np.zeros(env.partners, dtype=np.int64) for a in env.agents}, "cav99": np.zeros(2)})

@@ -195,7 +195,7 @@ def test_conflicting_settings_and_foreign_folders_are_refused(tmp_path):
 
 
 def test_export_command_end_to_end(tmp_path, capsys):
-    pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
+    import coopenv.sources.highway  # noqa: F401  (the live traffic source: a missing one fails, not skips)
     from coopenv.sources.replay import ReplaySource
     from policies.cli import main
 
@@ -239,7 +239,7 @@ def test_settings_the_source_refuses_write_nothing(tmp_path):
     (["--scenario", "highway", "--pedestrians", "2"], "pedestrians must be 0 for 'highway'"),
 ], ids=["seed", "pedestrians", "frame-rate", "pedestrians-without-sidewalks"])
 def test_export_command_checks_its_arguments_before_writing(tmp_path, bad, message):
-    pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
+    import coopenv.sources.highway  # noqa: F401  (the live traffic source: a missing one fails, not skips)
     from policies.cli import main
 
     with pytest.raises(SystemExit, match=f"coopenv export: {message}"):
@@ -248,7 +248,7 @@ def test_export_command_checks_its_arguments_before_writing(tmp_path, bad, messa
 
 
 def test_export_command_refuses_more_cavs_than_traffic_and_the_corrected_rerun_works(tmp_path):
-    pytest.importorskip("coopenv.sources.highway", reason="the live traffic source is not built yet")
+    import coopenv.sources.highway  # noqa: F401  (the live traffic source: a missing one fails, not skips)
     from policies.cli import main
 
     arguments = ["export", "--frames", "1", "--out", str(tmp_path / "out"), "--lidar", "16"]

@@ -61,8 +61,8 @@ def episodes(env, seeds, policy, rng=None) -> list:
 @pytest.mark.parametrize("detector, conditions", [("oracle", "v2x-vit"), ("oracle", "ideal"), ("oracle", "harsh"),
                                                   ("tiny", "v2x-vit"), ("tiny", "ideal")])
 def test_the_memo_changes_nothing_and_serves_a_repeated_pass(detector, conditions):
-    tiny = detector == "tiny"  # a learned detector, in short episodes (it fuses slowly)
-    config = {"detector": tiny_detector() if tiny else detector, "conditions": conditions, "cache": 2,
+    tiny = detector == "tiny"  # a learned detector that reports boxes, in short episodes (it fuses slowly)
+    config = {"detector": sensitive_detector() if tiny else detector, "conditions": conditions, "cache": 2,
               **SCENE, "max_cycles": 4 if tiny else 10}
     seeds = [0] if tiny else [0, 1]
     policy = make_policy("where2comm")
@@ -80,26 +80,40 @@ def test_the_memo_changes_nothing_and_serves_a_repeated_pass(detector, condition
 
 
 @pytest.mark.parametrize("per_receiver", [True, False])
-@pytest.mark.parametrize("detector", ["oracle", "tiny"])
+@pytest.mark.parametrize("detector", ["oracle", "learned"])
 def test_partly_remembered_steps_fuse_what_fusing_without_the_memo_does(detector, per_receiver):
-    """Random requests first, then other policies: steps where some receivers are remembered and others not."""
-    policies, seeds = (None, "knapsack", "where2comm", None, "where2comm"), [0, 1]
-    if detector == "tiny":
-        if not per_receiver:
-            pytest.skip("the learned backend on the CPU is batch-invariant (tested below)")
-        config = {"detector": tiny_detector(), "cache": 1, **SCENE, "max_cycles": 4}
-        policies, seeds = (None, "where2comm", None), [0]
+    """Random requests first, then other policies (each random pass draws other requests): steps where some
+    receivers are remembered and others not, and where the memo holds fusions of other requests of the same frame
+    and receiver, which it must not hand out. The learned detector reports boxes that follow what it fused;
+    remembered per step's batch (``per_receiver=False``), each step's batch is fused whole."""
+    if detector == "learned":
+        config = {"detector": sensitive_detector(), "cache": 1, **SCENE, "max_cycles": 4}
+        policies, seeds = (None, "where2comm", "where2comm"), [0]  # the last pass remembered whole
     else:
         config = {"detector": "oracle", "cache": 2, **SCENE, "max_cycles": 8}
+        policies, seeds = (None, "knapsack", "where2comm", None, "where2comm"), [0, 1]
     on, off = coopenv.parallel_env(**config), coopenv.parallel_env(fusion_memo=0, **config)
-    if not per_receiver:
-        on.backend.batch_invariant = False  # remembered per step's batch instead
+    if not per_receiver:  # remembered per step's batch instead
+        backend = on.backend
+        if isinstance(type(backend).__dict__.get("batch_invariant"), property):  # the learned backend's
+            backend.__class__ = type("Batchwise" + type(backend).__name__, (type(backend),), {"batch_invariant": False})
+        else:
+            backend.batch_invariant = False
     assert on.backend.batch_invariant is per_receiver
-    for policy in policies:
+    passes = []
+    for p, policy in enumerate(policies):
         chosen = None if policy is None else make_policy(policy)
-        identical(episodes(off, seeds, chosen, np.random.default_rng(3)),
-                  episodes(on, seeds, chosen, np.random.default_rng(3)), str(policy))
+        reference = episodes(off, seeds, chosen, np.random.default_rng(3 + p))
+        identical(reference, episodes(on, seeds, chosen, np.random.default_rng(3 + p)), str(policy))
+        passes.append(reference)
     assert on.fusion_memo.hits > 0
+    # The passes asked for other things and were served other detections at some (frame, receiver): a memo keyed
+    # by less than what was served would have handed the first pass's out in a later one.
+    steps = [[step[4] for step in run if len(step) == 5] for run in passes]
+    scores = [[{a: i["detections"]["scores"] for a, i in infos.items()} for infos in run] for run in steps]
+    assert sum(len(s) for step in scores[0] for s in step.values()) > 0  # the detector reports boxes
+    assert any(not np.array_equal(first[a], later[a]) for run in scores[1:]
+               for first, later in zip(scores[0], run, strict=True) for a in first)
 
 
 def test_the_learned_backend_fuses_each_receiver_alike_in_any_batch():

@@ -46,3 +46,25 @@ def test_a_subclass_adds_a_term():
 def test_bad_reward_settings_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
         Reward(**kwargs)
+
+
+def test_checked_refuses_rewards_and_terms_that_are_not_one_finite_number_per_agent():
+    from coopenv.rewards import checked
+
+    class Mine(Reward):
+        pass
+
+    outcome = Outcome(np.array([0.8, 0.5]), np.array([0.5, 0.5]), np.array([45_000, 0]), 90_000, np.array([1, 0]))
+    result = Mine()(outcome)
+    total, terms = checked(Mine(), result, 2)
+    assert total is result[0] and terms is result[1]  # what a valid reward gave, unchanged
+    np.testing.assert_array_equal(checked(Mine(), ([1, 2], {}), 2)[0], [1.0, 2.0])
+    for bad, message in ((result, r"rewards of shape \(2,\); the step has 3 live agents"),
+                         ((np.array([np.nan, 0.0]), {}), "rewards with NaN"),
+                         ((np.zeros(2), {"x": np.array([0.0, -np.inf])}), "term 'x' with NaN or infinite"),
+                         ((np.zeros(2), {"x": 1.0}), r"term 'x' of shape \(\)"),
+                         ((np.array([1j, 0]), {}), "not numbers"),
+                         ((np.zeros(2), None), "terms as a dict"),
+                         (np.zeros(2), r"must return \(rewards, terms\)")):
+        with pytest.raises(ValueError, match=f"^Mine .*{message}"):
+            checked(Mine(), bad, 3 if bad is result else 2)

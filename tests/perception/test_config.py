@@ -5,7 +5,6 @@ import dataclasses
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -109,14 +108,22 @@ def test_parts_built_by_keyword_check_their_values():
     ("- lite", "expected a mapping at the top level, got list"),
     ("name: !!python/object/apply:os.system ['echo unsafe']", "unreadable yaml"),
 ], ids=["alias-bomb", "recursive-alias", "deep-nesting", "broken", "not-a-mapping", "python-tag"])
-def test_a_preset_yaml_past_the_bounds_is_refused_quickly(tmp_path, text, message):
+def test_a_preset_yaml_past_the_bounds_is_refused_quickly(tmp_path, text, message, monkeypatch):
+    """Refused by a bound, not by running out of time: a graph past the node or depth bound (or one that refers
+    to itself) is refused before any Python object is built from it, so an alias bomb is never expanded."""
+    import perception.utils.io
+
     path = tmp_path / "hostile.yaml"
     path.write_text(text)
     assert len(text) < 2048
-    start = time.perf_counter()
+    loader = perception.utils.io._SAFE_LOADER
+    built = []
+    construct = loader.construct_document
+    monkeypatch.setattr(loader, "construct_document", lambda self, node: built.append(node) or construct(self, node))
     with pytest.raises(ValueError, match=f"{re.escape(str(path))}: {message}"):
         load_preset(path)
-    assert time.perf_counter() - start < 1.0
+    if "nodes" in message or "levels" in message or "alias" in message:
+        assert built == []  # the node graph's check refused it: nothing was constructed
 
 
 def test_an_oversized_preset_file_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
@@ -141,3 +148,40 @@ def test_every_yaml_read_goes_through_the_bounded_reader():
 def test_the_config_loads_without_torch():
     code = "import sys, perception.models.config; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0
+
+
+def _lite_with(**changes):
+    """The lite preset's mapping with top-level ``changes``; ``backbone`` and ``anchors`` changes merge into it."""
+    data = load_preset("lite").to_dict()
+    for key, value in changes.items():
+        data[key] = {**data[key], **value} if key == "backbone" else value
+    return data
+
+
+@pytest.mark.parametrize("changes, field", [
+    ({"pfn_channels": 2**21}, "pfn_channels"),
+    ({"shrink_channels": 2**20}, "shrink_channels"),
+    ({"max_points_per_pillar": 2**20}, "max_points_per_pillar"),
+    ({"max_pillars_train": 2**30}, "max_pillars_train"),
+    ({"max_pillars_test": 2**30}, "max_pillars_test"),
+    ({"max_cav": 10**6}, "max_cav"),
+    ({"nms_top_k": 10**9}, "nms_top_k"),
+    ({"max_detections": 10**9}, "max_detections"),
+    ({"backbone": {"num_filters": [32, 64, 2**20]}}, r"backbone.num_filters\[2\]"),
+    ({"backbone": {"num_upsample_filters": [48, 48, 2**20]}}, r"backbone.num_upsample_filters\[2\]"),
+    ({"backbone": {"layer_nums": [1, 2, 10**6]}}, r"backbone.layer_nums\[2\]"),
+    ({"backbone": {"layer_nums": [64] * 3, "num_filters": [2048] * 3}}, "backbone: .* weights"),
+    ({"pfn_channels": 2048, "backbone": {"num_filters": [2048, 64, 96]}}, "pfn_channels, backbone, .* weights"),
+    ({"backbone": {k: [1] * 100 for k in ("layer_nums", "layer_strides", "num_filters", "upsample_strides",
+                                          "num_upsample_filters")}}, "backbone.layer_nums: at most"),
+    ({"anchors": [{"name": "car", "label": 0, "size": [4, 2, 1.5], "z": -1.0, "yaws": [0.0] * 100_000}]}, "yaws"),
+    ({"anchors": [{"name": f"c{k}", "label": k, "size": [4, 2, 1.5], "z": -1.0} for k in range(1000)]}, "anchors"),
+], ids=lambda value: value if isinstance(value, str) else None)
+def test_every_size_a_checkpoint_can_set_is_bounded_before_anything_is_built(changes, field):
+    with pytest.raises(ValueError, match=field):
+        DetectorConfig.from_dict(_lite_with(**changes))
+
+
+def test_the_shipped_presets_are_within_the_size_bounds():
+    for name in ("lite", "paper-opv2v", "paper-codd"):
+        load_preset(name)

@@ -22,10 +22,14 @@ from perception.models.pretrained import (
     verify_file,
 )
 from perception.training.pack import pack
+from tests.perception.test_partner_only import scene  # noqa: F401  (the fixture)
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
            "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet", "lite-v2xvit"]
-TOLERANCE = 0.05  # AP, absolute: on this machine the recorded values come back exactly
+# AP, absolute. The slice is regenerated from live traffic, and the recorded values come back to within about 0.04
+# (lite-max 0.036, most below 0.02 on a CPU of this project's), so this check does not tell a model that fuses its
+# partners from one that does not: test_a_shipped_cooperative_model_finds_a_car_only_with_its_partners does.
+TOLERANCE = 0.05
 
 
 def test_every_fusion_model_is_shipped_within_the_size_limit():
@@ -110,18 +114,32 @@ def fixed_slice(tmp_path_factory):
     return open_frames(out, tuple(manifest["slice"]["frames"]))
 
 
+@pytest.fixture(scope="module")
+def slice_results(fixed_slice):
+    """Each shipped detector's evaluation on the slice, computed once per module (one thread: reproducible)."""
+    results = {}
+
+    def result(name: str) -> dict:
+        if name not in results:
+            detector = CooperativeDetector.from_pretrained(name)
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                results[name] = evaluate(detector, fixed_slice, by_cavs=False, progress=False)
+            finally:
+                torch.set_num_threads(threads)
+        return results[name]
+
+    return result
+
+
 @pytest.mark.parametrize("name", SHIPPED)
-def test_a_shipped_detector_reproduces_its_recorded_ap(name, fixed_slice):
+def test_a_shipped_detector_reproduces_its_recorded_ap(name, slice_results):
     detector = CooperativeDetector.from_pretrained(name)
     info = pretrained_info(name)
     assert detector.fusion_name == info["fusion"] and detector.fusion_options == info["fusion_options"]
     assert all(p.dtype == torch.float32 for p in detector.parameters())
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        result = evaluate(detector, fixed_slice, by_cavs=False, progress=False)
-    finally:
-        torch.set_num_threads(threads)
+    result = slice_results(name)
     for label, per in info["slice_ap"].items():
         for threshold, recorded in per.items():
             assert recorded is not None, "the slice has ground truth of every class"
@@ -129,10 +147,47 @@ def test_a_shipped_detector_reproduces_its_recorded_ap(name, fixed_slice):
 
 
 @pytest.mark.parametrize("name", ["lite-max", "lite-sada", "lite-sada-gate"])
-def test_the_retrained_fusion_models_beat_no_fusion_on_the_slice(name):
+def test_the_retrained_fusion_models_beat_no_fusion_on_the_slice(name, slice_results):
     """Quality, not only regression: on the recorded slice (36 frames of coop-synth's test intersections), the
-    models trained to use partners' maps are above the ego alone at vehicle AP@0.7 (the slice tells models apart)."""
-    alone = pretrained_info("lite-none")["slice_ap"]["vehicle"]["0.7"]
-    assert pretrained_info(name)["slice_ap"]["vehicle"]["0.7"] > alone + 0.03
+    models trained to use partners' maps are above the ego alone at vehicle AP@0.7 (the slice tells models apart),
+    as the weights give it here, and as recorded in the manifest."""
+    alone = slice_results("lite-none")["ap"]["vehicle"]["0.7"]
+    assert slice_results(name)["ap"]["vehicle"]["0.7"] > alone + 0.03
+    recorded = pretrained_info("lite-none")["slice_ap"]["vehicle"]["0.7"]
+    assert pretrained_info(name)["slice_ap"]["vehicle"]["0.7"] > recorded + 0.03
     shipped = {json.dumps(pretrained_info(n)["slice_ap"], sort_keys=True) for n in SHIPPED}
     assert len(shipped) >= len(SHIPPED) - 2  # at most a couple of models tie on the whole slice
+
+
+# The shipped cooperative models that find the car of tests/perception/test_partner_only.py (only partners' LiDARs
+# reach it) when fusing what they ask of every partner by default; lite-avg, lite-cada, lite-sada-gate, lite-v2vnet
+# and lite-v2xvit miss it even with their partners, so this frame does not test them.
+FIND_THE_PARTNER_ONLY_CAR = ["lite-att", "lite-c3d", "lite-c3d-ks1", "lite-early", "lite-late", "lite-max",
+                             "lite-sada", "lite-sada-ks1"]
+
+
+@pytest.mark.parametrize("name", FIND_THE_PARTNER_ONLY_CAR)
+def test_a_shipped_cooperative_model_finds_a_car_only_with_its_partners(name, scene):  # noqa: F811
+    """Cooperation switched on and off in one model: with what it asks of every partner it finds the car no ego
+    beam reaches, with the same encoding and no partners it does not."""
+    from perception.evaluation.evaluate import RECALL_IOU, RECALL_MIN_SCORE
+    from perception.evaluation.metrics import matched_ground_truth
+    from perception.models.structures import Request
+
+    frame, layout, group, gt_boxes, gt_labels, target = scene
+    detector = CooperativeDetector.from_pretrained(name)
+    assert detector.default_request is not None
+    cavs = list(frame.cavs.values())
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            encoding = detector.encode([cavs[k].points for k in group], layout.poses[group])
+            partners = dict.fromkeys(range(1, len(group)), detector.default_request)
+            alone, shared = detector.detect_batch(encoding, [Request(0, {}), Request(0, partners)])
+    finally:
+        torch.set_num_threads(threads)
+    found = [matched_ground_truth(d.boxes, d.scores, gt_boxes, d.labels, gt_labels, RECALL_IOU, RECALL_MIN_SCORE)
+             for d in (alone, shared)]
+    assert not found[0][target] and found[1][target]
+    assert found[1].sum() > found[0].sum()

@@ -111,3 +111,24 @@ def test_a_fifo_manifest_is_refused_without_blocking(tmp_path):
             pytest.fail("opening a recording whose manifest is a FIFO blocked")
     assert isinstance(error, DatasetError) and "must be a regular file" in str(error)
     assert str(export / MANIFEST) in str(error)
+
+
+def test_a_manifest_linked_to_a_huge_file_outside_is_refused_before_it_is_opened(tmp_path, monkeypatch):
+    export = write_export(tmp_path / "export", {"ep_0": True})
+    huge = tmp_path / "huge.json"
+    with open(huge, "wb") as handle:
+        handle.truncate(1 << 30)  # 1 GiB, sparse: nothing is written
+    (export / MANIFEST).unlink()
+    (export / MANIFEST).symlink_to(huge)
+    opened = []
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda path, *a, **k: opened.append(path) or real_open(path, *a, **k))
+    with pytest.raises(DatasetError, match="outside the dataset root") as error:
+        read_manifest(export)
+    assert str(export / MANIFEST) in str(error.value) and opened == []  # refused by its path, never read
+    monkeypatch.undo()
+    os.replace(huge, export / "huge.json")
+    (export / MANIFEST).unlink()
+    (export / MANIFEST).symlink_to("huge.json")  # linked inside the export, it is still bounded
+    with pytest.raises(DatasetError, match=f"{1 << 30} bytes, over the limit"):
+        read_manifest(export)

@@ -426,3 +426,35 @@ def test_init_parts_load_only_those_parts(recording, compressed_preset, tmp_path
         dataclasses.replace(run, init_parts=["wheels"])
     with pytest.raises(ValueError, match="init_parts"):
         dataclasses.replace(run, init=None, init_parts=["head"])
+
+
+def test_a_restarted_run_removes_the_temp_files_a_killed_one_left(recording, preset, tmp_path):
+    out = tmp_path / "run"
+    (out / "tensorboard").mkdir(parents=True)
+    leftovers = [out / ".state.pt.123-deadbeef.tmp", out / ".settings.json.123-deadbeef.tmp",
+                 out / "tensorboard" / ".events.123-deadbeef.tmp"]
+    for path in leftovers:
+        path.write_bytes(b"half a file")
+    (out / "notes.tmp").write_text("not ours: kept")
+    Trainer(settings(recording, preset, out))
+    assert not any(path.exists() for path in leftovers) and (out / "notes.tmp").exists()
+
+
+class NotWeights:
+    """An object a weights-only load refuses."""
+
+
+@pytest.mark.parametrize("payload", [b"not a checkpoint", {"format": "x", "smuggled": NotWeights()}],
+                         ids=["garbage", "pickled-object"])
+def test_a_bad_state_is_named_without_advice_to_unpickle_it(recording, preset, tmp_path, payload):
+    out = tmp_path / "run"
+    out.mkdir()
+    if isinstance(payload, bytes):
+        (out / "state.pt").write_bytes(payload)
+    else:
+        torch.save(payload, out / "state.pt")
+    with pytest.raises(ValueError, match="not a valid training state") as error:
+        Trainer(settings(recording, preset, out)).fit()
+    message = str(error.value)
+    assert str(out / "state.pt") in message
+    assert "weights_only" not in message and "pickle" not in message.lower() and "trusted" not in message

@@ -115,3 +115,14 @@ def test_coop_synth_exports_what_its_command_lines_say(tmp_path, monkeypatch, ca
     generate(tmp_path, ["heldout"])
     assert calls == [SPLITS["heldout"][0].export_arguments(tmp_path / "heldout")]
     assert "coop-synth heldout: coopenv export --scenario roundabout" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("option, value", [("--gamma", "nan"), ("--gamma", "1.5"), ("--gamma", "-0.1"),
+                                           ("--learning-rate", "0"), ("--learning-rate", "inf"),
+                                           ("--learning-rate", "nan"), ("--ent-coef", "nan"), ("--ent-coef", "-1"),
+                                           ("--n-steps", "0")])
+def test_train_policy_refuses_non_finite_or_out_of_range_numbers(tmp_path, option, value, capsys):
+    with pytest.raises(SystemExit):
+        main(["train-policy", "--out", str(tmp_path / "p"), "--detector", "oracle", option, value])
+    assert f"argument {option}" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()  # refused by the parser, before any training starts

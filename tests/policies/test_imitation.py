@@ -30,18 +30,30 @@ def test_demonstrations_hold_every_agent_step_with_discounted_returns():
 
 
 def test_training_from_a_clone_starts_where_the_baseline_acts():
-    """Cloned, the network acts as the latency-aware where2comm on most of its agent-steps before PPO starts; the
-    same network untrained does not."""
+    """Cloned, the network acts as the latency-aware where2comm on most of its agent-steps before PPO starts, and
+    its critic predicts the discounted returns those actions got; on scenes it was not cloned on it still acts as
+    the baseline far more often than the same network untrained does."""
+    import torch
+
     teacher = make_policy("where2comm-fresh")
     config = {**FAST, "cache": 2, "episode_seeds": 2}
     model = train("ppo", total_timesteps=0, env_config=config, n_envs=2, env_configs=BUDGETS, progress_bar=False,
                   algo_kwargs={"n_steps": 16, "batch_size": 64, "gamma": 0.0}, imitate=teacher)
     assert model.imitation_match > 0.8
-    demos = demonstrations(teacher, FAST, BUDGETS, seeds=[0, 1], gamma=0.0)
+    demos = demonstrations(teacher, FAST, BUDGETS, seeds=[0, 1], gamma=0.0)  # the scenes it was cloned on
+    held_out = demonstrations(teacher, FAST, BUDGETS, seeds=[2, 3], gamma=0.0)
     fresh = train("ppo", total_timesteps=0, env_config=config, n_envs=2, env_configs=BUDGETS, progress_bar=False,
                   algo_kwargs={"n_steps": 16, "batch_size": 64, "gamma": 0.0}, seed=1)
-    untrained = (fresh.predict(demos.observations, deterministic=True)[0] == demos.actions).all(axis=1).mean()
-    assert untrained < 0.3
+
+    def match(network, d):
+        return (network.predict(d.observations, deterministic=True)[0] == d.actions).all(axis=1).mean()
+
+    assert match(fresh, demos) < 0.3
+    assert match(model, held_out) > 0.4 and match(model, held_out) > match(fresh, held_out) + 0.15
+    # The critic: the returns (gamma 0: the rewards) of the cloned scenes, explained to within a few per cent.
+    with torch.no_grad():
+        values = model.policy.predict_values(torch.as_tensor(demos.observations)).squeeze(-1).numpy()
+    assert ((values - demos.returns) ** 2).mean() < 0.1 * demos.returns.var()
     assert clone(fresh.policy, demos, updates=3) < model.imitation_match  # a few updates are not enough
     with pytest.raises(ValueError, match="updates"):
         clone(fresh.policy, demos, updates=0)

@@ -116,20 +116,50 @@ def test_padded_agents_keep_a_leaving_cav(tmp_path):
     assert all(rewards[a] == 0.0 and terminations[a] and not observations[a].any() for a in gone)
 
 
+class SmallestMapFromEveryone:
+    """The constant rule a network that ignores its observation can learn: the smallest sparse map from every
+    slot (on the slice below it scores at the top of the fixed rules, with the latency-aware where2comm)."""
+
+    def act(self, observation):
+        return np.full(3, 2)
+
+
+class Recorded:
+    """``policy``, keeping every action it takes."""
+
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def act(self, observation):
+        action = self.policy.act(observation)
+        self.actions.append(tuple(np.asarray(action).tolist()))
+        return action
+
+
 def test_a_short_ppo_run_beats_requesting_nothing_boxes_and_random_on_held_out_seeds():
     """With the oracle and the default 32-channel LiDAR (where maps pay), 4,096 steps of parameter-shared
     PPO on 4 pre-rolled scenes beat requesting nothing, boxes from everyone and random requests on two seeds it
-    never saw, and come within 0.01 of the best fixed rule (where2comm there, about 0.04 above boxes)."""
+    never saw, and come within 0.01 of the best fixed rule that matters there: where2comm, the latency-aware
+    where2comm and the constant smallest map from everyone (the others score below boxes on these seeds:
+    all-full and nearest-k below nothing, knapsack as boxes, when2com below). Its actions follow its observations
+    (a network that ignores them, one constant action, can score as the constant rule but is not what PPO
+    learned)."""
     config = {"detector": "oracle", "max_cycles": 20, "cache": 4, "episode_seeds": 4}
     model = train("ppo", total_timesteps=4096, env_config=config, n_envs=2, seed=0, progress_bar=False,
                   algo_kwargs={"n_steps": 256, "batch_size": 256, "gamma": 0.0})
     evaluation = {k: v for k, v in config.items() if k not in ("cache", "episode_seeds")}
-    ppo = evaluate(SB3Policy(model), "ppo", episodes=2, seed=100, **evaluation).mean_reward
-    baselines = {name: evaluate(make_policy(name), name, episodes=2, seed=100, **evaluation).mean_reward
-                 for name in ("none", "random", "boxes", "where2comm")}
+    recorded = Recorded(SB3Policy(model))
+    ppo = evaluate(recorded, "ppo", episodes=2, seed=100, **evaluation).mean_reward
+    rules = {name: make_policy(name) for name in ("none", "random", "boxes", "where2comm", "where2comm-fresh")}
+    rules["smallest-map"] = SmallestMapFromEveryone()
+    baselines = {name: evaluate(rule, name, episodes=2, seed=100, **evaluation).mean_reward
+                 for name, rule in rules.items()}
     for name in ("none", "random", "boxes"):
         assert ppo > baselines[name] + 0.02, (name, ppo, baselines)
     assert ppo >= max(baselines.values()) - 0.01, (ppo, baselines)
+    # The actions vary with the observation: several distinct actions, none taken on nearly every agent-step.
+    counts = np.unique(np.array(recorded.actions), axis=0, return_counts=True)[1]
+    assert len(counts) >= 4 and counts.max() < 0.8 * len(recorded.actions), counts
 
 
 def test_dict_observations_train_with_multi_input_policy(tmp_path):
@@ -169,7 +199,7 @@ SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / 
 @pytest.mark.parametrize("change, message", [
     ({"partners": 10**7}, "partners must be an integer from 1 to 256, got 10000000"),
     ({"partners": "3"}, "partners must be an integer from 1 to 256, got '3'"),
-    ({"observation": "dict", "bev_size": 10**5}, "bev_size must be an integer from 1 to 256"),
+    ({"observation": "dict", "bev_size": 10**5}, "bev_size must be an integer from 1 to 1024"),
     ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 63 inputs"),
     ({"net_arch": "64x64"}, "net_arch must be"),
     ({"levels": 5}, "levels must be a list of sparse cell fractions, got 5"),
