@@ -5,13 +5,15 @@ tests run in a thread with a timeout, against loopback ports nothing listens on 
 
 import json
 import socket
-import threading
 
 import pytest
 
 from coopenv.export import ExportError, export
 from perception.datasets.recordings import MANIFEST
 from tests.coopenv.test_export import FakeSource, files_of
+from tests.waiting import raised_within
+
+WAIT = 20.0  # seconds: ray.init waits for minutes on an address nobody answers at
 
 SETTINGS = dict(scenario="fake", episodes=1, frames=3, seed=0, progress=False)
 
@@ -95,31 +97,13 @@ def unused_port() -> int:
         return probe.getsockname()[1]
 
 
-def raised_within(call, seconds: float = 20.0) -> BaseException | None:
-    """What ``call()`` raises (None if it returns), run in a daemon thread; fails the test if it is still running
-    after ``seconds`` (as ``ray.init`` is, for minutes, on an address nobody answers at)."""
-    outcome: dict = {}
-
-    def target():
-        try:
-            call()
-        except BaseException as error:  # noqa: BLE001  (handed to the test)
-            outcome["error"] = error
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(seconds)
-    if thread.is_alive():
-        pytest.fail(f"still waiting after {seconds} s")
-    return outcome.get("error")
-
 
 @pytest.mark.parametrize("address", ["127.0.0.1:{port}", "ray://127.0.0.1:{port}", "foo:bar", "127.0.0.1"],
                          ids=["nothing-listens", "client-nothing-listens", "not-host-port", "no-port"])
 def test_a_ray_address_nothing_answers_at_is_refused_quickly_before_writing(tmp_path, address):
     pytest.importorskip("ray")
     address, out = address.format(port=unused_port()), tmp_path / "out"
-    error = raised_within(lambda: export(FakeSource, out, **SETTINGS, ray=True, address=address))
+    error = raised_within(lambda: export(FakeSource, out, **SETTINGS, ray=True, address=address), WAIT)
     assert isinstance(error, ExportError) and repr(address) in str(error), error
     assert not out.exists()
 
@@ -131,7 +115,7 @@ def test_the_command_lines_refuse_a_bad_ray_address_in_one_line(tmp_path):
     commands = (["export", "--frames", "1", "--cavs", "2", "--lidar", "16"], ["coop-synth", "--splits", "validate"])
     for command in commands:
         out, address = tmp_path / command[0], f"127.0.0.1:{unused_port()}"
-        error = raised_within(lambda: main([*command, "--out", str(out), "--ray", "--address", address]))  # noqa: B023
+        error = raised_within(lambda: main([*command, "--out", str(out), "--ray", "--address", address]), WAIT)  # noqa: B023
         assert isinstance(error, SystemExit), error  # a one-line message on stderr, exit status 1
         assert str(error.code).startswith(f"coopenv {command[0]}: no Ray cluster answers at address {address!r}")
         assert "\n" not in str(error.code) and not out.exists()

@@ -7,8 +7,6 @@ import errno
 import os
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +18,7 @@ from perception.datasets.recordings import open_recording
 from perception.datasets.samples import open_frames
 from tests.perception.test_codd import write_snippet
 from tests.perception.test_opv2v import synthetic_frame
+from tests.waiting import raised_within
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this platform")
@@ -36,27 +35,10 @@ def release(fifo) -> None:
 
 
 def error_of(call, *fifos) -> BaseException | None:
-    """What ``call()`` raises (None if it returns), run in a thread; fails the test, after releasing the
-    ``fifos``, if it is still running after :data:`TIMEOUT` seconds."""
-    outcome: dict = {}
-
-    def target():
-        try:
-            call()
-        except BaseException as error:  # noqa: BLE001  (handed to the test)
-            outcome["error"] = error
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(TIMEOUT)
-    if thread.is_alive():
-        deadline = time.monotonic() + 10
-        while thread.is_alive() and time.monotonic() < deadline:
-            for fifo in fifos:
-                release(fifo)
-            thread.join(0.1)
-        pytest.fail(f"the reader blocked on a FIFO ({', '.join(map(str, fifos))})")
-    return outcome.get("error")
+    """What ``call()`` raises (None if it returns); fails the test, after releasing the ``fifos``, if it is still
+    running after :data:`TIMEOUT` seconds."""
+    return raised_within(call, TIMEOUT, unblock=lambda: [release(fifo) for fifo in fifos],
+                         what=f"the reader of a FIFO ({', '.join(map(str, fifos))})")
 
 
 CHILD = """
