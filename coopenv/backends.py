@@ -21,6 +21,8 @@ from perception.datasets.scene import Frame
 from perception.models.config import DetectorConfig, load_preset
 from perception.models.detector import CooperativeDetector
 from perception.models.head import Detections
+from perception.models.motion import move_object_cells
+from perception.models.orientation import to_map_frame
 from perception.models.resolve import resolve_detector
 from perception.models.structures import Encoding, Request
 
@@ -36,14 +38,28 @@ DEFAULT_DETECTOR = "lite-sada-gate"
 class Delivery:
     """A partner's message as a receiver gets it under channel conditions: its ``kind`` ("boxes", "sparse",
     "full"), the per-frame ``state`` of the frame it was captured in (older than the receiver's under latency),
-    the sender's index in that frame, the pose it reported with it (with its localisation error), and for a
-    sparse map the fraction of the cells it carries."""
+    the sender's index in that frame, the pose it reported with it (with its localisation error), for a
+    sparse map the fraction of the cells it carries, ``age_ms``: how long before the receiver's frame the
+    data were captured, and for boxes sent with their tracks' ``velocities`` (K, 2) (m/s, in the sender's frame
+    of the capture; None: sent without), what lets the receiver move them to its own time (:meth:`moved`)."""
 
     kind: str
     state: object
     sender: int
     pose: np.ndarray
     fraction: float | None = None
+    age_ms: float = 0.0
+    velocities: np.ndarray | None = None
+
+    def moved(self, detections: Detections) -> Detections:
+        """The sender's ``detections`` (its boxes of the capture, in its frame), each moved by its velocity times
+        the data's age: where the objects are at the receiver's time if they kept their speed (DAIR-V2X's
+        time-compensated late fusion). As they are when sent without velocities or not late."""
+        if self.velocities is None or self.age_ms == 0 or not len(detections):
+            return detections
+        boxes = np.array(detections.boxes, dtype=np.float64)
+        boxes[:, :2] += np.asarray(self.velocities, np.float64) * (self.age_ms / 1000.0)
+        return Detections(boxes.astype(detections.boxes.dtype), detections.scores, detections.labels)
 
 
 class Backend:
@@ -55,19 +71,23 @@ class Backend:
     # Whether each receiver's detections are the same whoever else is in the batch (the environment's fusion
     # memo then keeps them per receiver; otherwise per batch).
     batch_invariant: bool = False
+    # Whether it moves a late map's object cells by the velocities sent with it (Delivery.velocities).
+    moves_map_objects: bool = False
 
     def prepare(self, frame: Frame, key: int) -> tuple[object, list[Detections]]:
         """Per-frame state and every vehicle's own detections (in its own frame)."""
         raise NotImplementedError
 
-    def detect(self, state: object, requests: Sequence[Request]) -> list[Detections]:
-        """Detections of each request, in its receiver's frame."""
+    def detect(self, state: object, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
+        """Detections of each request, in its receiver's frame; with ``own_first`` a partner's boxes never
+        displace the receiver's own detections (they fill in what it missed)."""
         raise NotImplementedError
 
-    def detect_delivered(self, state: object, receivers: Sequence[int], deliveries: Sequence[Sequence[Delivery]]
-                         ) -> list[Detections]:
+    def detect_delivered(self, state: object, receivers: Sequence[int], deliveries: Sequence[Sequence[Delivery]],
+                         own_first: bool = False) -> list[Detections]:
         """Detections of each receiver of ``state``'s frame (exact own pose and data) fused with what was
-        delivered to it, each delivery from its own frame and at its reported pose."""
+        delivered to it, each delivery from its own frame and at its reported pose (``own_first`` as in
+        :meth:`detect`)."""
         raise NotImplementedError
 
 
@@ -98,15 +118,17 @@ class OracleBackend(Backend):
         state = self.oracle.prepare(frame, key)
         return state, self.oracle.ego_detections(state)
 
-    def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
-        return self.oracle.detect(state, requests)
+    def detect(self, state, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
+        return self.oracle.detect(state, requests, own_first)
 
-    def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
-        return self.oracle.detect_delivered(state, receivers, deliveries)
+    def detect_delivered(self, state, receivers, deliveries, own_first: bool = False) -> list[Detections]:
+        return self.oracle.detect_delivered(state, receivers, deliveries, own_first)
 
 
 class LearnedBackend(Backend):
-    """A learned cooperative detector; messages are its transmitted maps (after the channel compressor).
+    """A learned cooperative detector; messages are its transmitted maps (after the channel compressor). A late
+    map sent with its boxes' velocities has its objects' cells moved to the receiver's time
+    (:mod:`perception.models.motion`), except for models that fuse every backbone stage.
 
     A sender's map as receivers decode it depends on nothing but the sender's frame, so the backend keeps the
     last ``decoded_maps`` of them (least recently used out): a map that reaches several receivers, or again a
@@ -119,6 +141,7 @@ class LearnedBackend(Backend):
         self.payload = PayloadSizes(rows * cols, detector.values_per_cell, bytes_per_value)
         self.extent = _extent(detector.config)
         self._decoded: OrderedDict[tuple[int, int], tuple[_Stored, torch.Tensor]] = OrderedDict()
+        self.moves_map_objects = not detector.fuses_stages
         self._decoded_capacity = decoded_maps
 
     @property
@@ -144,12 +167,13 @@ class LearnedBackend(Backend):
         return state, state.ego_detections
 
     @torch.no_grad()
-    def detect(self, state, requests: Sequence[Request]) -> list[Detections]:
+    def detect(self, state, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
         return self.detector.detect_batch(self._encoding(state, requests), requests,
-                                          speeds=state.speeds if self.detector.intermediate else None)
+                                          speeds=state.speeds if self.detector.intermediate else None,
+                                          own_first=own_first)
 
     @torch.no_grad()
-    def detect_delivered(self, state, receivers, deliveries) -> list[Detections]:
+    def detect_delivered(self, state, receivers, deliveries, own_first: bool = False) -> list[Detections]:
         """Each delivery becomes one more vehicle (its data from the frame it was captured in, at its reported
         pose), which its receiver asks for; of the frame's own vehicles only the receivers take part. A message
         that reached several receivers is one vehicle of the batch. The vehicles whose maps are asked for come
@@ -166,6 +190,19 @@ class LearnedBackend(Backend):
         vehicle = {key: len(receivers) + v for v, key in enumerate(order)}
         parts = [(state, receivers, state.poses[receivers])] + [
             (messages[key].state, [messages[key].sender], messages[key].pose[None]) for key in order]
+        batch = _Stored.combine(parts)
+        for key in order:  # data sent with velocities, moved to the receivers' time
+            d, v = messages[key], vehicle[key]
+            if d.velocities is None or d.age_ms == 0:
+                continue
+            if d.kind == "boxes":
+                batch.ego_detections[v] = d.moved(batch.ego_detections[v])
+            else:  # a map: its objects' cells move with them
+                then, k = batch.origin(v)
+                frame = None if then.map_frames is None else then.map_frames[k]
+                rotation = np.eye(2) if frame is None else frame[:2, :2]
+                boxes = to_map_frame(np.asarray(then.ego_detections[k].boxes, np.float64).reshape(-1, 7), frame)
+                batch.motions[v] = (boxes, np.asarray(d.velocities) @ rotation.T * (d.age_ms / 1000.0))
         requests = []
         for receiver, row in enumerate(keyed):
             partners, fractions = {}, {}
@@ -175,7 +212,7 @@ class LearnedBackend(Backend):
                 if d.fraction is not None:
                     fractions[v] = d.fraction
             requests.append(Request(receiver, partners, fractions=fractions))
-        return self.detect(_Stored.combine(parts), requests)
+        return self.detect(batch, requests, own_first)
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state, with the maps fusion reads: the receivers' own
@@ -193,6 +230,9 @@ class LearnedBackend(Backend):
         receivers = {r.receiver for r in requests}
         rows = max(senders + sorted(receivers)) + 1
         decoded = {k: self._received(*state.origin(k)) for k in senders}
+        for k, (boxes, shifts) in state.motions.items():
+            if k in decoded:
+                decoded[k] = move_object_cells(decoded[k], boxes, shifts, self.extent)
         # Row k: vehicle k's own map (float32, converted as it is copied in), or the map decoded from it if k is
         # a sender only.
         first = next(iter(decoded.values()))
@@ -241,6 +281,9 @@ class _Stored:
     ego_detections: list[Detections] = field(default_factory=list)
     map_frames: np.ndarray | None = None
     origins: list[tuple[_Stored, int]] | None = None
+    # Per vehicle of a batch whose map arrived late with its boxes' velocities: the boxes in its map frame and
+    # each one's displacement since the capture (metres), which move its objects' cells (perception.models.motion).
+    motions: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     def origin(self, vehicle: int) -> tuple[_Stored, int]:
         """The prepared frame's state ``vehicle`` is of, and its index there."""

@@ -125,8 +125,10 @@ class Where2comm(Policy):
 class FreshWhere2comm(Policy):
     """Where2comm that reads each link's delay: from every partner, the largest sparse map whose data would
     arrive within the frame (the link's delay plus the map's airtime, at least its cost over the budget, at
-    most one frame), nothing where even the smallest would arrive two frames old; the largest are shrunk
-    first until all fit the budget. In "whom" mode, the full maps that arrive within the frame, nearest first."""
+    most one frame), nothing where even the smallest would arrive two frames old; the largest are shrunk first
+    until all fit the budget. Where the handshake itself takes a frame (the default channel's fixed 100 ms),
+    every level's data are that old whatever is asked, and every level counts as in time. In "whom" mode, the full maps
+    that arrive within the frame, nearest first."""
 
     name = "where2comm-fresh"
 
@@ -134,7 +136,8 @@ class FreshWhere2comm(Policy):
         out = np.zeros(len(slots), dtype=np.int64)
         valid = np.flatnonzero(slots[:, _VALID] > 0)
         full = costs.shape[1] - 1
-        in_time = slots[:, _LATENCY, None] + costs <= 1.0  # (K, L): the level's data arrive one frame old
+        delay = slots[:, _LATENCY, None]  # frames
+        in_time = (delay + costs <= 1.0) | (delay >= 1.0)  # (K, L): the level's data arrive no older than they must
         if self.action_mode == "whom":
             return _greedy(out, [s for s in valid if in_time[s, full]], costs, (full,))
         for s in valid:

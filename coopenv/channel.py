@@ -5,7 +5,7 @@ on its way under the channel conditions (:mod:`coopenv.conditions`): loss, laten
 and returns :class:`Served`. Requests are served cheapest first within the receiver's byte budget (or one
 budget for all links, ``shared_channel``), handshakes first (:func:`coopenv.comm.allocate`). Under non-ideal
 conditions each served message may be lost; the others arrive ``latency_ms`` late and carry the sender's data
-of the latest frame captured at least that long before, at the pose the sender reported then. The channel
+of an earlier frame (the conditions' staleness rule says which), at the pose the sender reported then. The channel
 therefore keeps the episode's recent frames (:meth:`Channel.start`, :meth:`Channel.advance`); what it works
 out about a frame (its draws, the senders' reported poses, each link's outcome) is kept with the frame's view.
 Everything asked of the conditions goes through their methods, so a :class:`~coopenv.conditions.Conditions`
@@ -75,11 +75,14 @@ class FrameLinks:
 
 class Channel:
     """The links between the vehicles of one environment: ``link`` (the budget and the rate it stands for),
-    per receiver or ``shared`` by all, the request ``levels``, the ``conditions`` and the ``payload`` sizes."""
+    per receiver or ``shared`` by all, the request ``levels``, the ``conditions`` and the ``payload`` sizes;
+    ``velocities_with``: the message kinds that carry the sender's box velocities (its tracks, kept with each
+    frame's view), so that a receiver can move late data to its own time."""
 
     def __init__(self, link: Link, levels: MessageLevels, conditions: Conditions, payload: PayloadSizes,
-                 shared: bool = False):
+                 shared: bool = False, velocities_with: Sequence[str] = ()):
         self.link = link
+        self.velocities_with = frozenset(velocities_with)
         self.levels = levels
         self.conditions = conditions
         self.payload = payload
@@ -161,21 +164,25 @@ class Channel:
 
     # ------------------------------------------------------------------------------------ late data
     def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
-        """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at
-        least that long before this one (within the history kept), at the pose it reported then."""
+        """What ``sender``'s message carries after ``latency_ms``: its data of the latest frame captured at least
+        the conditions' staleness for that delay before this one (within the history kept), at the pose it
+        reported then, and how old those data are."""
         cav_id = view.ids[sender]
         oldest = 0 if self._episode is not None else self._t - len(self._history) + 1  # the oldest frame held
         first = max(self._t - self.conditions.history, oldest, 0)
-        t = delayed_frame(lambda f: self._past(f).frame.timestamp, first, self._t, latency_ms / 1000.0,
-                          lambda f: cav_id in self._past(f).index)
+        t = delayed_frame(lambda f: self._past(f).frame.timestamp, first, self._t,
+                          self.conditions.stale_ms(latency_ms) / 1000.0, lambda f: cav_id in self._past(f).index)
         past = self._past(t)
         index = past.index[cav_id]
         record = self.frame(past, t)
         if record.reported is None:  # one report per sender and frame, whoever receives it
             record.reported = record.draws.reported_poses(np.stack([past.frame.cavs[i].pose for i in past.ids]))
         kind = self.levels.kind(level)
+        age_ms = (view.frame.timestamp - past.frame.timestamp) * 1000.0
+        velocities = past.velocities[index] if kind in self.velocities_with and past.velocities is not None \
+            else None
         return Delivery(kind, past.state, index, record.reported[index],
-                        self.levels.fraction(level) if kind == "sparse" else None)
+                        self.levels.fraction(level) if kind == "sparse" else None, age_ms, velocities)
 
     def _past(self, t: int) -> FrameView | None:
         """Frame ``t`` of this episode, if still held (all of a pre-rolled episode; the recent ones live)."""

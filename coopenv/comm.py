@@ -38,7 +38,7 @@ MAX_BUDGET = 10 ** 9  # bytes per frame (80 Gbit/s at 10 Hz): far above any V2X 
 LINK_PRESETS = {"dsrc-27": 27_000_000, "3gpp-25": 25_000_000, "cv2x-7.2": 7_200_000, "dsrc-3.6": 3_600_000}
 
 HEADER_BYTES = 32  # sender id, timestamp, pose (6 x float32), payload kind and length
-BOX_BYTES = 7 * 4 + 4 + 1  # box, score, class
+BOX_BYTES = 7 * 4 + 4 + 1 + 4  # box, score, class, velocity (two float16: coopenv.tracks)
 HANDSHAKE_BYTES = 48  # header + point count, box count, mean and max score
 CENTRE_BYTES = 4  # a box centre as two float16
 REQUEST_BLOCK = 4  # a request map bit covers 4 x 4 cells of the feature map
@@ -122,14 +122,18 @@ class MessageLevels:
     def names(self) -> list[str]:
         return [self.name(level) for level in range(self.count)]
 
-    def cost(self, payload: PayloadSizes, n_boxes) -> np.ndarray:
-        """(..., count) bytes of each level for senders with ``n_boxes`` boxes."""
+    def cost(self, payload: PayloadSizes, n_boxes, boxes_with_maps: bool = False) -> np.ndarray:
+        """(..., count) bytes of each level for senders with ``n_boxes`` boxes; ``boxes_with_maps``: every map
+        also carries the sender's boxes with their velocities (what moves its objects' cells to the receiver's
+        time, :mod:`perception.models.motion`)."""
         n_boxes = np.asarray(n_boxes, dtype=np.int64)
         out = np.zeros(n_boxes.shape + (self.count,), dtype=np.int64)
         out[..., BOXES] = HEADER_BYTES + BOX_BYTES * n_boxes
         for level, fraction in enumerate(self.sparse, start=2):
             out[..., level] = payload.sparse_bytes(fraction)
         out[..., self.full] = HEADER_BYTES + round(payload.cells * payload.values_per_cell) * payload.bytes_per_value
+        if boxes_with_maps:
+            out[..., 2:] += BOX_BYTES * n_boxes[..., None]
         return out
 
 

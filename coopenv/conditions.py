@@ -5,18 +5,32 @@
   (OpenCOOD reseeds its generator on every call, which gives every partner the same offset; not so here).
   The error belongs to what the sender reports, so every receiver of one sender in one frame sees the same
   one, and the receiver fuses with the reported pose.
-- **Latency** (V2X-ViT's "real" mode): a uniform jitter of ``jitter_ms``, plus the payload's bits over the
-  link rate, plus ``compute_ms`` of processing. The receiver is served the partner's data of the latest frame
-  captured at least that long ago (so a moving world goes stale), with the pose reported for that frame.
-  A partner's data can be at most ``history`` frames old (older frames are not kept).
+- **Latency**: a uniform jitter of ``jitter_ms``, plus (``transmission``) the payload's bits over the link rate,
+  plus ``compute_ms`` of processing. How stale that makes the data (``staleness``):
+  ``"whole-frames"`` is V2X-ViT's ``time_delay_calculation``, which floors the delay to whole frames of
+  ``frame_ms`` (``delay // 100`` at 10 Hz) and serves the data of that many frames before; ``"at-least"`` serves
+  the latest frame captured at least the delay before the receiver's frame (one frame more than the floor
+  whenever the delay is not a whole number of frames). Either way the data come with the pose the sender
+  reported for their frame. A partner's data can be at most ``history`` frames old (older frames are not kept).
 - **Loss**: each message is lost with a probability that grows with the link's distance, a logistic packet
   reception curve ``1 / (1 + exp((d - d50) / width))`` (the shape of measured DSRC / C-V2X reception-versus-
   distance curves; the parameters of ``harsh`` are ours, a dense urban setting, not a fit to measurements).
   A lost message still took its airtime: its bytes count against the budget.
 
-Presets: ``"ideal"`` (exact poses, no latency, no loss), ``"v2x-vit"`` (0.2 m / 0.2 deg, latency, no loss;
-the default), ``"harsh"`` (0.5 m / 0.5 deg, latency, loss). Every draw is a pure function of the episode seed,
-the frame index and the vehicles' positions in the frame, so cached and live runs, and replays, agree.
+Presets (:data:`PRESETS`):
+
+- ``"ideal"``: exact poses, no latency, no loss.
+- ``"v2x-vit"`` (the default): V2X-ViT's published noisy test (its "sim" mode with ``async_overhead`` 100 ms):
+  0.2 m / 0.2 deg, every partner's data exactly one frame (100 ms) old, no loss.
+- ``"v2x-vit-real"``: V2X-ViT's "real" mode, floored as it floors it: 0.2 m / 0.2 deg, U(0, 100) ms + its fixed
+  transmission term (1.06 / 27 * 1000 = 39.3 ms, whatever is sent) + 10 ms, in whole frames (0 frames old with
+  probability 0.49, else 1), no loss.
+- ``"at-least-delay"``: U(0, 100) ms + the payload's bits over the link rate + 10 ms, the data of the latest
+  frame captured at least that long before (1 or 2 frames old), 0.2 m / 0.2 deg, no loss.
+- ``"harsh"``: 0.5 m / 0.5 deg, the delay of ``"at-least-delay"``, and loss.
+
+Every draw is a pure function of the episode seed, the frame index and the vehicles' positions in the frame, so
+cached and live runs, and replays, agree.
 """
 
 from __future__ import annotations
@@ -26,9 +40,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from perception.utils.geometry import pose_matrix
-from perception.utils.validation import integer, non_negative_number, real_number
+from perception.utils.validation import flag, integer, non_negative_number, real_number
 
-__all__ = ["Latency", "Loss", "Conditions", "PRESETS", "make_conditions", "FrameDraws"]
+__all__ = ["Latency", "Loss", "Conditions", "PRESETS", "STALENESS", "make_conditions", "FrameDraws"]
+
+STALENESS = ("at-least", "whole-frames")
 
 _SEED = 0x5EED_C0DE  # keeps the conditions' draws apart from the detector's and the traffic's
 
@@ -49,10 +65,15 @@ def _pair(name: str, value) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class Latency:
-    """Uniform jitter in ``jitter_ms`` (low, high), plus bits over the link rate, plus ``compute_ms``."""
+    """Uniform jitter in ``jitter_ms`` (low, high), plus the payload's bits over the link rate (``transmission``),
+    plus ``compute_ms``; ``staleness`` (one of :data:`STALENESS`) says which frame's data that delay serves,
+    ``frame_ms`` the frame the ``"whole-frames"`` rule counts in."""
 
     jitter_ms: tuple[float, float] = (0.0, 100.0)
     compute_ms: float = 10.0
+    transmission: bool = True
+    staleness: str = "at-least"
+    frame_ms: float = 100.0
 
     def __post_init__(self):
         low, high = _pair("latency jitter_ms", self.jitter_ms)
@@ -60,6 +81,19 @@ class Latency:
             raise ValueError(f"latency jitter_ms must satisfy 0 <= low <= high, got {self.jitter_ms!r}")
         object.__setattr__(self, "jitter_ms", (low, high))
         object.__setattr__(self, "compute_ms", non_negative_number(self.compute_ms, "latency compute_ms"))
+        object.__setattr__(self, "transmission", flag(self.transmission, "latency transmission"))
+        if self.staleness not in STALENESS:
+            raise ValueError(f"latency staleness must be one of {STALENESS}, got {self.staleness!r}")
+        if non_negative_number(self.frame_ms, "latency frame_ms") == 0:
+            raise ValueError("latency frame_ms must be positive, got 0")
+        object.__setattr__(self, "frame_ms", float(self.frame_ms))
+
+    def stale_ms(self, latency_ms: float) -> float:
+        """How much earlier than the receiver's frame the data of a message ``latency_ms`` late were captured, at
+        least: the delay itself (``"at-least"``) or the delay floored to whole frames (``"whole-frames"``)."""
+        if self.staleness == "at-least":
+            return float(latency_ms)
+        return float(np.floor(latency_ms / self.frame_ms + 1e-9)) * self.frame_ms
 
 
 @dataclass(frozen=True)
@@ -124,7 +158,16 @@ class Conditions:
         """Latency of messages of ``payload_bytes`` with their ``jitter`` draws, at ``link_rate`` bits/s."""
         if self.latency is None:
             return np.zeros(np.shape(payload_bytes))
-        return jitter + np.asarray(payload_bytes, float) * 8.0 / link_rate * 1000.0 + self.latency.compute_ms
+        airtime = np.asarray(payload_bytes, float) * 8.0 / link_rate * 1000.0
+        if not self.latency.transmission:
+            airtime = np.zeros_like(airtime)
+        return jitter + airtime + self.latency.compute_ms
+
+    def stale_ms(self, latency_ms: float) -> float:
+        """How long before the receiver's frame the data of a message ``latency_ms`` late were captured, at
+        least (:meth:`Latency.stale_ms`; without a latency model, at least the latency itself, which is 0 unless a
+        subclass's :meth:`latency_ms` says otherwise)."""
+        return float(latency_ms) if self.latency is None else self.latency.stale_ms(latency_ms)
 
     def lost(self, luck: np.ndarray, distance: np.ndarray) -> np.ndarray:
         """Which messages are lost, from their ``luck`` draws and link distances."""
@@ -152,9 +195,16 @@ class FrameDraws:
         return reported
 
 
+# V2X-ViT's test settings (its hypes: async_overhead 100 ms, backbone_delay 10 ms; xyz_std 0.2, ryp_std 0.2). Its
+# "real" mode's transmission term is data_size / transmission_speed * 1000 = 1.06 / 27 * 1000 ms whatever is sent.
+V2X_VIT_TRANSMISSION_MS = 1.06 / 27 * 1000
 PRESETS = {
     "ideal": Conditions("ideal"),
-    "v2x-vit": Conditions("v2x-vit", (0.2, 0.2), Latency()),
+    "v2x-vit": Conditions("v2x-vit", (0.2, 0.2), Latency((100.0, 100.0), 0.0, transmission=False,
+                                                         staleness="whole-frames")),
+    "v2x-vit-real": Conditions("v2x-vit-real", (0.2, 0.2), Latency((0.0, 100.0), 10.0 + V2X_VIT_TRANSMISSION_MS,
+                                                                   transmission=False, staleness="whole-frames")),
+    "at-least-delay": Conditions("at-least-delay", (0.2, 0.2), Latency()),
     "harsh": Conditions("harsh", (0.5, 0.5), Latency(), Loss()),
 }
 

@@ -27,7 +27,8 @@ from perception.utils.validation import flag, integer, non_negative_number, real
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "RewardConfig",
            "MemoryConfig", "EnvConfig", "KEYWORDS", "RENDER_MODES", "DEFAULT_FUSION_MEMO", "MAX_EPISODE_SEEDS",
-           "MAX_BEV_SIZE", "MAX_BYTES_PER_VALUE", "MAX_CACHED_FRAMES"]
+           "MAX_BEV_SIZE", "MAX_BYTES_PER_VALUE", "MAX_CACHED_FRAMES", "LATE_MERGES",
+           "MAP_COMPENSATIONS"]
 
 RENDER_MODES = ("rgb_array", "human")
 # Receiver visits the fusion memo keeps by default: one request pattern of every receiver of 25 four-CAV episodes
@@ -37,6 +38,8 @@ MAX_EPISODE_SEEDS = 2 ** 31  # the pool unseeded resets draw from when episode_s
 MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of float32 per agent and frame
 MAX_BYTES_PER_VALUE = 8  # a float64
 MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
+LATE_MERGES = ("own-first", "score")
+MAP_COMPENSATIONS = ("none", "object-motion")
 
 
 @dataclass(frozen=True)
@@ -74,10 +77,27 @@ class SceneConfig:
 @dataclass(frozen=True)
 class DetectorChoice:
     """``detector``: "oracle", a shipped name, a checkpoint path, a CooperativeDetector or a ready backend
-    (:func:`coopenv.backends.make_backend` resolves it), on ``device`` (None: where it is, or the CPU)."""
+    (:func:`coopenv.backends.make_backend` resolves it), on ``device`` (None: where it is, or the CPU);
+    ``box_compensation``: every CAV tracks its own detections and sends each box with its velocity, and a
+    receiver moves late boxes by velocity x age before merging (:mod:`coopenv.tracks`; False: merged where they
+    were captured); ``late_merge``: how partners' boxes merge with the receiver's detections, "own-first" (a
+    partner's box fills in what the receiver missed, never displaces what it found) or "score" (NMS by score
+    over all, as OpenCOOD's late fusion); ``map_compensation``: "object-motion" (a map carries the sender's boxes
+    and their velocities, and the receiver moves each object's cells by velocity x age,
+    :mod:`perception.models.motion`) or "none"."""
 
     detector: object = DEFAULT_DETECTOR
     device: str | None = None
+    box_compensation: bool = True
+    late_merge: str = "own-first"
+    map_compensation: str = "none"
+
+    def __post_init__(self):
+        object.__setattr__(self, "box_compensation", flag(self.box_compensation, "box_compensation"))
+        if self.late_merge not in LATE_MERGES:
+            raise ValueError(f"late_merge must be one of {LATE_MERGES}, got {self.late_merge!r}")
+        if self.map_compensation not in MAP_COMPENSATIONS:
+            raise ValueError(f"map_compensation must be one of {MAP_COMPENSATIONS}, got {self.map_compensation!r}")
 
 
 @dataclass(frozen=True)

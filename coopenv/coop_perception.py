@@ -53,6 +53,7 @@ from coopenv.quality import qualities, step_qualities
 from coopenv.rewards import Outcome, checked
 from coopenv.sources.base import EpisodicSource
 from coopenv.sources.registry import open_source
+from coopenv.tracks import OwnTracks
 from perception.models.head import Detections
 from perception.models.structures import Request
 from perception.utils.validation import integer
@@ -126,8 +127,17 @@ class CoopPerceptionEnv(ParallelEnv):
         self.backend = make_backend(config.detector.detector, device=config.detector.device,
                                     bytes_per_value=config.channel.bytes_per_value)
         scene, channel = config.scene, config.channel
+        if config.detector.map_compensation != "none" and not self.backend.moves_map_objects:
+            raise ValueError(f"map_compensation={config.detector.map_compensation!r} is not built for the "
+                             f"{self.backend.name} detector (it needs a learned detector that fuses one map)")
+        velocities_with = (("boxes",) if config.detector.box_compensation else ()) + (
+            ("sparse", "full") if config.detector.map_compensation != "none" else ())
         self.channel = Channel(channel.link, channel.levels, channel.conditions, self.backend.payload,
-                               channel.shared_channel)
+                               channel.shared_channel, velocities_with)
+        compensation = config.detector
+        self._tracks = OwnTracks() if compensation.box_compensation or compensation.map_compensation != "none" \
+            else None
+        self._own_first = config.detector.late_merge == "own-first"
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
                                                               max_cycles=scene.max_cycles,
@@ -197,6 +207,8 @@ class CoopPerceptionEnv(ParallelEnv):
             raise ValueError("options['episode'] names a recorded episode; this scene is live traffic")
         self._t = 0
         self.channel.start(self._seed)
+        if self._tracks is not None:
+            self._tracks.reset()
         if self._cache is not None:
             key = (self._seed, episode)
             preps = self._cache.get(key, lambda: self._roll_episode(episode))
@@ -317,9 +329,10 @@ class CoopPerceptionEnv(ParallelEnv):
                 Request(i, {k: levels.kind(level) for k, level in served.transmitted[i].items()},
                         fractions={k: levels.fraction(level) for k, level in served.transmitted[i].items()
                                    if levels.kind(level) == "sparse"})
-                for i in receivers])
+                for i in receivers], own_first=self._own_first)
         return self.backend.detect_delivered(view.state, receivers,
-                                             [list(served.deliveries[i].values()) for i in receivers])
+                                             [list(served.deliveries[i].values()) for i in receivers],
+                                             own_first=self._own_first)
 
     @staticmethod
     def _arrived_key(served: Served, receiver: int) -> tuple:
@@ -379,6 +392,8 @@ class CoopPerceptionEnv(ParallelEnv):
                 "handshake_bytes": handshake[i], "dropped": sorted(set(requested) - set(served_names)),
                 "lost": sorted(ids[k] for k in lost),
                 "latency_ms": {ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in lost},
+                "age_ms": {ids[k]: (0.0 if served.deliveries is None else served.deliveries[i][k].age_ms)
+                           for k in served.arrived(i)},
                 "pose_errors": {ids[k]: tuple(errors[k]) for k in slots if k >= 0},
                 "detections": {"boxes": detections_j.boxes, "scores": detections_j.scores,
                                "labels": detections_j.labels},
@@ -488,8 +503,11 @@ class CoopPerceptionEnv(ParallelEnv):
         link's delay this frame as the partner's handshake measured it)."""
         view = build_view(prep.frame, prep.state, prep.ego_detections, prep.ground_truth, prep.ego_quality,
                           self.backend.payload, self.levels, self.budget, self.partners,
-                          self.config.scene.communication_range, self.backend.extent)
+                          self.config.scene.communication_range, self.backend.extent,
+                          boxes_with_maps=self.config.detector.map_compensation != "none")
         set_link_delays(view, self.channel.link_delays(view, t))
+        if self._tracks is not None:
+            view.velocities = self._tracks.update(prep.frame, prep.ego_detections)
         return view
 
     def _now(self) -> FrameView:

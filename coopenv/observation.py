@@ -85,17 +85,22 @@ class FrameView:
     # The channel's record of the frame (coopenv.channel.FrameLinks: its draws, reported poses, each link's outcome),
     # made on first use and kept with the view.
     links: object | None = field(init=False, repr=False)
+    # Each vehicle's own box velocities (K, 2) from its tracks (coopenv.tracks; None: boxes are sent without).
+    velocities: list[np.ndarray] | None = field(init=False, repr=False)
 
     def __post_init__(self):
         self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
         self.valid = self.slots >= 0
         self.links = None
+        self.velocities = None
 
 
 def build_view(frame: Frame, state: object, ego_detections: list[Detections], ground_truth: list,
                ego_quality: np.ndarray, payload: PayloadSizes, levels: MessageLevels, budget: int, partners: int,
-               communication_range: float, extent: tuple[float, float, float, float]) -> FrameView:
-    """Everything about a frame that does not depend on the agents' actions."""
+               communication_range: float, extent: tuple[float, float, float, float],
+               boxes_with_maps: bool = False) -> FrameView:
+    """Everything about a frame that does not depend on the agents' actions (``boxes_with_maps``: maps carry the
+    sender's boxes and their velocities too, :meth:`MessageLevels.cost`)."""
     ids = list(frame.cavs)
     n = len(ids)
     poses = np.stack([frame.cavs[i].pose for i in ids]).reshape(n, 4, 4)
@@ -103,7 +108,7 @@ def build_view(frame: Frame, state: object, ego_detections: list[Detections], gr
     offset = relative[:, :, :2, 3]  # (n, n, 2) sender position in the receiver's frame
     distance = np.linalg.norm(offset, axis=-1)
     n_boxes = np.array([len(d) for d in ego_detections])
-    costs = levels.cost(payload, n_boxes)
+    costs = levels.cost(payload, n_boxes, boxes_with_maps)
     in_range = (distance <= communication_range) & ~np.eye(n, dtype=bool)
     handshake_in = (in_range * payload.handshake(n_boxes)[None, :]).sum(axis=1)
 

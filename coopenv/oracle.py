@@ -177,8 +177,9 @@ class OracleDetector:
         score = (1.0 - np.exp(-evidence.points[sender] / 10.0)) * request
         return _covered(evidence.boxes[sender], score, self.cell_area, max(1, round(fraction * self.cells)))
 
-    def detect(self, evidence: OracleFrame, requests: Sequence[Request]) -> list[Detections]:
-        """Each request's detections in its receiver's frame."""
+    def detect(self, evidence: OracleFrame, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
+        """Each request's detections in its receiver's frame; a partner's box of an object the receiver found
+        replaces the receiver's when more confident, or never with ``own_first``."""
         signature = self._signature()
         out = []
         for request in requests:
@@ -193,7 +194,7 @@ class OracleDetector:
             fused, index = self._found(evidence, i, points, found)
             late = [self._late(evidence, signature, i, partner)  # the partners' boxes moved into the receiver's frame
                     for partner, kind in request.partners.items() if kind == "boxes"]
-            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late))
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, own_first))
         return out
 
     def _own_alarms(self, evidence: OracleFrame, receiver: int) -> tuple[Detections, np.ndarray]:
@@ -234,8 +235,8 @@ class OracleDetector:
         return kept
 
 
-    def detect_delivered(self, evidence: OracleFrame, receivers: Sequence[int], deliveries: Sequence[Sequence]
-                         ) -> list[Detections]:
+    def detect_delivered(self, evidence: OracleFrame, receivers: Sequence[int], deliveries: Sequence[Sequence],
+                         own_first: bool = False) -> list[Detections]:
         """Each receiver's detections from its own evidence and what was delivered to it (each a
         :class:`coopenv.backends.Delivery`: kind, the captured frame's evidence, the sender's index there, its
         reported pose, the fraction of a sparse map). A partner's points count on the objects (by id)
@@ -244,7 +245,7 @@ class OracleDetector:
         every piece of evidence, the receiver's own (no offset) weighted by its points, a partner's by its
         points times the receiver's need there (1 - its own confidence), as an attentive fusion model trusts
         itself where it sees well. A partner's boxes are its stale detections moved with its reported pose, merged
-        by object as in :meth:`detect` (the most confident wins)."""
+        by object as in :meth:`detect` (the most confident wins; with ``own_first`` the receiver's own)."""
         signature = self._signature()
         thresholds = self.min_points[evidence.classes]
         out = []
@@ -263,7 +264,7 @@ class OracleDetector:
                                                 evidence.noise[i], self.position_noise, self.yaw_noise,
                                                 self.size_noise)
             fused = Detections(boxes, scores, evidence.classes[index])
-            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late))
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, own_first))
         return out
 
     def _delivered(self, evidence: OracleFrame, signature: int, receiver: int, delivery) -> tuple:
@@ -274,8 +275,9 @@ class OracleDetector:
         frame and in its range, each one's current object (-1: none) and its id in the capture. A map's four are the
         columns of one (K, 6) array, so that a receiver's maps are added up in one compiled pass."""
         then, k = delivery.state, delivery.sender
+        moving = delivery.kind == "boxes" and delivery.velocities is not None and delivery.age_ms != 0
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
-               delivery.pose.tobytes())
+               delivery.pose.tobytes(), delivery.age_ms if moving else 0.0)
         kept = evidence.kept.get(key)
         if kept is not None:
             return kept
@@ -288,6 +290,8 @@ class OracleDetector:
                              max(1, round(delivery.fraction * self.cells)) if sparse else 0)
         else:
             detections, objects = self._ego(then, k)
+            if moving:  # boxes sent with their velocities, moved to the receiver's time
+                detections = delivery.moved(detections)
             moved, keep, current, stale = _moved_boxes(detections.boxes, objects, now, receiver_from_sender,
                                                        evidence.reportable[receiver], *self.extent)
             kept = (Detections(moved, detections.scores[keep], detections.labels[keep]), current, stale)
@@ -456,8 +460,9 @@ def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
 
 
 def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detections, np.ndarray],
-                     late: list[tuple[Detections, np.ndarray]]) -> Detections:
-    """One detection per object (the most confident among the parts); false alarms (negative ids) as they are.
+                     late: list[tuple[Detections, np.ndarray]], own_first: bool = False) -> Detections:
+    """One detection per object (the most confident among the parts, or with ``own_first`` the receiver's own
+    where it has one, with the object's best score); false alarms (negative ids) as they are.
     The receiver's ``own`` detections and ``alarms`` name each object once, so without partners' boxes (``late``)
     they are kept as they are."""
     if not late and not len(alarms[0]):
@@ -468,8 +473,16 @@ def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detection
     labels = np.concatenate([d.labels for d, _ in parts]).astype(np.int64)
     if not late:
         return Detections(boxes, scores, labels)
-    keep = _most_confident(np.concatenate([index for _, index in parts]).astype(np.int64), scores)
-    return Detections(boxes[keep], scores[keep], labels[keep])
+    objects = np.concatenate([index for _, index in parts]).astype(np.int64)
+    if not own_first:
+        keep = _most_confident(objects, scores)
+        return Detections(boxes[keep], scores[keep], labels[keep])
+    # The receiver's own entry of each object it has (scores are at most 1), with the object's best score.
+    keep = _most_confident(objects, scores + np.repeat([2.0, 2.0, *[0.0] * len(late)], [len(d) for d, _ in parts]))
+    order = np.argsort(objects, kind="stable")
+    names, starts = np.unique(objects[order], return_index=True)
+    best = np.maximum.reduceat(scores[order], starts)[np.searchsorted(names, objects[keep])]
+    return Detections(boxes[keep], best, labels[keep])
 
 
 @numba.njit(cache=True, nogil=True)

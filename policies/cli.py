@@ -26,6 +26,7 @@ from coopenv.backends import DEFAULT_DETECTOR
 from coopenv.baselines import make_policy
 from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
+from coopenv.config import LATE_MERGES, MAP_COMPENSATIONS
 
 __all__ = ["main"]
 
@@ -79,7 +80,8 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--scenario", default="intersection")
     evaluate.add_argument("--data-dir", default=None, help="a recording to replay instead of live traffic")
     evaluate.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS),
-                          help="channel conditions (default v2x-vit: localisation noise and latency)")
+                          help="channel conditions (default v2x-vit: localisation noise, data one frame old)")
+    _late_data_arguments(evaluate)
     evaluate.add_argument("--episodes", type=int, default=3)
     evaluate.add_argument("--frames", type=int, default=60)
     evaluate.add_argument("--seed", type=int, default=1000)
@@ -102,6 +104,7 @@ def _add_policy_commands(commands) -> None:
                        help="link presets or byte counts; with several, the environment copies cycle through them")
     train.add_argument("--scenario", default="intersection")
     train.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
+    _late_data_arguments(train)
     train.add_argument("--frames", type=int, default=60, help="frames per training episode")
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
     train.add_argument("--envs", type=int, default=None,
@@ -167,6 +170,22 @@ def _run_demo(args) -> int:
     return 0
 
 
+def _late_data_arguments(parser) -> None:
+    """How receivers treat late partner data (coopenv.config.DetectorChoice)."""
+    parser.add_argument("--no-box-compensation", action="store_true",
+                        help="merge partners' boxes where they were captured, not moved by their tracks' velocity")
+    parser.add_argument("--late-merge", default="own-first", choices=LATE_MERGES,
+                        help="own-first (default: partners' boxes fill in what the receiver missed) or score "
+                             "(NMS by score over all, OpenCOOD's late fusion)")
+    parser.add_argument("--map-compensation", default="none", choices=MAP_COMPENSATIONS,
+                        help="object-motion: late maps' object cells moved by their velocity x age (default none)")
+
+
+def _late_data_config(args) -> dict:
+    return {"box_compensation": not args.no_box_compensation, "late_merge": args.late_merge,
+            "map_compensation": args.map_compensation}
+
+
 def _run_evaluate(args) -> int:
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.compare import markdown_table, pareto_plot, sweep, write_csv
@@ -185,7 +204,7 @@ def _run_evaluate(args) -> int:
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
     try:
         results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
-                        max_cycles=args.frames, conditions=args.conditions, **scene)
+                        max_cycles=args.frames, conditions=args.conditions, **_late_data_config(args), **scene)
     except PolicyMismatchError as error:
         raise SystemExit(f"coopenv evaluate: --policy: {error}") from None
     print(markdown_table(results))
@@ -201,7 +220,7 @@ def _run_train(args) -> int:
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     config = {"detector": args.detector, "scenario": args.scenario, "max_cycles": args.frames, "cache": args.scenes,
-              "episode_seeds": args.scenes, "conditions": args.conditions}
+              "episode_seeds": args.scenes, "conditions": args.conditions, **_late_data_config(args)}
     variants = [{"budget": b} for b in budgets]
     path = Path(args.out) / "policy.pt"
     command = " ".join(["coopenv", *args.argv])

@@ -259,8 +259,10 @@ class CooperativeDetector(nn.Module):
 
     # ------------------------------------------------------------------ detection
     @torch.no_grad()
-    def detect_batch(self, encoding: Encoding, requests: Sequence[Request], speeds=None) -> list[Detections]:
-        """Detections for every request, in each receiver's frame. Receivers are fused in one batch."""
+    def detect_batch(self, encoding: Encoding, requests: Sequence[Request], speeds=None,
+                     own_first: bool = False) -> list[Detections]:
+        """Detections for every request, in each receiver's frame. Receivers are fused in one batch; partners'
+        boxes merge by score, or with ``own_first`` below the receiver's own (:func:`merge_boxes`)."""
         for request in requests:
             check_request(request, len(encoding), self.fusion_name, self.config.max_cav)
         if not requests:
@@ -276,7 +278,8 @@ class CooperativeDetector(nn.Module):
                     own[k] = self._in_sensor_frame(detections, encoding, requests[k].receiver)
         elif self.fusion_name == "early":
             own = self._early(encoding, requests)
-        return [in_view(self.config, self._late(encoding, r, d)) for r, d in zip(requests, own, strict=True)]
+        return [in_view(self.config, self._late(encoding, r, d, own_first))
+                for r, d in zip(requests, own, strict=True)]
 
     def detect(self, encoding: Encoding, receiver: int, partners: Mapping[int, str] | None = None,
                sparse_fraction: float = 0.1, speeds=None) -> Detections:
@@ -299,11 +302,11 @@ class CooperativeDetector(nn.Module):
         return [self._in_sensor_frame(d, encoding, r)
                 for d, r in zip(self._decode(*self.head_outputs(maps)), receivers, strict=True)]
 
-    def _late(self, encoding: Encoding, request: Request, own: Detections) -> Detections:
+    def _late(self, encoding: Encoding, request: Request, own: Detections, own_first: bool = False) -> Detections:
         """Late fusion: ``own`` merged with the own detections of the partners asked for their boxes."""
         return merge_boxes(self.config, own, [(encoding.ego_detections[p], relative(encoding.poses[request.receiver],
                                                                           encoding.poses[p]))
-                                              for p, k in request.partners.items() if k == "boxes"])
+                                              for p, k in request.partners.items() if k == "boxes"], own_first)
 
     # ------------------------------------------------------------------ training
     def loss(self, samples: Sequence[Sample], reconstruction_weight: float = 0.0,

@@ -17,7 +17,7 @@ import torch
 
 from perception.models.config import DetectorConfig
 from perception.models.head import Detections
-from perception.utils.boxes import nms
+from perception.utils.boxes import bev_iou, nms
 from perception.utils.geometry import relative, transform_boxes
 
 __all__ = ["in_view", "merge_boxes", "merged_cloud"]
@@ -34,10 +34,14 @@ def in_view(config: DetectorConfig, detections: Detections) -> Detections:
 
 
 def merge_boxes(config: DetectorConfig, own: Detections,
-                partners: Sequence[tuple[Detections, np.ndarray]]) -> Detections:
+                partners: Sequence[tuple[Detections, np.ndarray]], own_first: bool = False) -> Detections:
     """Late fusion: ``own`` detections and, per partner, its detections and its (4, 4) ``receiver_from_partner``
     transform; the partners' boxes are moved into the receiver's frame, those in its view kept, and all merged
-    by NMS (at most ``max_detections``). Without partners, ``own`` as it is."""
+    by NMS (at most ``max_detections``). By score, as OpenCOOD merges; ``own_first``: the receiver's own boxes
+    rank above every partner's, so a partner's box (placed with a reported pose, perhaps late) fills in what the
+    receiver missed but never displaces what it found; an own box that a partner's overlaps (as NMS counts
+    overlap) takes the higher of their scores, the partner's view confirming it. Without partners, ``own`` as
+    it is."""
     if not partners:
         return own
     parts = [own]
@@ -47,7 +51,16 @@ def merge_boxes(config: DetectorConfig, own: Detections,
     boxes = np.concatenate([d.boxes for d in parts])
     scores = np.concatenate([d.scores for d in parts])
     labels = np.concatenate([d.labels for d in parts])
-    keep = nms(boxes, scores, config.nms_threshold, labels=labels)[:config.max_detections]
+    rank = scores
+    if own_first and len(own) and len(scores) > len(own):
+        # Scores are at most 1: the own boxes first, each part in its score order.
+        rank = np.concatenate([scores[:len(own)] + 2.0, scores[len(own):]])
+        overlap = np.asarray(bev_iou(boxes[:len(own)], boxes[len(own):])) > config.nms_threshold
+        overlap &= labels[:len(own), None] == labels[None, len(own):]
+        confirmed = np.where(overlap, scores[None, len(own):], -np.inf).max(axis=1)
+        scores = scores.copy()
+        scores[:len(own)] = np.maximum(scores[:len(own)], confirmed)
+    keep = nms(boxes, rank, config.nms_threshold, labels=labels)[:config.max_detections]
     return Detections(boxes[keep], scores[keep], labels[keep])
 
 

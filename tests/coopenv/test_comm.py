@@ -20,7 +20,7 @@ def test_payload_bytes_by_hand():
     cost = levels.cost(sizes, [0, 10])
     assert cost.shape == (2, 5) and cost[:, 0].tolist() == [0, 0]
     request_map = 32 + 400 // 8  # one bit per 4 x 4 cells, with a header
-    assert cost[1, BOXES] == 32 + 10 * 33
+    assert cost[1, BOXES] == 32 + 10 * 37  # box, score, class and velocity per box
     assert cost[1, 2] == 32 + 64 * 16 * 2 + 64 * 4 + request_map  # a short index list beats the bitmap
     assert cost[1, 3] == 32 + 640 * 16 * 2 + 800 + request_map  # 640 uint32 indices (2,560 B) > an 800-byte bitmap
     assert cost[1, levels.full] == 32 + 6400 * 16 * 2

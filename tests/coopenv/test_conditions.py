@@ -99,12 +99,17 @@ def test_ideal_infos_are_exact_and_the_default_carries_noise_and_latency():
     for info in infos.values():
         assert set(info["latency_ms"].values()) <= {0.0} and info["lost"] == []
         assert all(e == (0.0, 0.0, 0.0) for e in info["pose_errors"].values())
-    env = coopenv.parallel_env(**FAST, budget="dsrc-27")
+    env = coopenv.parallel_env(**FAST, budget="dsrc-27", conditions="at-least-delay")
     env.reset(seed=2)
     _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
     info = infos["cav0"]
     assert info["latency_ms"] and all(10.0 <= ms <= 110.0 + 200_000 * 8 / 27e6 * 1e3
                                       for ms in info["latency_ms"].values())
+    env = coopenv.parallel_env(**FAST, budget="dsrc-27")  # the default, V2X-ViT's published test: 100 ms
+    env.reset(seed=2)
+    _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    info = infos["cav0"]
+    assert info["latency_ms"] and set(info["latency_ms"].values()) == {100.0}
     assert all(any(v != 0 for v in e) for e in info["pose_errors"].values())
     # One sender's error is the same for every receiver in the frame.
     senders = {k: e for i in infos.values() for k, e in i["pose_errors"].items()}
@@ -115,7 +120,7 @@ def test_the_observation_carries_each_links_delay_as_its_handshake_measured_it()
     """A served message's latency is the delay the slot's feature shows plus the message's extra airtime, so a
     policy can tell whether a map would arrive one frame old or two; without latency the feature is 0."""
     column = SLOT.index("latency")
-    env = coopenv.parallel_env(**FAST, budget="cv2x-7.2")
+    env = coopenv.parallel_env(**FAST, budget="cv2x-7.2", conditions="at-least-delay")
     observations, _ = env.reset(seed=4)
     view = env.unwrapped._now()
     rate = env.unwrapped.config.channel.link.rate
@@ -255,11 +260,11 @@ def spied(env) -> list:
     return record
 
 
-def test_under_v2x_vit_every_delivered_message_is_an_earlier_frames_data_at_its_reported_pose():
+def test_at_least_delay_delivers_the_latest_frame_captured_at_least_the_latency_before_at_its_reported_pose():
     """What the environment delivers, not what it drew: each message carries the sender's data of the latest frame
     captured at least its latency before (an earlier frame: latency is at least 10 ms, frames 100 ms apart), and
     the sender's true pose of that frame moved by the error drawn for it."""
-    env = coopenv.parallel_env(**{**FAST, "max_cycles": 6}, conditions="v2x-vit", budget="dsrc-27")
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 6}, conditions="at-least-delay", budget="dsrc-27")
     record = spied(env)
     env.reset(seed=3)
     for _ in range(5):
@@ -277,6 +282,7 @@ def test_under_v2x_vit_every_delivered_message_is_an_earlier_frames_data_at_its_
                     older += 1
                 assert views[past].frame.timestamp <= deadline or past == 0  # captured at least that long before
                 assert past == t or views[past + 1].frame.timestamp > deadline  # the latest such frame
+                assert delivery.age_ms == pytest.approx((view.frame.timestamp - views[past].frame.timestamp) * 1e3)
                 sender = views[past].ids[delivery.sender]
                 assert sender == view.ids[k] and delivery.kind == env.levels.kind(served.transmitted[r][k])
                 true = views[past].frame.cavs[sender].pose
@@ -356,12 +362,17 @@ def moving_scene():
     unregister_source("moving-car-test")
 
 
-def test_a_moving_car_only_a_partner_sees_is_placed_where_it_was_when_the_message_left(moving_scene):
+@pytest.mark.parametrize("compensated", [False, True])
+def test_a_moving_car_only_a_partner_sees_is_placed_where_it_was_or_moved_to_now_by_its_track(moving_scene,
+                                                                                             compensated):
     """Through the environment: the receiver sees nothing, its partner sees a car driving past at 10 m/s; with a
-    fixed 150 ms latency the partner's boxes arrive from two frames before (the car 2 m behind), at every step."""
+    fixed 150 ms latency the partner's boxes arrive from two frames before (the car 2 m behind). Uncompensated
+    they are merged where they were; compensated, each box moves by its track's velocity times the data's age
+    (200 ms): to where the car is now, once the partner's track has a velocity (from its second frame)."""
     backend = OracleBackend(false_alarms=0.0, min_points=(5, 3), position_noise=0.0, yaw_noise=0.0, size_noise=0.0)
     lag = Conditions("lag", latency=Latency((150.0, 150.0), 0.0))
-    env = coopenv.parallel_env(detector=backend, conditions=lag, budget="dsrc-27", **moving_scene)
+    env = coopenv.parallel_env(detector=backend, conditions=lag, budget="dsrc-27", box_compensation=compensated,
+                               **moving_scene)
     env.reset(seed=0)
     assert env.levels.kind(1) == "boxes" and env.partners == 1
     places = []
@@ -373,4 +384,100 @@ def test_a_moving_car_only_a_partner_sees_is_placed_where_it_was_when_the_messag
         car = found[np.abs(found[:, 1] - 8) < 1]
         assert len(car) == 1
         places.append(car[0, 0])
-    np.testing.assert_allclose(places, [10.0, 10.0, 10.0, 11.0, 12.0], atol=1e-6)  # frame max(t - 2, 0)
+    if not compensated:
+        np.testing.assert_allclose(places, [10.0, 10.0, 10.0, 11.0, 12.0], atol=1e-6)  # frame max(t - 2, 0)
+    else:  # frames 0 to 2 carry frame 0's box, whose track is too young for a velocity
+        np.testing.assert_allclose(places, [10.0, 10.0, 10.0, 13.0, 14.0], atol=0.1)  # a filtered velocity
+
+
+@pytest.mark.parametrize("preset", ["v2x-vit", "v2x-vit-real"])
+def test_v2x_vit_presets_floor_the_delay_to_whole_frames_as_v2x_vit_does(preset):
+    """V2X-ViT's ``time_delay_calculation``: the delay floored to whole 100 ms frames. Its published test ("sim",
+    100 ms) serves every partner's data exactly one frame old; its "real" mode (U(0, 100) + 39.3 + 10 ms) one
+    frame old when the delay reaches 100 ms (about half the time) and current otherwise. ``infos["age_ms"]`` says
+    how old each delivered message's data were."""
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 8}, conditions=preset, budget="dsrc-27")
+    record = spied(env)
+    env.reset(seed=3)
+    ages = []
+    for _ in range(7):
+        _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+        ages.append(infos)
+    views = [view for view, _ in record]
+    counts = {0: 0, 1: 0}
+    for t, (view, served) in enumerate(record):
+        for r, got in served.deliveries.items():
+            for k, delivery in got.items():
+                past = next(p for p, v in enumerate(views) if v.state is delivery.state)
+                frames = int(served.latency_ms[r][k] // 100)
+                assert past == max(t - frames, 0)
+                assert delivery.age_ms == pytest.approx(100.0 * (t - past))
+                assert ages[t][view.ids[r]]["age_ms"][view.ids[k]] == delivery.age_ms
+                if t > 0:
+                    counts[t - past] += 1
+    if preset == "v2x-vit":
+        assert counts[0] == 0 and counts[1] >= 20
+    else:
+        assert counts[0] >= 10 and counts[1] >= 10
+
+
+def test_staleness_is_checked_and_floors_to_the_frame():
+    latency = Latency(staleness="whole-frames")
+    assert [latency.stale_ms(ms) for ms in (0.0, 99.9, 100.0, 149.0, 250.0)] == [0.0, 0.0, 100.0, 100.0, 200.0]
+    assert Latency().stale_ms(49.0) == 49.0
+    with pytest.raises(ValueError, match="staleness"):
+        Latency(staleness="rounded")
+    with pytest.raises(ValueError, match="frame_ms"):
+        Latency(frame_ms=0)
+    with pytest.raises(ValueError, match="transmission"):
+        Latency(transmission="yes")
+
+
+def test_own_first_merging_keeps_the_receivers_box_with_the_partners_confidence_and_adds_what_it_missed():
+    from perception.models.config import load_preset
+    from perception.models.head import Detections
+    from perception.models.merging import merge_boxes
+
+    config = load_preset("lite")
+    own = Detections(np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]), np.array([0.4]), np.array([0]))
+    theirs = Detections(np.array([[10.6, 0.3, -1.0, 4.0, 1.8, 1.5, 0.05], [20.0, 5.0, -1.0, 4.0, 1.8, 1.5, 0.0]]),
+                        np.array([0.9, 0.8]), np.array([0, 0]))
+    by_score = merge_boxes(config, own, [(theirs, np.eye(4))])
+    assert by_score.boxes[0, 0] == 10.6 and len(by_score) == 2  # the partner's misplaced box displaces the own
+    first = merge_boxes(config, own, [(theirs, np.eye(4))], own_first=True)
+    np.testing.assert_array_equal(first.boxes[:, 0], [10.0, 20.0])
+    np.testing.assert_allclose(first.scores, [0.9, 0.8])  # confirmed by the partner; the missed car added
+
+
+def test_the_oracle_merges_own_first_by_object():
+    from coopenv.oracle import _merge_by_object
+    from perception.models.head import Detections
+
+    def part(xs, scores, ids):
+        boxes = np.zeros((len(xs), 7))
+        boxes[:, 0] = xs
+        return Detections(boxes, np.array(scores, float), np.zeros(len(xs), np.int64)), np.array(ids)
+
+    own, alarms = part([1.0, 2.0], [0.3, 0.6], [7, 8]), part([], [], [])
+    late = [part([1.5, 9.0], [0.9, 0.5], [7, 9])]
+    merged = _merge_by_object(own, alarms, late, own_first=True)
+    order = np.argsort(merged.boxes[:, 0])
+    np.testing.assert_array_equal(merged.boxes[order, 0], [1.0, 2.0, 9.0])
+    np.testing.assert_allclose(merged.scores[order], [0.9, 0.6, 0.5])
+    by_score = _merge_by_object(own, alarms, late)
+    assert sorted(by_score.boxes[:, 0]) == [1.5, 2.0, 9.0]
+
+
+def test_infos_say_how_old_each_delivered_messages_data_were_and_the_ideal_channel_none():
+    env = coopenv.parallel_env(**FAST, conditions="ideal", budget="dsrc-27")
+    env.reset(seed=2)
+    _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    assert all(set(i["age_ms"]) == set(i["served"]) and set(i["age_ms"].values()) <= {0.0} for i in infos.values())
+    env = coopenv.parallel_env(**FAST, budget="dsrc-27")
+    env.reset(seed=2)
+    for _ in range(2):
+        _, _, _, _, infos = env.step({a: np.array([1, 3, 5]) for a in env.agents})
+    for info in infos.values():
+        assert set(info["age_ms"]) == set(info["served"]) - set(info["lost"])
+        assert set(info["age_ms"].values()) <= {100.0}
+    assert sum(len(i["age_ms"]) for i in infos.values()) >= 3

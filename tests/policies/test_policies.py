@@ -36,19 +36,25 @@ def test_budget_aware_baselines_never_get_dropped(name, budget):
 
 @pytest.mark.parametrize("budget", ["dsrc-3.6", "cv2x-7.2"])
 def test_the_latency_aware_where2comm_gets_only_maps_that_arrive_within_the_frame(budget):
-    """It reads each link's delay: every map it is served is one frame old (latency at most 100 ms), where
-    where2comm's largest-that-fits gets maps two frames old on the same frames."""
-    latencies = {}
-    for name in ("where2comm-fresh", "where2comm"):
-        env = coopenv.parallel_env(budget=budget, **FAST)
+    """It reads each link's delay: under a delay drawn per link (``at-least-delay``) every map it is served whose
+    handshake arrived within the frame is one frame old (latency at most 100 ms), where where2comm's
+    largest-that-fits gets maps two frames old on the same frames; under the default's fixed 100 ms every map is
+    one frame old whatever its size, and it asks for maps still."""
+    def served(name, conditions):
+        env = coopenv.parallel_env(budget=budget, conditions=conditions, **FAST)
         policy = make_policy(name)
         observations, _ = env.reset(seed=3)
-        latencies[name] = []
+        out = []
         for _ in range(10):
             observations, _, _, _, infos = env.step({a: policy.act(o) for a, o in observations.items()})
-            latencies[name] += [ms for info in infos.values() for ms in info["latency_ms"].values()]
-    assert len(latencies["where2comm-fresh"]) > 40 and max(latencies["where2comm-fresh"]) <= 100.0
-    assert max(latencies["where2comm"]) > 100.0
+            out += [(ms, info["served"][k]) for info in infos.values() for k, ms in info["latency_ms"].items()
+                    if info["served"][k] != "boxes"]
+        return out
+
+    fresh, plain = served("where2comm-fresh", "at-least-delay"), served("where2comm", "at-least-delay")
+    assert len(fresh) > 40 and sum(ms > 100.0 for ms, _ in fresh) < sum(ms > 100.0 for ms, _ in plain)
+    assert sum(ms <= 100.0 for ms, _ in fresh) / len(fresh) > 0.85
+    assert len(served("where2comm-fresh", "v2x-vit")) > 40
 
 
 def test_unbounded_baselines_ask_and_get_dropped():

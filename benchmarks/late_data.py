@@ -1,0 +1,97 @@
+"""What late, misplaced partner data are worth, and what compensating them buys (docs/results.md, "Late data").
+
+Two tables on the same pre-rolled episodes (the learned default detector, intersection, 4 CAVs, DSRC 27 Mbit/s):
+
+1. Per channel preset: the ego alone, a partner's boxes as OpenCOOD's late fusion merges them (by score, where
+   they were captured), compensated (moved by their tracks' velocity x age), merged own-first (the default),
+   and Where2comm's maps without and with object-motion compensation.
+2. Vehicle AP@0.7 against the data's age (0, 100, 200, 300 ms, V2X-ViT's localisation error), with and without
+   compensation.
+
+    python benchmarks/late_data.py --episodes 5 --frames 30 --seed 9100
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+# This folder holds perception.py, which would hide the perception package: keep it off the path.
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from coopenv.backends import make_backend  # noqa: E402
+from coopenv.baselines import make_policy  # noqa: E402
+from coopenv.conditions import Conditions, Latency  # noqa: E402
+from coopenv.coop_perception import CoopPerceptionEnv  # noqa: E402
+from coopenv.episode_cache import EpisodeCache  # noqa: E402
+from policies.compare import evaluate  # noqa: E402
+
+# (row name, policy, box_compensation, late_merge, map_compensation)
+METHODS = [
+    ("ego alone", "none", True, "own-first", "none"),
+    ("boxes, by score, as captured (OpenCOOD late)", "boxes", False, "score", "none"),
+    ("boxes, by score, compensated", "boxes", True, "score", "none"),
+    ("boxes, own-first, as captured", "boxes", False, "own-first", "none"),
+    ("boxes, own-first, compensated (default)", "boxes", True, "own-first", "none"),
+    ("where2comm maps", "where2comm", True, "own-first", "none"),
+    ("where2comm maps, object-motion", "where2comm", True, "own-first", "object-motion"),
+]
+PRESET_NAMES = ("ideal", "v2x-vit", "v2x-vit-real", "at-least-delay", "harsh")
+AGES_MS = (0, 100, 200, 300)
+
+
+def aged(age_ms: float) -> Conditions:
+    """V2X-ViT's localisation error with every partner's data exactly ``age_ms`` old (whole frames at 10 Hz)."""
+    return Conditions(f"age-{age_ms:g}", (0.2, 0.2),
+                      Latency((age_ms, age_ms), 0.0, transmission=False, staleness="whole-frames"))
+
+
+def run(episodes: int, frames: int, seed: int, detector: str, budget: str) -> None:
+    backend = make_backend(detector)
+    cache = EpisodeCache(episodes)
+
+    def score(conditions, policy, box_compensation, late_merge, map_compensation):
+        env = CoopPerceptionEnv(detector=backend, cache=cache, budget=budget, conditions=conditions,
+                                box_compensation=box_compensation, late_merge=late_merge,
+                                map_compensation=map_compensation, max_cycles=frames)
+        return evaluate(make_policy(policy), policy, episodes, seed, budget, env=env)
+
+    start = time.time()
+    print(f"{detector}, {budget}, {episodes} episodes x {frames} frames from seed {seed}; "
+          "vehicle AP@0.5 / AP@0.7, mean reward\n")
+    print("| method | " + " | ".join(PRESET_NAMES) + " |")
+    print("| --- |" + " ---: |" * len(PRESET_NAMES))
+    for name, *method in METHODS:
+        cells = []
+        for preset in PRESET_NAMES:
+            r = score(preset, *method)
+            cells.append(f"{r.ap_vehicle_50:.1f} / {r.ap_vehicle_70:.1f}, {r.mean_reward:+.3f}")
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+    print("\nvehicle AP@0.7 against the data's age (0.2 m / 0.2 deg localisation error)\n")
+    print("| method | " + " | ".join(f"{a} ms" for a in AGES_MS) + " |")
+    print("| --- |" + " ---: |" * len(AGES_MS))
+    for name, *method in METHODS[1:]:
+        cells = [f"{score(aged(a), *method).ap_vehicle_70:.1f}" for a in AGES_MS]
+        print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
+    print(f"\n{time.time() - start:.0f} s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=9100)
+    parser.add_argument("--detector", default="lite-sada-gate")
+    parser.add_argument("--budget", default="dsrc-27")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    run(args.episodes, args.frames, args.seed, args.detector, args.budget)
+
+
+if __name__ == "__main__":
+    main()

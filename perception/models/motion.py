@@ -1,0 +1,68 @@
+"""A late map moved to the receiver's time by the motion of the objects in it (CoBEVFlow's idea: the cells of a
+partner's map that belong to a moving object move with it; the static scene needs no move, the poses align it).
+
+:func:`move_object_cells` takes a map, the boxes of the objects in it (in the map's frame), each object's
+displacement since the capture, and returns the map with every object's cells moved: the cells of the box where
+the object is now read the map where it was (bilinear), and the cells it left, read nowhere else, are emptied
+(zeros: no evidence). CoBEVFlow estimates the motion with a learned flow from a partner's last messages; here it
+comes from the sender's tracks of its own detections (:mod:`perception.models.tracking`), sent with the map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["move_object_cells"]
+
+
+def _inside(xs: np.ndarray, ys: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
+    """(K, H, W) whether each cell centre lies in each box's footprint grown by ``margin`` metres a side."""
+    dx = xs[None] - boxes[:, 0, None, None]
+    dy = ys[None] - boxes[:, 1, None, None]
+    cos, sin = np.cos(boxes[:, 6])[:, None, None], np.sin(boxes[:, 6])[:, None, None]
+    along = cos * dx + sin * dy
+    across = -sin * dx + cos * dy
+    return ((np.abs(along) <= boxes[:, 3, None, None] / 2 + margin)
+            & (np.abs(across) <= boxes[:, 4, None, None] / 2 + margin))
+
+
+def move_object_cells(features: torch.Tensor, boxes: np.ndarray, shifts: np.ndarray,
+                      extent: tuple[float, float, float, float], margin: float = 0.4) -> torch.Tensor:
+    """``features`` (C, H, W) over ``extent = (x_min, y_min, x_max, y_max)`` metres (columns along x, rows
+    along y), with the objects' ``boxes`` (K, 7) in the same frame moved by ``shifts`` (K, 2) metres: the cells of
+    each moved box (grown by ``margin``) sample the map at the box's place before; the cells the boxes left are
+    zeroed. Boxes that do not move leave the map as it is."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    shifts = np.asarray(shifts, dtype=np.float64).reshape(-1, 2)
+    moving = np.linalg.norm(shifts, axis=1) > 1e-6
+    if not moving.any():
+        return features
+    boxes, shifts = boxes[moving], shifts[moving]
+    _, h, w = features.shape
+    x_min, y_min, x_max, y_max = extent
+    xs = x_min + (np.arange(w) + 0.5) * (x_max - x_min) / w
+    ys = y_min + (np.arange(h) + 0.5) * (y_max - y_min) / h
+    grid_x, grid_y = np.meshgrid(xs, ys)  # (H, W)
+    moved = boxes.copy()
+    moved[:, :2] += shifts
+    before = _inside(grid_x, grid_y, boxes, margin).any(axis=0)
+    now = _inside(grid_x, grid_y, moved, margin)  # (K, H, W)
+    # Each cell of a moved box reads where it was (the last box wins where two overlap).
+    source_x, source_y = grid_x.copy(), grid_y.copy()
+    for k in range(len(moved)):
+        source_x[now[k]] = grid_x[now[k]] - shifts[k, 0]
+        source_y[now[k]] = grid_y[now[k]] - shifts[k, 1]
+    grid = np.stack([(source_x - x_min) / (x_max - x_min) * 2 - 1, (source_y - y_min) / (y_max - y_min) * 2 - 1],
+                    axis=-1)
+    sampled = F.grid_sample(features[None].float(), torch.as_tensor(grid[None], dtype=torch.float32,
+                                                                    device=features.device),
+                            mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+    covered = now.any(axis=0)
+    out = features.clone()
+    target = torch.as_tensor(covered, device=features.device)
+    out[:, target] = sampled[:, target].to(features.dtype)
+    left = torch.as_tensor(before & ~covered, device=features.device)
+    out[:, left] = 0
+    return out

@@ -1,0 +1,80 @@
+"""Late data moved to the receiver's time: boxes by their tracks' velocity x age, maps' object cells likewise."""
+
+import numpy as np
+import pytest
+
+import coopenv
+import coopenv.backends as backends
+from coopenv.backends import Delivery
+from coopenv.comm import BOX_BYTES
+from coopenv.lidar import LidarSimulator
+from perception.models.head import Detections
+from tests.coopenv.test_memo import sensitive_detector
+
+SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 3}
+
+
+def test_a_delivery_moves_its_boxes_by_velocity_times_age_and_only_when_late_and_sent_with_velocities():
+    boxes = Detections(np.array([[1.0, 2.0, 0.0, 4.0, 2.0, 1.5, 0.3]], np.float32), np.array([0.8]), np.array([0]))
+    late = Delivery("boxes", None, 0, np.eye(4), age_ms=200.0, velocities=np.array([[10.0, -5.0]]))
+    moved = late.moved(boxes)
+    np.testing.assert_allclose(moved.boxes[0], [3.0, 1.0, 0.0, 4.0, 2.0, 1.5, 0.3], rtol=1e-6)
+    assert moved.boxes.dtype == np.float32 and boxes.boxes[0, 0] == 1.0
+    assert Delivery("boxes", None, 0, np.eye(4), age_ms=200.0).moved(boxes) is boxes
+    assert Delivery("boxes", None, 0, np.eye(4), velocities=np.array([[10.0, -5.0]])).moved(boxes) is boxes
+
+
+def test_every_cav_tracks_its_own_boxes_and_the_channel_sends_their_velocities_with_the_kinds_asked():
+    env = coopenv.parallel_env(detector="oracle", **SCENE)
+    env.reset(seed=1)
+    env.step({a: np.array([1, 1, 1]) for a in env.agents})
+    view = env.unwrapped._now()
+    assert len(view.velocities) == len(view.ids)
+    assert all(v.shape == (len(d), 2) for v, d in zip(view.velocities, view.ego_detections, strict=True))
+    assert env.unwrapped.channel.velocities_with == {"boxes"}
+    off = coopenv.parallel_env(detector="oracle", box_compensation=False, **SCENE)
+    off.reset(seed=1)
+    assert off.unwrapped._now().velocities is None and not off.unwrapped.channel.velocities_with
+
+
+def test_maps_sent_with_boxes_cost_their_bytes_and_their_object_cells_move_by_velocity_times_age(monkeypatch):
+    detector = sensitive_detector()
+    plain = coopenv.parallel_env(detector=detector, cache=1, **SCENE)
+    env = coopenv.parallel_env(detector=detector, cache=1, map_compensation="object-motion", **SCENE)
+    plain.reset(seed=0)
+    env.reset(seed=0)
+    view, before = env._now(), plain._now()
+    boxes = np.array([len(d) for d in view.ego_detections])
+    np.testing.assert_array_equal(view.costs[:, 2:] - before.costs[:, 2:], (BOX_BYTES * boxes)[:, None]
+                                  * np.ones((1, view.costs.shape[1] - 2), np.int64))
+    np.testing.assert_array_equal(view.costs[:, :2], before.costs[:, :2])
+    assert env.channel.velocities_with == {"boxes", "sparse", "full"}
+
+    calls = []
+    real = backends.move_object_cells
+
+    def spy(features, moved_boxes, shifts, extent, **kw):
+        calls.append((moved_boxes, shifts))
+        return real(features, moved_boxes, shifts, extent, **kw)
+
+    monkeypatch.setattr(backends, "move_object_cells", spy)
+    sender = int(np.argmax(boxes))
+    assert boxes[sender] > 0
+    pose = view.frame.cavs[view.ids[sender]].pose
+    velocity = np.tile([[8.0, -2.0]], (boxes[sender], 1))
+    receiver = (sender + 1) % len(view.ids)
+    state = view.state
+    still = env.backend.detect_delivered(state, [receiver], [[Delivery("full", state, sender, pose)]])
+    assert not calls
+    late = Delivery("full", state, sender, pose, age_ms=300.0, velocities=velocity)
+    moved = env.backend.detect_delivered(state, [receiver], [[late]])
+    (sent_boxes, shifts), = calls
+    frame = state.map_frames[sender]
+    np.testing.assert_allclose(shifts, velocity @ frame[:2, :2].T * 0.3)
+    assert len(sent_boxes) == boxes[sender]
+    assert len(still) == len(moved) == 1
+
+
+def test_map_compensation_is_refused_where_it_is_not_built():
+    with pytest.raises(ValueError, match="not built for the oracle"):
+        coopenv.parallel_env(detector="oracle", map_compensation="object-motion", **SCENE)
