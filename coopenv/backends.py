@@ -51,11 +51,16 @@ class Delivery:
     age_ms: float = 0.0
     velocities: np.ndarray | None = None
 
+    @property
+    def movable(self) -> bool:
+        """Late and sent with velocities: what the receiver can move to its own time."""
+        return self.velocities is not None and self.age_ms != 0
+
     def moved(self, detections: Detections) -> Detections:
         """The sender's ``detections`` (its boxes of the capture, in its frame), each moved by its velocity times
         the data's age: where the objects are at the receiver's time if they kept their speed (DAIR-V2X's
-        time-compensated late fusion). As they are when sent without velocities or not late."""
-        if self.velocities is None or self.age_ms == 0 or not len(detections):
+        time-compensated late fusion). As they are unless :attr:`movable`."""
+        if not self.movable or not len(detections):
             return detections
         boxes = np.array(detections.boxes, dtype=np.float64)
         boxes[:, :2] += np.asarray(self.velocities, np.float64) * (self.age_ms / 1000.0)
@@ -193,7 +198,7 @@ class LearnedBackend(Backend):
         batch = _Stored.combine(parts)
         for key in order:  # data sent with velocities, moved to the receivers' time
             d, v = messages[key], vehicle[key]
-            if d.velocities is None or d.age_ms == 0:
+            if not d.movable:
                 continue
             if d.kind == "boxes":
                 batch.ego_detections[v] = d.moved(batch.ego_detections[v])

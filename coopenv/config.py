@@ -99,6 +99,12 @@ class DetectorChoice:
         if self.map_compensation not in MAP_COMPENSATIONS:
             raise ValueError(f"map_compensation must be one of {MAP_COMPENSATIONS}, got {self.map_compensation!r}")
 
+    @property
+    def velocities_with(self) -> tuple[str, ...]:
+        """The message kinds that carry the sender's box velocities under these settings (none: no tracks)."""
+        return (("boxes",) if self.box_compensation else ()) + (
+            ("sparse", "full") if self.map_compensation != "none" else ())
+
 
 @dataclass(frozen=True)
 class AgentConfig:

@@ -130,13 +130,9 @@ class CoopPerceptionEnv(ParallelEnv):
         if config.detector.map_compensation != "none" and not self.backend.moves_map_objects:
             raise ValueError(f"map_compensation={config.detector.map_compensation!r} is not built for the "
                              f"{self.backend.name} detector (it needs a learned detector that fuses one map)")
-        velocities_with = (("boxes",) if config.detector.box_compensation else ()) + (
-            ("sparse", "full") if config.detector.map_compensation != "none" else ())
         self.channel = Channel(channel.link, channel.levels, channel.conditions, self.backend.payload,
-                               channel.shared_channel, velocities_with)
-        compensation = config.detector
-        self._tracks = OwnTracks() if compensation.box_compensation or compensation.map_compensation != "none" \
-            else None
+                               channel.shared_channel, config.detector.velocities_with)
+        self._tracks = OwnTracks() if config.detector.velocities_with else None
         self._own_first = config.detector.late_merge == "own-first"
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
@@ -504,7 +500,7 @@ class CoopPerceptionEnv(ParallelEnv):
         view = build_view(prep.frame, prep.state, prep.ego_detections, prep.ground_truth, prep.ego_quality,
                           self.backend.payload, self.levels, self.budget, self.partners,
                           self.config.scene.communication_range, self.backend.extent,
-                          boxes_with_maps=self.config.detector.map_compensation != "none")
+                          boxes_with_maps="full" in self.channel.velocities_with)
         set_link_delays(view, self.channel.link_delays(view, t))
         if self._tracks is not None:
             view.velocities = self._tracks.update(prep.frame, prep.ego_detections)

@@ -275,7 +275,7 @@ class OracleDetector:
         frame and in its range, each one's current object (-1: none) and its id in the capture. A map's four are the
         columns of one (K, 6) array, so that a receiver's maps are added up in one compiled pass."""
         then, k = delivery.state, delivery.sender
-        moving = delivery.kind == "boxes" and delivery.velocities is not None and delivery.age_ms != 0
+        moving = delivery.kind == "boxes" and delivery.movable
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
                delivery.pose.tobytes(), delivery.age_ms if moving else 0.0)
         kept = evidence.kept.get(key)
