@@ -3,12 +3,13 @@
 Two tables on the same pre-rolled episodes (the learned default detector, intersection, 4 CAVs, DSRC 27 Mbit/s):
 
 1. Per channel preset: the ego alone, a partner's boxes as OpenCOOD's late fusion merges them (by score, where
-   they were captured), compensated (moved by their tracks' velocity x age), merged own-first (the default),
-   and Where2comm's maps without and with object-motion compensation.
+   they were captured), compensated (moved by their tracks' velocity x age), merged own-first, aligned onto
+   the receiver's detections (pose correction; with the two before, the default), and Where2comm's maps
+   without and with object-motion compensation.
 2. Vehicle AP@0.7 against the data's age (0, 100, 200, 300 ms, V2X-ViT's localisation error), with and without
    compensation.
 
-    python benchmarks/late_data.py --episodes 5 --frames 30 --seed 9100
+    python benchmarks/late_data.py --episodes 5 --frames 30 --seed 9400
 """
 
 from __future__ import annotations
@@ -24,22 +25,23 @@ import torch
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from coopenv.backends import make_backend  # noqa: E402
+from coopenv.backends import DEFAULT_DETECTOR, make_backend  # noqa: E402
 from coopenv.baselines import make_policy  # noqa: E402
 from coopenv.conditions import Conditions, Latency  # noqa: E402
 from coopenv.coop_perception import CoopPerceptionEnv  # noqa: E402
 from coopenv.episode_cache import EpisodeCache  # noqa: E402
 from policies.compare import evaluate  # noqa: E402
 
-# (row name, policy, box_compensation, late_merge, map_compensation)
+# (row name, policy, box_compensation, late_merge, box_alignment, map_compensation)
 METHODS = [
-    ("ego alone", "none", True, "own-first", "none"),
-    ("boxes, by score, as captured (OpenCOOD late)", "boxes", False, "score", "none"),
-    ("boxes, by score, compensated", "boxes", True, "score", "none"),
-    ("boxes, own-first, as captured", "boxes", False, "own-first", "none"),
-    ("boxes, own-first, compensated (default)", "boxes", True, "own-first", "none"),
-    ("where2comm maps", "where2comm", True, "own-first", "none"),
-    ("where2comm maps, object-motion", "where2comm", True, "own-first", "object-motion"),
+    ("ego alone", "none", True, "own-first", True, "none"),
+    ("boxes, by score, as captured (OpenCOOD late)", "boxes", False, "score", False, "none"),
+    ("boxes, by score, compensated", "boxes", True, "score", False, "none"),
+    ("boxes, by score, compensated, aligned", "boxes", True, "score", True, "none"),
+    ("boxes, own-first, compensated", "boxes", True, "own-first", False, "none"),
+    ("boxes, own-first, compensated, aligned (default)", "boxes", True, "own-first", True, "none"),
+    ("where2comm maps", "where2comm", True, "own-first", True, "none"),
+    ("where2comm maps, object-motion", "where2comm", True, "own-first", True, "object-motion"),
 ]
 PRESET_NAMES = ("ideal", "v2x-vit", "v2x-vit-real", "at-least-delay", "harsh")
 AGES_MS = (0, 100, 200, 300)
@@ -55,10 +57,10 @@ def run(episodes: int, frames: int, seed: int, detector: str, budget: str) -> No
     backend = make_backend(detector)
     cache = EpisodeCache(episodes)
 
-    def score(conditions, policy, box_compensation, late_merge, map_compensation):
+    def score(conditions, policy, box_compensation, late_merge, box_alignment, map_compensation):
         env = CoopPerceptionEnv(detector=backend, cache=cache, budget=budget, conditions=conditions,
                                 box_compensation=box_compensation, late_merge=late_merge,
-                                map_compensation=map_compensation, max_cycles=frames)
+                                box_alignment=box_alignment, map_compensation=map_compensation, max_cycles=frames)
         return evaluate(make_policy(policy), policy, episodes, seed, budget, env=env)
 
     start = time.time()
@@ -85,8 +87,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--seed", type=int, default=9100)
-    parser.add_argument("--detector", default="lite-sada-gate")
+    parser.add_argument("--seed", type=int, default=9400)
+    parser.add_argument("--detector", default=DEFAULT_DETECTOR)
     parser.add_argument("--budget", default="dsrc-27")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -18,20 +18,27 @@ import torch
 from coopenv.comm import PayloadSizes
 from coopenv.oracle import OracleDetector
 from perception.datasets.scene import Frame
+from perception.models.alignment import fit_correction
 from perception.models.config import DetectorConfig, load_preset
 from perception.models.detector import CooperativeDetector
 from perception.models.head import Detections
+from perception.models.merging import BY_SCORE, LateMerge, in_view
 from perception.models.motion import move_object_cells
 from perception.models.orientation import to_map_frame
 from perception.models.resolve import resolve_detector
 from perception.models.structures import Encoding, Request
+from perception.utils.geometry import relative, transform_boxes
 
-__all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR"]
+__all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR",
+           "DEFAULT_PRESET"]
 
-# The environment's default detector: the shipped lite S-AdaFusion with the ego gate (perception/weights/), the one
-# fine-tuned under the default channel's latency and localisation error; where a late, misplaced partner map
-# disagrees with the receiver's own, the gate keeps the receiver's (docs/training.md, "The environment's detector").
-DEFAULT_DETECTOR = "lite-sada-gate"
+# The environment's default detector: the shipped S-AdaFusion with the ego gate on the default world's 89.6 m
+# square (perception/weights/), fine-tuned under the default channel's latency and localisation error; where a
+# late, misplaced partner map disagrees with the receiver's own, the gate keeps the receiver's
+# (docs/training.md, "The environment's detector").
+DEFAULT_DETECTOR = "lite-wide-sada-gate"
+# Its preset, whose range is the default world's (what a vehicle detects and is scored on); the oracle's too.
+DEFAULT_PRESET = "lite-wide"
 
 
 @dataclass(frozen=True)
@@ -83,15 +90,15 @@ class Backend:
         """Per-frame state and every vehicle's own detections (in its own frame)."""
         raise NotImplementedError
 
-    def detect(self, state: object, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
-        """Detections of each request, in its receiver's frame; with ``own_first`` a partner's boxes never
-        displace the receiver's own detections (they fill in what it missed)."""
+    def detect(self, state: object, requests: Sequence[Request], merge: LateMerge = BY_SCORE) -> list[Detections]:
+        """Detections of each request, in its receiver's frame, partners' boxes merged as ``merge`` says (own
+        first, aligned onto the receiver's detections)."""
         raise NotImplementedError
 
     def detect_delivered(self, state: object, receivers: Sequence[int], deliveries: Sequence[Sequence[Delivery]],
-                         own_first: bool = False) -> list[Detections]:
+                         merge: LateMerge = BY_SCORE) -> list[Detections]:
         """Detections of each receiver of ``state``'s frame (exact own pose and data) fused with what was
-        delivered to it, each delivery from its own frame and at its reported pose (``own_first`` as in
+        delivered to it, each delivery from its own frame and at its reported pose (``merge`` as in
         :meth:`detect`)."""
         raise NotImplementedError
 
@@ -110,7 +117,7 @@ class OracleBackend(Backend):
     name = "oracle"
     batch_invariant = True  # each receiver on its own
 
-    def __init__(self, preset: str = "lite", bytes_per_value: int = 2, seed: int = 0, **oracle_options):
+    def __init__(self, preset: str = DEFAULT_PRESET, bytes_per_value: int = 2, seed: int = 0, **oracle_options):
         config = load_preset(preset)
         rows, cols = config.feature_size
         channels = config.shrink_channels // max(config.compression_ratio, 1)
@@ -123,11 +130,11 @@ class OracleBackend(Backend):
         state = self.oracle.prepare(frame, key)
         return state, self.oracle.ego_detections(state)
 
-    def detect(self, state, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
-        return self.oracle.detect(state, requests, own_first)
+    def detect(self, state, requests: Sequence[Request], merge: LateMerge = BY_SCORE) -> list[Detections]:
+        return self.oracle.detect(state, requests, merge)
 
-    def detect_delivered(self, state, receivers, deliveries, own_first: bool = False) -> list[Detections]:
-        return self.oracle.detect_delivered(state, receivers, deliveries, own_first)
+    def detect_delivered(self, state, receivers, deliveries, merge: LateMerge = BY_SCORE) -> list[Detections]:
+        return self.oracle.detect_delivered(state, receivers, deliveries, merge)
 
 
 class LearnedBackend(Backend):
@@ -172,18 +179,21 @@ class LearnedBackend(Backend):
         return state, state.ego_detections
 
     @torch.no_grad()
-    def detect(self, state, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
+    def detect(self, state, requests: Sequence[Request], merge: LateMerge = BY_SCORE) -> list[Detections]:
         return self.detector.detect_batch(self._encoding(state, requests), requests,
-                                          speeds=state.speeds if self.detector.intermediate else None,
-                                          own_first=own_first)
+                                          speeds=state.speeds if self.detector.intermediate else None, merge=merge)
 
     @torch.no_grad()
-    def detect_delivered(self, state, receivers, deliveries, own_first: bool = False) -> list[Detections]:
+    def detect_delivered(self, state, receivers, deliveries, merge: LateMerge = BY_SCORE) -> list[Detections]:
         """Each delivery becomes one more vehicle (its data from the frame it was captured in, at its reported
         pose), which its receiver asks for; of the frame's own vehicles only the receivers take part. A message
         that reached several receivers is one vehicle of the batch. The vehicles whose maps are asked for come
         first (after the receivers), so that the maps the batch holds stop where the boxes-only ones begin."""
         receivers = list(receivers)
+        if merge.aligns:  # maps that carry their sender's boxes: the pose corrected per receiver
+            deliveries = [[self._pose_aligned(state, r, d, merge.alignment_prior)
+                           if d.kind != "boxes" and d.velocities is not None else d for d in got]
+                          for r, got in zip(receivers, deliveries, strict=True)]
         # A message is its frame's state, sender and reported pose; each one once, in arrival order.
         keyed = [[((id(d.state), d.sender, d.pose.tobytes()), d) for d in got] for got in deliveries]
         messages = {}
@@ -217,7 +227,21 @@ class LearnedBackend(Backend):
                 if d.fraction is not None:
                     fractions[v] = d.fraction
             requests.append(Request(receiver, partners, fractions=fractions))
-        return self.detect(batch, requests, own_first)
+        return self.detect(batch, requests, merge)
+
+    def _pose_aligned(self, state: _Stored, receiver: int, delivery: Delivery, prior: tuple[float, float]) -> Delivery:
+        """A map ``delivery`` that carries its sender's boxes, its reported pose corrected by moving those boxes
+        (to the receiver's time) onto the receiver's own detections, as the late merge aligns boxes
+        (:mod:`perception.models.alignment`)."""
+        world_from_receiver = state.poses[receiver]
+        receiver_from_sender = relative(world_from_receiver, delivery.pose)
+        theirs = delivery.moved(delivery.state.ego_detections[delivery.sender])
+        placed = in_view(self.detector.config, Detections(transform_boxes(theirs.boxes, receiver_from_sender),
+                                                          theirs.scores, theirs.labels))
+        correction = fit_correction(state.ego_detections[receiver], placed, receiver_from_sender[:2, 3], prior)
+        if np.array_equal(correction, np.eye(4)):
+            return delivery
+        return replace(delivery, pose=world_from_receiver @ correction @ receiver_from_sender)
 
     def _encoding(self, state: _Stored, requests: Sequence[Request]) -> Encoding:
         """The detector's encoding back from the stored state, with the maps fusion reads: the receivers' own

@@ -23,6 +23,7 @@ from coopenv.conditions import Conditions, Latency, Loss, make_conditions
 from coopenv.episode_cache import EpisodeCache
 from coopenv.quality import QUALITIES
 from coopenv.rewards import Reward
+from perception.models.merging import LateMerge
 from perception.utils.validation import flag, integer, non_negative_number, real_number
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "RewardConfig",
@@ -82,7 +83,10 @@ class DetectorChoice:
     receiver moves late boxes by velocity x age before merging (:mod:`coopenv.tracks`; False: merged where they
     were captured); ``late_merge``: how partners' boxes merge with the receiver's detections, "own-first" (a
     partner's box fills in what the receiver missed, never displaces what it found) or "score" (NMS by score
-    over all, as OpenCOOD's late fusion); ``map_compensation``: "object-motion" (a map carries the sender's boxes
+    over all, as OpenCOOD's late fusion); ``box_alignment``: a receiver moves each partner's boxes onto its own
+    detections of the objects both found before merging, correcting the partner's reported pose, and fuses a map
+    that carries its sender's boxes at the pose they align to (:mod:`perception.models.alignment`; False: placed
+    at the reported pose); ``map_compensation``: "object-motion" (a map carries the sender's boxes
     and their velocities, and the receiver moves each object's cells by velocity x age,
     :mod:`perception.models.motion`) or "none"."""
 
@@ -90,14 +94,22 @@ class DetectorChoice:
     device: str | None = None
     box_compensation: bool = True
     late_merge: str = "own-first"
+    box_alignment: bool = True
     map_compensation: str = "none"
 
     def __post_init__(self):
         object.__setattr__(self, "box_compensation", flag(self.box_compensation, "box_compensation"))
+        object.__setattr__(self, "box_alignment", flag(self.box_alignment, "box_alignment"))
         if self.late_merge not in LATE_MERGES:
             raise ValueError(f"late_merge must be one of {LATE_MERGES}, got {self.late_merge!r}")
         if self.map_compensation not in MAP_COMPENSATIONS:
             raise ValueError(f"map_compensation must be one of {MAP_COMPENSATIONS}, got {self.map_compensation!r}")
+
+    def merge(self, conditions: Conditions) -> LateMerge:
+        """How partners' boxes merge under these settings, aligned (with ``box_alignment``) under the accuracy
+        ``conditions`` give partners' reported poses."""
+        return LateMerge(own_first=self.late_merge == "own-first",
+                         alignment_prior=conditions.pose_noise if self.box_alignment else None)
 
     @property
     def velocities_with(self) -> tuple[str, ...]:

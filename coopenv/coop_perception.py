@@ -133,7 +133,7 @@ class CoopPerceptionEnv(ParallelEnv):
         self.channel = Channel(channel.link, channel.levels, channel.conditions, self.backend.payload,
                                channel.shared_channel, config.detector.velocities_with)
         self._tracks = OwnTracks() if config.detector.velocities_with else None
-        self._own_first = config.detector.late_merge == "own-first"
+        self._merge = config.detector.merge(config.channel.conditions)
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,
                                                               max_cycles=scene.max_cycles,
@@ -325,10 +325,10 @@ class CoopPerceptionEnv(ParallelEnv):
                 Request(i, {k: levels.kind(level) for k, level in served.transmitted[i].items()},
                         fractions={k: levels.fraction(level) for k, level in served.transmitted[i].items()
                                    if levels.kind(level) == "sparse"})
-                for i in receivers], own_first=self._own_first)
+                for i in receivers], merge=self._merge)
         return self.backend.detect_delivered(view.state, receivers,
                                              [list(served.deliveries[i].values()) for i in receivers],
-                                             own_first=self._own_first)
+                                             merge=self._merge)
 
     @staticmethod
     def _arrived_key(served: Served, receiver: int) -> tuple:

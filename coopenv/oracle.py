@@ -24,7 +24,9 @@ import numba
 import numpy as np
 
 from perception.datasets.scene import Frame
+from perception.models.alignment import correction_from_pairs
 from perception.models.head import Detections
+from perception.models.merging import BY_SCORE, LateMerge
 from perception.models.structures import Request
 from perception.utils.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted
 
@@ -177,9 +179,10 @@ class OracleDetector:
         score = (1.0 - np.exp(-evidence.points[sender] / 10.0)) * request
         return _covered(evidence.boxes[sender], score, self.cell_area, max(1, round(fraction * self.cells)))
 
-    def detect(self, evidence: OracleFrame, requests: Sequence[Request], own_first: bool = False) -> list[Detections]:
+    def detect(self, evidence: OracleFrame, requests: Sequence[Request],
+               merge: LateMerge = BY_SCORE) -> list[Detections]:
         """Each request's detections in its receiver's frame; a partner's box of an object the receiver found
-        replaces the receiver's when more confident, or never with ``own_first``."""
+        replaces the receiver's when more confident, or never with ``merge.own_first``."""
         signature = self._signature()
         out = []
         for request in requests:
@@ -194,7 +197,7 @@ class OracleDetector:
             fused, index = self._found(evidence, i, points, found)
             late = [self._late(evidence, signature, i, partner)  # the partners' boxes moved into the receiver's frame
                     for partner, kind in request.partners.items() if kind == "boxes"]
-            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, own_first))
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, merge.own_first))
         return out
 
     def _own_alarms(self, evidence: OracleFrame, receiver: int) -> tuple[Detections, np.ndarray]:
@@ -236,7 +239,7 @@ class OracleDetector:
 
 
     def detect_delivered(self, evidence: OracleFrame, receivers: Sequence[int], deliveries: Sequence[Sequence],
-                         own_first: bool = False) -> list[Detections]:
+                         merge: LateMerge = BY_SCORE) -> list[Detections]:
         """Each receiver's detections from its own evidence and what was delivered to it (each a
         :class:`coopenv.backends.Delivery`: kind, the captured frame's evidence, the sender's index there, its
         reported pose, the fraction of a sparse map). A partner's points count on the objects (by id)
@@ -245,12 +248,14 @@ class OracleDetector:
         every piece of evidence, the receiver's own (no offset) weighted by its points, a partner's by its
         points times the receiver's need there (1 - its own confidence), as an attentive fusion model trusts
         itself where it sees well. A partner's boxes are its stale detections moved with its reported pose, merged
-        by object as in :meth:`detect` (the most confident wins; with ``own_first`` the receiver's own)."""
+        by object as in :meth:`detect` (the most confident wins; with ``merge.own_first`` the receiver's own), each
+        first moved onto the receiver's boxes of the objects both found when ``merge`` aligns (the learned
+        backend matches boxes by distance; here the objects are known)."""
         signature = self._signature()
         thresholds = self.min_points[evidence.classes]
         out = []
         for i, got in zip(receivers, deliveries, strict=True):
-            maps, late = [], []
+            maps, late, origins = [], [], []
             for d in got:
                 if d.kind in ("full", "sparse"):
                     maps.append(self._delivered(evidence, signature, i, d))
@@ -259,12 +264,13 @@ class OracleDetector:
                     # Stale detections that match no current object get ids of their own, apart from every other
                     # part's (objects of the capture odd, its false alarms even).
                     late.append((detections, np.where(current >= 0, current, -1_000_000 * (len(late) + 1) - stale)))
+                    origins.append((self._sensor_from_world(evidence, i) @ d.pose)[:2, 3])
             boxes, scores, index = _fused_boxes(evidence.points[i], evidence.reportable[i], thresholds,
                                                 np.concatenate(maps) if maps else _NO_MAPS, evidence.boxes[i],
                                                 evidence.noise[i], self.position_noise, self.yaw_noise,
                                                 self.size_noise)
             fused = Detections(boxes, scores, evidence.classes[index])
-            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, own_first))
+            out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, merge.own_first))
         return out
 
     def _delivered(self, evidence: OracleFrame, signature: int, receiver: int, delivery) -> tuple:
@@ -461,8 +467,8 @@ def _index_now(ids_now: np.ndarray, ids_then: np.ndarray) -> np.ndarray:
 
 def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detections, np.ndarray],
                      late: list[tuple[Detections, np.ndarray]], own_first: bool = False) -> Detections:
-    """One detection per object (the most confident among the parts, or with ``own_first`` the receiver's own
-    where it has one, with the object's best score); false alarms (negative ids) as they are.
+    """One detection per object (the most confident among the parts, or with ``own_first`` the receiver's
+    own where it has one, with the object's best score); false alarms (negative ids) as they are.
     The receiver's ``own`` detections and ``alarms`` name each object once, so without partners' boxes (``late``)
     they are kept as they are."""
     if not late and not len(alarms[0]):
@@ -483,6 +489,23 @@ def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detection
     names, starts = np.unique(objects[order], return_index=True)
     best = np.maximum.reduceat(scores[order], starts)[np.searchsorted(names, objects[keep])]
     return Detections(boxes[keep], best, labels[keep])
+
+
+def _aligned(own: tuple[Detections, np.ndarray], part: tuple[Detections, np.ndarray], origin: np.ndarray,
+             prior: tuple[float, float]) -> tuple[Detections, np.ndarray]:
+    """A partner's boxes ``part`` (its reported position in the receiver's frame: ``origin``) moved by the
+    correction that maps its boxes of the objects ``own`` also found onto ``own``'s, under the pose ``prior``
+    (:func:`perception.models.alignment.correction_from_pairs`); as it is when they share none."""
+    (mine, my_objects), (theirs, objects) = own, part
+    shared, i, j = np.intersect1d(my_objects, objects, return_indices=True)
+    i, j = i[shared >= 0], j[shared >= 0]
+    if not len(i):
+        return part
+    weights = np.minimum(mine.scores[i], theirs.scores[j]).astype(np.float64)
+    correction = correction_from_pairs(np.asarray(theirs.boxes[j, :2], np.float64),
+                                       np.asarray(mine.boxes[i, :2], np.float64), weights, origin, prior)
+    moved = transform_boxes_trusted(theirs.boxes, correction).astype(theirs.boxes.dtype)
+    return Detections(moved, theirs.scores, theirs.labels), objects
 
 
 @numba.njit(cache=True, nogil=True)

@@ -177,13 +177,16 @@ def _late_data_arguments(parser) -> None:
     parser.add_argument("--late-merge", default="own-first", choices=LATE_MERGES,
                         help="own-first (default: partners' boxes fill in what the receiver missed) or score "
                              "(NMS by score over all, OpenCOOD's late fusion)")
+    parser.add_argument("--no-box-alignment", action="store_true",
+                        help="place partners' boxes at their reported poses, not moved onto the receiver's "
+                             "detections of the objects both found")
     parser.add_argument("--map-compensation", default="none", choices=MAP_COMPENSATIONS,
                         help="object-motion: late maps' object cells moved by their velocity x age (default none)")
 
 
 def _late_data_config(args) -> dict:
     return {"box_compensation": not args.no_box_compensation, "late_merge": args.late_merge,
-            "map_compensation": args.map_compensation}
+            "box_alignment": not args.no_box_alignment, "map_compensation": args.map_compensation}
 
 
 def _run_evaluate(args) -> int:

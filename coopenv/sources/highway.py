@@ -55,7 +55,8 @@ class HighwaySource:
     LiDAR-carrying vehicles. ``lidar`` defaults to the 32-channel preset; ``episode_frames`` bounds an
     episode (None: no end); ``n_pedestrians`` overrides the scenario's default (only the intersection has
     sidewalks); ``substeps`` simulation steps run per frame; ``env_config`` is merged into highway-env's
-    configuration (e.g. ``{"vehicles_count": 20}``). Follows the :class:`FrameSource` protocol."""
+    configuration over the scenario's default traffic (e.g. ``{"vehicles_count": 20}``). Follows the
+    :class:`FrameSource` protocol."""
 
     def __init__(self, scenario: str = "intersection", n_cavs: int = 4, seed: int | None = 0,
                  lidar: LidarSimulator | None = None, frame_rate: int = 10, episode_frames: int | None = None,
@@ -82,7 +83,7 @@ class HighwaySource:
         self.lidar = lidar
         if env_config is not None and not isinstance(env_config, dict):
             raise ValueError(f"env_config must be a dict, got {type(env_config).__name__}")
-        config = {**(env_config or {}),
+        config = {**spec.traffic, **(env_config or {}),
                   "simulation_frequency": frame_rate * self.substeps,
                   "other_vehicles_type": class_path(spec.driver)}
         with warnings.catch_warnings():

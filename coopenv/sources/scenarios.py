@@ -5,8 +5,9 @@ and, where it has one, its sidewalk network and default number of pedestrians
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -20,14 +21,16 @@ __all__ = ["Scenario", "SCENARIOS"]
 @dataclass(frozen=True)
 class Scenario:
     """A highway-env scenario (``env_id``), the IDM subclass that drives its traffic, the static layout added
-    to it (built from the env and a generator), its sidewalk network if it has one, and how many pedestrians
-    walk there by default."""
+    to it (built from the env and a generator), its sidewalk network if it has one, how many pedestrians
+    walk there by default, and its default ``traffic``: highway-env settings a source's ``env_config``
+    overrides."""
 
     env_id: str
     driver: type
     layout: Callable[[object, np.random.Generator], Statics]
     sidewalks: Callable[[], Sidewalks] | None = None
     pedestrians: int = 0
+    traffic: Mapping = field(default_factory=lambda: MappingProxyType({}))
 
 
 def _highway_env_layout(env, rng) -> Statics:
@@ -36,8 +39,11 @@ def _highway_env_layout(env, rng) -> Statics:
 
 
 SCENARIOS: dict[str, Scenario] = {
+    # Twice highway-env's initial traffic, arriving more often (its defaults: 10 and 0.6): in the default world
+    # the ego alone then misses what partners see (docs/environment.md, "The world").
     "intersection": Scenario("intersection-v0", IntersectionDriver, lambda env, rng: intersection_layout(rng),
-                             intersection_sidewalks, pedestrians=12),
+                             intersection_sidewalks, pedestrians=12,
+                             traffic=MappingProxyType({"initial_vehicle_count": 20, "spawn_probability": 0.9})),
     "highway": Scenario("highway-v0", HighwayDriver, _highway_env_layout),
     "roundabout": Scenario("roundabout-v0", RoundaboutDriver, lambda env, rng: roundabout_layout(rng)),
     "merge": Scenario("merge-v0", MergeDriver, lambda env, rng: merge_layout(rng)),

@@ -48,7 +48,7 @@ from perception.models.head import (
     assign_weighted_targets,
     decode_detections,
 )
-from perception.models.merging import in_view, merge_boxes, merged_cloud
+from perception.models.merging import BY_SCORE, LateMerge, in_view, merge_boxes, merged_cloud
 from perception.models.modes import SINGLE_VEHICLE_MODES, is_intermediate
 from perception.models.orientation import from_map_frame, into_map_frames, map_frames, to_map_frame
 from perception.models.pillars import PillarEncoder
@@ -260,9 +260,9 @@ class CooperativeDetector(nn.Module):
     # ------------------------------------------------------------------ detection
     @torch.no_grad()
     def detect_batch(self, encoding: Encoding, requests: Sequence[Request], speeds=None,
-                     own_first: bool = False) -> list[Detections]:
+                     merge: LateMerge = BY_SCORE) -> list[Detections]:
         """Detections for every request, in each receiver's frame. Receivers are fused in one batch; partners'
-        boxes merge by score, or with ``own_first`` below the receiver's own (:func:`merge_boxes`)."""
+        boxes merge as ``merge`` says (:func:`merge_boxes`; by default by score)."""
         for request in requests:
             check_request(request, len(encoding), self.fusion_name, self.config.max_cav)
         if not requests:
@@ -278,7 +278,7 @@ class CooperativeDetector(nn.Module):
                     own[k] = self._in_sensor_frame(detections, encoding, requests[k].receiver)
         elif self.fusion_name == "early":
             own = self._early(encoding, requests)
-        return [in_view(self.config, self._late(encoding, r, d, own_first))
+        return [in_view(self.config, self._late(encoding, r, d, merge))
                 for r, d in zip(requests, own, strict=True)]
 
     def detect(self, encoding: Encoding, receiver: int, partners: Mapping[int, str] | None = None,
@@ -302,11 +302,12 @@ class CooperativeDetector(nn.Module):
         return [self._in_sensor_frame(d, encoding, r)
                 for d, r in zip(self._decode(*self.head_outputs(maps)), receivers, strict=True)]
 
-    def _late(self, encoding: Encoding, request: Request, own: Detections, own_first: bool = False) -> Detections:
+    def _late(self, encoding: Encoding, request: Request, own: Detections,
+              merge: LateMerge = BY_SCORE) -> Detections:
         """Late fusion: ``own`` merged with the own detections of the partners asked for their boxes."""
         return merge_boxes(self.config, own, [(encoding.ego_detections[p], relative(encoding.poses[request.receiver],
                                                                           encoding.poses[p]))
-                                              for p, k in request.partners.items() if k == "boxes"], own_first)
+                                              for p, k in request.partners.items() if k == "boxes"], merge)
 
     # ------------------------------------------------------------------ training
     def loss(self, samples: Sequence[Sample], reconstruction_weight: float = 0.0,

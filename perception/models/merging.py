@@ -11,16 +11,38 @@ Functions of the preset (:class:`~perception.models.config.DetectorConfig`); the
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from perception.models.alignment import aligned
 from perception.models.config import DetectorConfig
 from perception.models.head import Detections
 from perception.utils.boxes import bev_iou, nms
 from perception.utils.geometry import relative, transform_boxes
 
-__all__ = ["in_view", "merge_boxes", "merged_cloud"]
+__all__ = ["LateMerge", "BY_SCORE", "in_view", "merge_boxes", "merged_cloud"]
+
+
+@dataclass(frozen=True)
+class LateMerge:
+    """How a receiver merges partners' boxes with its own: by score over all (OpenCOOD's NMS, the default) or
+    ``own_first`` (a partner's box fills in what the receiver missed and never displaces what it found); with
+    ``alignment_prior = (metres, degrees)``, the accuracy of partners' reported poses, each partner's boxes are
+    first moved onto the receiver's detections of the objects both see (:mod:`perception.models.alignment`),
+    which corrects the partner's pose (None: placed at the reported pose)."""
+
+    own_first: bool = False
+    alignment_prior: tuple[float, float] | None = None
+
+    @property
+    def aligns(self) -> bool:
+        """Whether partners' boxes are moved onto the receiver's before merging."""
+        return self.alignment_prior is not None and any(self.alignment_prior)
+
+
+BY_SCORE = LateMerge()  # OpenCOOD's late fusion: every box by score, at its reported pose
 
 
 def in_view(config: DetectorConfig, detections: Detections) -> Detections:
@@ -34,25 +56,27 @@ def in_view(config: DetectorConfig, detections: Detections) -> Detections:
 
 
 def merge_boxes(config: DetectorConfig, own: Detections,
-                partners: Sequence[tuple[Detections, np.ndarray]], own_first: bool = False) -> Detections:
+                partners: Sequence[tuple[Detections, np.ndarray]], merge: LateMerge = BY_SCORE) -> Detections:
     """Late fusion: ``own`` detections and, per partner, its detections and its (4, 4) ``receiver_from_partner``
     transform; the partners' boxes are moved into the receiver's frame, those in its view kept, and all merged
-    by NMS (at most ``max_detections``). By score, as OpenCOOD merges; ``own_first``: the receiver's own boxes
-    rank above every partner's, so a partner's box (placed with a reported pose, perhaps late) fills in what the
-    receiver missed but never displaces what it found; an own box that a partner's overlaps (as NMS counts
-    overlap) takes the higher of their scores, the partner's view confirming it. Without partners, ``own`` as
-    it is."""
+    by NMS (at most ``max_detections``), as ``merge`` says. By score, as OpenCOOD merges; ``own_first``: the
+    receiver's own boxes rank above every partner's, so a partner's box (placed with a reported pose, perhaps
+    late) fills in what the receiver missed but never displaces what it found; an own box that a partner's
+    overlaps (as NMS counts overlap) takes the higher of their scores, the partner's view confirming it;
+    with an alignment prior each partner's boxes moved onto ``own`` first. Without partners, ``own`` as it is."""
     if not partners:
         return own
     parts = [own]
     for theirs, receiver_from_partner in partners:
         moved = transform_boxes(theirs.boxes, receiver_from_partner)
-        parts.append(in_view(config, Detections(moved, theirs.scores, theirs.labels)))
+        seen = in_view(config, Detections(moved, theirs.scores, theirs.labels))
+        parts.append(aligned(own, seen, receiver_from_partner[:2, 3], merge.alignment_prior) if merge.aligns
+                     else seen)
     boxes = np.concatenate([d.boxes for d in parts])
     scores = np.concatenate([d.scores for d in parts])
     labels = np.concatenate([d.labels for d in parts])
     rank = scores
-    if own_first and len(own) and len(scores) > len(own):
+    if merge.own_first and len(own) and len(scores) > len(own):
         # Scores are at most 1: the own boxes first, each part in its score order.
         rank = np.concatenate([scores[:len(own)] + 2.0, scores[len(own):]])
         overlap = np.asarray(bev_iou(boxes[:len(own)], boxes[len(own):])) > config.nms_threshold

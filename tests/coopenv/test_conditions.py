@@ -301,7 +301,10 @@ def test_under_harsh_the_long_links_lose_messages_and_a_receiver_that_lost_all_f
     """The messages lost are those whose luck falls under the loss curve at the link's distance (computed here from
     the curve, not asked of the conditions); a receiver whose every message was lost keeps its own detections and
     its ego-only quality, one that got some fuses them."""
-    env = coopenv.parallel_env(**{**FAST, "max_cycles": 8}, conditions="harsh", budget="dsrc-27")
+    # highway-env's own intersection traffic, whose seed 0 spreads the CAVs out to the loss curve's distances
+    sparse = {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}
+    env = coopenv.parallel_env(**{**FAST, "max_cycles": 8}, conditions="harsh", budget="dsrc-27",
+                               source_options=sparse)
     record = spied(env)
     env.reset(seed=0)
     lost = kept = all_lost = fused = 0
@@ -436,7 +439,7 @@ def test_staleness_is_checked_and_floors_to_the_frame():
 def test_own_first_merging_keeps_the_receivers_box_with_the_partners_confidence_and_adds_what_it_missed():
     from perception.models.config import load_preset
     from perception.models.head import Detections
-    from perception.models.merging import merge_boxes
+    from perception.models.merging import LateMerge, merge_boxes
 
     config = load_preset("lite")
     own = Detections(np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]), np.array([0.4]), np.array([0]))
@@ -444,7 +447,7 @@ def test_own_first_merging_keeps_the_receivers_box_with_the_partners_confidence_
                         np.array([0.9, 0.8]), np.array([0, 0]))
     by_score = merge_boxes(config, own, [(theirs, np.eye(4))])
     assert by_score.boxes[0, 0] == 10.6 and len(by_score) == 2  # the partner's misplaced box displaces the own
-    first = merge_boxes(config, own, [(theirs, np.eye(4))], own_first=True)
+    first = merge_boxes(config, own, [(theirs, np.eye(4))], LateMerge(own_first=True))
     np.testing.assert_array_equal(first.boxes[:, 0], [10.0, 20.0])
     np.testing.assert_allclose(first.scores, [0.9, 0.8])  # confirmed by the partner; the missed car added
 

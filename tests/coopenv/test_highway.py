@@ -16,8 +16,10 @@ def small_lidar(**kwargs) -> LidarSimulator:
 
 @pytest.fixture(scope="module")
 def intersection_run():
-    """Frames 0..150 of one intersection episode with a small noise-free LiDAR."""
-    source = HighwaySource("intersection", n_cavs=4, seed=3, lidar=small_lidar(range_noise=0.0), episode_frames=151)
+    """Frames 0..150 of one intersection episode with a small noise-free LiDAR, at highway-env's own traffic
+    (pedestrians cross when it is clear)."""
+    source = HighwaySource("intersection", n_cavs=4, seed=3, lidar=small_lidar(range_noise=0.0), episode_frames=151,
+                           env_config={"initial_vehicle_count": 10, "spawn_probability": 0.6})
     frames = [source.reset()] + [source.step() for _ in range(150)]
     return source, frames
 
@@ -234,8 +236,18 @@ def test_step_before_reset_is_refused():
 
 
 def test_traffic_is_redrawn_until_there_are_enough_vehicles():
-    # Seed 4 starts intersection-v0 with three vehicles; the source redraws the traffic for four CAVs.
-    frame = HighwaySource("intersection", n_cavs=4, seed=4, lidar=LidarSimulator(4, 64)).reset()
+    # Seed 4 starts intersection-v0 at highway-env's own traffic with three vehicles; the source redraws it for
+    # four CAVs.
+    sparse = {"initial_vehicle_count": 10, "spawn_probability": 0.6}
+    frame = HighwaySource("intersection", n_cavs=4, seed=4, lidar=LidarSimulator(4, 64), env_config=sparse).reset()
     assert len(frame.cavs) == 4
     with pytest.raises(ValueError, match="n_cavs=12 but scenario 'roundabout' started with at most"):
         HighwaySource("roundabout", n_cavs=12, seed=0, lidar=LidarSimulator(4, 64)).reset()
+
+
+def test_the_intersections_default_traffic_is_denser_than_highway_envs_and_env_config_overrides_it():
+    source = HighwaySource("intersection", n_cavs=2, seed=0, lidar=LidarSimulator(4, 64))
+    assert source.env.config["initial_vehicle_count"] == 20 and source.env.config["spawn_probability"] == 0.9
+    source = HighwaySource("intersection", n_cavs=2, seed=0, lidar=LidarSimulator(4, 64),
+                           env_config={"initial_vehicle_count": 10})
+    assert source.env.config["initial_vehicle_count"] == 10 and source.env.config["spawn_probability"] == 0.9

@@ -25,7 +25,8 @@ from perception.training.pack import pack
 from tests.perception.test_partner_only import scene  # noqa: F401  (the fixture)
 
 SHIPPED = ["lite-att", "lite-avg", "lite-c3d", "lite-c3d-ks1", "lite-cada", "lite-early", "lite-late", "lite-max",
-           "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet", "lite-v2xvit"]
+           "lite-none", "lite-sada", "lite-sada-gate", "lite-sada-ks1", "lite-v2vnet", "lite-v2xvit",
+           "lite-wide-sada-gate"]
 # AP, absolute. The slice is regenerated from live traffic, and the recorded values come back to within about 0.04
 # (lite-max 0.036, most below 0.02 on a CPU of this project's), so this check does not tell a model that fuses its
 # partners from one that does not: test_a_shipped_cooperative_model_finds_a_car_only_with_its_partners does.

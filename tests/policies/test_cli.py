@@ -126,3 +126,18 @@ def test_train_policy_refuses_non_finite_or_out_of_range_numbers(tmp_path, optio
         main(["train-policy", "--out", str(tmp_path / "p"), "--detector", "oracle", option, value])
     assert f"argument {option}" in capsys.readouterr().err
     assert not (tmp_path / "p").exists()  # refused by the parser, before any training starts
+
+
+def test_the_late_data_flags_reach_the_environments_keywords():
+    import argparse
+
+    from policies.cli import _late_data_arguments, _late_data_config
+
+    parser = argparse.ArgumentParser()
+    _late_data_arguments(parser)
+    assert _late_data_config(parser.parse_args([])) == {"box_compensation": True, "late_merge": "own-first",
+                                                        "box_alignment": True, "map_compensation": "none"}
+    flags = ["--no-box-compensation", "--late-merge", "score", "--no-box-alignment", "--map-compensation",
+             "object-motion"]
+    assert _late_data_config(parser.parse_args(flags)) == {"box_compensation": False, "late_merge": "score",
+                                                           "box_alignment": False, "map_compensation": "object-motion"}

@@ -65,8 +65,13 @@ def test_evaluations_carry_intervals_over_episodes(tmp_path):
     """Two episodes' interval is t(0.975, 1) * |x1 - x2| / 2 of what each episode gives on its own; an episode
     without vehicles has no AP and is left out of AP's."""
     policy = make_policy("where2comm")
-    one = [evaluate(policy, episodes=1, seed=s, detector="oracle", **SCENE) for s in (0, 1, 2)]
-    both = evaluate(policy, episodes=2, seed=0, detector="oracle", **SCENE)
+    # lite's 64 m square at highway-env's own intersection traffic, whose seed 2 has no vehicle in anyone's range
+    from coopenv.backends import OracleBackend
+
+    scene = {**SCENE, "detector": OracleBackend("lite"),
+             "source_options": {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}}
+    one = [evaluate(policy, episodes=1, seed=s, **scene) for s in (0, 1, 2)]
+    both = evaluate(policy, episodes=2, seed=0, **scene)
     for field, per_episode in (("reward", [r.reward_episode_mean for r in one[:2]]),
                                ("ap_vehicle_70", [r.ap_vehicle_70 for r in one[:2]])):
         assert getattr(both, f"{field}_episode_mean") == pytest.approx(np.mean(per_episode))
@@ -74,7 +79,7 @@ def test_evaluations_carry_intervals_over_episodes(tmp_path):
         assert getattr(one[0], f"{field}_ci95") is None
     assert one[0].reward_episode_mean == pytest.approx(one[0].mean_reward)
     assert np.isnan(one[2].ap_vehicle_70)  # seed 2: no vehicle in anyone's ground truth
-    second_and_third = evaluate(policy, episodes=2, seed=1, detector="oracle", **SCENE)
+    second_and_third = evaluate(policy, episodes=2, seed=1, **scene)
     assert second_and_third.ap_vehicle_70_episode_mean == one[1].ap_vehicle_70
     assert second_and_third.ap_vehicle_70_ci95 is None and second_and_third.reward_ci95 is not None
     table = markdown_table([one[0], both]).splitlines()

@@ -149,8 +149,11 @@ def test_a_short_ppo_run_beats_requesting_nothing_boxes_and_random_on_held_out_s
     where2comm and the constant smallest map from everyone (the others score below boxes on these seeds:
     all-full and nearest-k below nothing, knapsack as boxes, when2com below). Its actions follow its observations
     (a network that ignores them, one constant action, can score as the constant rule but is not what PPO
-    learned)."""
-    config = {"detector": "oracle", "max_cycles": 20, "cache": 4, "episode_seeds": 4}
+    learned). In the world these claims were measured in: lite's 64 m square, highway-env's own traffic."""
+    from coopenv.backends import OracleBackend
+
+    config = {"detector": OracleBackend("lite"), "max_cycles": 20, "cache": 4, "episode_seeds": 4,
+              "source_options": {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}}
     model = train("ppo", total_timesteps=4096, env_config=config, n_envs=2, seed=0, progress_bar=False,
                   algo_kwargs={"n_steps": 256, "batch_size": 256, "gamma": 0.0})
     evaluation = {k: v for k, v in config.items() if k not in ("cache", "episode_seeds")}
