@@ -237,7 +237,7 @@ class CoopPerceptionEnv(ParallelEnv):
         view = self._now()
         s = self._serve(view, actions)  # stages 1-5: requests, channel, fusion, quality, reward
         infos = self._infos(view, s.requests, s.served, s.fused.detections, s.quality, s.terms)
-        self._remember(view, s.served, s.fused.detections)
+        self._remember(view, s.served, s.fused.detections, s.rewards)
         return self._advance(view, s.rewards, infos)
 
     def preview(self, actions: dict) -> dict[str, float]:
@@ -398,8 +398,9 @@ class CoopPerceptionEnv(ParallelEnv):
             }
         return infos
 
-    def _remember(self, view: FrameView, served: Served, detections: list[Detections]) -> None:
-        """Memory: the age of each slot's last data (observed next frame) and what the render shows."""
+    def _remember(self, view: FrameView, served: Served, detections: list[Detections], rewards) -> None:
+        """Memory: the age of each slot's last data (observed next frame) and what the render shows (what each
+        receiver was sent, what arrived of it, its detections, the bytes and the step's mean reward)."""
         for agent in self.agents:
             i = view.index[agent]
             ages = self._ages[agent]
@@ -410,8 +411,9 @@ class CoopPerceptionEnv(ParallelEnv):
                     ages[slot] = 0
         live = [view.index[a] for a in self.agents]
         kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.transmitted.items()}
-        self._last = {"kinds": kinds, "detections": dict(zip(live, detections, strict=True)),
-                      "bytes": served.allocation.bytes}
+        self._last = {"kinds": kinds, "arrived": {i: set(served.arrived(i)) for i in kinds},
+                      "detections": dict(zip(live, detections, strict=True)), "bytes": served.allocation.bytes,
+                      "reward": float(np.mean(rewards)) if len(rewards) else 0.0}
 
     def _advance(self, view: FrameView, rewards: np.ndarray, infos: dict):
         """Advance: move to the next frame (or end the episode) and observe it."""

@@ -1,5 +1,6 @@
 """A bird's-eye picture of a frame: LiDAR points coloured by vehicle, ground-truth boxes, each agent's
-detections, links coloured by the level served, and each agent's budget used. Drawn with matplotlib's Agg
+detections, links coloured by the level sent (solid where it arrived, dashed where it was lost or late), each
+agent's budget used and the step's mean reward. Drawn with matplotlib's Agg
 canvas (no display needed); ``human`` mode shows the picture in a pygame window."""
 
 from __future__ import annotations
@@ -50,18 +51,21 @@ def render_view(view: FrameView, last: dict, budget: int, extent: tuple[float, f
             for c in corners:
                 axes.fill(c[:, 0], c[:, 1], fill=False, edgecolor=colour, linewidth=1.0, linestyle="--")
     for i, served in last.get("kinds", {}).items():
+        arrived = last.get("arrived", {}).get(i, served)
         for k, kind in served.items():
             (x0, y0), (x1, y1) = positions[k], positions[i]
             axes.annotate("", xy=(x1, y1), xytext=(x0, y0),
-                          arrowprops={"arrowstyle": "->", "color": LINK_COLOURS[kind], "linewidth": 1.5})
+                          arrowprops={"arrowstyle": "->", "color": LINK_COLOURS[kind], "linewidth": 1.5,
+                                      "linestyle": "-" if k in arrived else "--"})
     taken = last.get("bytes")
     for k, cav in enumerate(cavs):
         x, y = positions[k]
         axes.plot(x, y, marker="o", color=_VEHICLE_COLOURS[k % len(_VEHICLE_COLOURS)], markersize=6)
         label = cav.id if taken is None else f"{cav.id} {taken[k] / 1000:.1f}/{budget / 1000:.0f} kB"
         axes.text(x + 1.0, y + 1.0, label, fontsize=7)
-    axes.text(0.01, 0.99, f"t = {frame.timestamp:.1f} s   links: boxes (blue) sparse (orange) full (red)",
-              transform=axes.transAxes, fontsize=7, va="top")
+    reward = f"   reward {last['reward']:+.3f}" if "reward" in last else ""
+    axes.text(0.01, 0.99, f"t = {frame.timestamp:.1f} s{reward}   links: boxes (blue) sparse (orange) full (red), "
+              "dashed: lost or late", transform=axes.transAxes, fontsize=7, va="top")
     axes.set_xlim(centre[0] - half, centre[0] + half)
     axes.set_ylim(centre[1] - half, centre[1] + half)
     axes.set_aspect("equal")

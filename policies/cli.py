@@ -88,6 +88,19 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--csv", default=None, help="also write the table as CSV here")
     evaluate.add_argument("--plot", default=None, help="also write a Pareto plot (PNG) here")
 
+    render = commands.add_parser("render-episode",
+                                 help="one episode as a video (.mp4 or .gif): who asked whom for what")
+    render.add_argument("--policy", default="where2comm", help="a baseline name, a shipped policy or a policy file")
+    render.add_argument("--out", required=True, help="the video file, ending in .mp4 or .gif")
+    render.add_argument("--detector", default=DEFAULT_DETECTOR)
+    render.add_argument("--budget", default="cv2x-7.2", help="a link preset or a byte count")
+    render.add_argument("--scenario", default="intersection")
+    render.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
+    _late_data_arguments(render)
+    render.add_argument("--frames", type=int, default=30, help="frames of the episode (default 30)")
+    render.add_argument("--seed", type=int, default=1000)
+    render.add_argument("--fps", type=float, default=10.0, help="video frames per second (default 10, real time)")
+
     train = commands.add_parser("train-policy", help="train a PPO policy shared by every CAV (SB3 or RLlib)")
     train.add_argument("--out", required=True, help="folder for policy.pt, TensorBoard logs and (SB3) checkpoints")
     train.add_argument("--engine", default="sb3", choices=("sb3", "rllib"),
@@ -166,7 +179,8 @@ def _run_demo(args) -> int:
     print(f"\nDetector {args.detector}, intersection, 4 CAVs, {args.episodes} episodes x {args.frames} frames "
           f"(seeds 1000-{999 + args.episodes}); AP in percent, kB and Mbit/s received per vehicle per frame:\n")
     print(markdown_table(results))
-    print(f"\nWrote {args.out}/results.csv, results.md, pareto.png ({time.perf_counter() - start:.0f} s)")
+    print(f"\nWrote {args.out}/results.csv, results.md, pareto.png, episode.gif "
+          f"({time.perf_counter() - start:.0f} s)")
     return 0
 
 
@@ -215,6 +229,29 @@ def _run_evaluate(args) -> int:
         write_csv(results, args.csv)
     if args.plot:
         pareto_plot(results, args.plot)
+    return 0
+
+
+def _run_render(args) -> int:
+    from coopenv.coop_perception import CoopPerceptionEnv
+    from coopenv.video import VIDEO_SUFFIXES, episode_frames, write_video
+    from policies.sb3 import PolicyMismatchError
+
+    if not args.out.lower().endswith(VIDEO_SUFFIXES):
+        raise SystemExit(f"coopenv render-episode: --out must end in {' or '.join(VIDEO_SUFFIXES)}, got {args.out!r}")
+    if not args.fps > 0:
+        raise SystemExit(f"coopenv render-episode: --fps must be positive, got {args.fps}")
+    policy = _policy(args.policy)
+    budget = int(args.budget) if args.budget.isdigit() else args.budget
+    env = CoopPerceptionEnv(detector=args.detector, budget=budget, scenario=args.scenario, max_cycles=args.frames,
+                            conditions=args.conditions, render_mode="rgb_array", **_late_data_config(args))
+    if hasattr(policy, "check_env"):
+        try:
+            policy.check_env(env)
+        except PolicyMismatchError as error:
+            raise SystemExit(f"coopenv render-episode: --policy: {error}") from None
+    frames = episode_frames(env, policy, args.seed)
+    print(f"Wrote {write_video(frames, args.out, args.fps)} ({len(frames)} frames, {args.policy}, seed {args.seed})")
     return 0
 
 
@@ -310,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{name} must be at least 1")
     if args.command == "train-policy":
         _check_engine(args, parser)
-    handlers = {"demo": _run_demo, "evaluate": _run_evaluate, "train-policy": _run_train}
+    handlers = {"demo": _run_demo, "evaluate": _run_evaluate, "render-episode": _run_render, "train-policy": _run_train}
     if args.command in handlers:
         return handlers[args.command](args)
     return scene_commands.run(args, parser)

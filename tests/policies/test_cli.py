@@ -15,7 +15,10 @@ def test_demo_runs_and_writes_its_results(tmp_path, capsys):
                  "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| knapsack | cv2x-7.2 |" in out and "| none | dsrc-27 |" in out
-    assert {p.name for p in tmp_path.iterdir()} == {"results.csv", "results.md", "pareto.png"}
+    assert {p.name for p in tmp_path.iterdir()} == {"results.csv", "results.md", "pareto.png", "episode.gif"}
+    import imageio.v3 as iio
+
+    assert len(list(iio.imiter(tmp_path / "episode.gif"))) == 3  # the episode's three frames
 
 
 def test_evaluate_and_train_policy(tmp_path, capsys):
@@ -141,3 +144,24 @@ def test_the_late_data_flags_reach_the_environments_keywords():
              "object-motion"]
     assert _late_data_config(parser.parse_args(flags)) == {"box_compensation": False, "late_merge": "score",
                                                            "box_alignment": False, "map_compensation": "object-motion"}
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_render_episode_writes_a_video_with_one_picture_per_step(tmp_path, suffix, capsys):
+    import imageio.v3 as iio
+
+    out = tmp_path / f"episode{suffix}"
+    assert main(["render-episode", "--policy", "where2comm", "--detector", "oracle", "--frames", "4",
+                 "--out", str(out)]) == 0
+    pictures = list(iio.imiter(out, plugin="FFMPEG" if suffix == ".mp4" else None))
+    assert len(pictures) == 4 and pictures[0].ndim == 3 and pictures[0].shape[2] == 3
+    assert pictures[0].std() > 0  # a drawn picture, not a blank one
+    assert "4 frames" in capsys.readouterr().out
+
+
+def test_render_episode_refuses_a_bad_path_before_running_anything(tmp_path):
+    with pytest.raises(SystemExit, match="--out must end in .mp4 or .gif"):
+        main(["render-episode", "--detector", "oracle", "--out", str(tmp_path / "episode.avi")])
+    with pytest.raises(SystemExit, match="--fps must be positive"):
+        main(["render-episode", "--detector", "oracle", "--fps", "0", "--out", str(tmp_path / "e.gif")])
+    assert not list(tmp_path.iterdir())

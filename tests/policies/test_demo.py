@@ -20,6 +20,7 @@ def test_demo_writes_its_table_and_plot(tmp_path, monkeypatch):
     assert [(r.policy, r.budget) for r in results] == [(p, b) for b in BUDGETS for p in BASELINES]
     assert (tmp_path / "pareto.png").stat().st_size > 1000
     assert "| knapsack | dsrc-27 |" in (tmp_path / "results.md").read_text()
+    assert (tmp_path / "episode.gif").stat().st_size > 1000  # where2comm's first episode, without a policy
 
 
 def test_shipped_policies_verify_their_checksums(tmp_path, monkeypatch):
