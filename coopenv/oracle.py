@@ -256,9 +256,10 @@ class OracleDetector:
         out = []
         for i, got in zip(receivers, deliveries, strict=True):
             maps, late, origins = [], [], []
+            prior = merge.alignment_prior if merge.aligns else None
             for d in got:
                 if d.kind in ("full", "sparse"):
-                    maps.append(self._delivered(evidence, signature, i, d))
+                    maps.append(self._delivered(evidence, signature, i, d, prior))
                 elif d.kind == "boxes":
                     detections, current, stale = self._delivered(evidence, signature, i, d)
                     # Stale detections that match no current object get ids of their own, apart from every other
@@ -273,25 +274,42 @@ class OracleDetector:
             out.append(_merge_by_object((fused, index), self._own_alarms(evidence, i), late, merge.own_first))
         return out
 
-    def _delivered(self, evidence: OracleFrame, signature: int, receiver: int, delivery) -> tuple:
+    def _delivered(self, evidence: OracleFrame, signature: int, receiver: int, delivery,
+                   prior: tuple[float, float] | None = None) -> tuple:
         """What one delivery adds to the receiver's evidence, kept with the frame by the delivery's sender, kind,
         fraction, captured frame and reported pose. A map: the current objects it has points on, those
         points, their weights in the pull (the points times the receiver's need there) and the weighted
-        offsets (x, y, yaw) of where it places them; boxes: the partner's detections moved into the receiver's
-        frame and in its range, each one's current object (-1: none) and its id in the capture. A map's four are the
-        columns of one (K, 6) array, so that a receiver's maps are added up in one compiled pass."""
+        offsets (x, y, yaw) of where it places them; sent with velocities (``map_compensation``), the objects the
+        sender detected are first moved by their velocity x age, and with an alignment ``prior`` the map is
+        placed where the sender's boxes align onto the receiver's (:meth:`_aligned_pose`). Boxes: the partner's
+        detections moved into the receiver's frame and in its range, each one's current object (-1: none) and
+        its id in the capture. A map's four are the columns of one (K, 6) array, so that a receiver's maps are
+        added up in one compiled pass."""
         then, k = delivery.state, delivery.sender
-        moving = delivery.kind == "boxes" and delivery.movable
+        moving = delivery.movable
+        is_map = delivery.kind in ("full", "sparse")
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
-               delivery.pose.tobytes(), delivery.age_ms if moving else 0.0)
+               delivery.pose.tobytes(), delivery.age_ms if moving else 0.0,
+               prior if is_map and delivery.velocities is not None else None)
         kept = evidence.kept.get(key)
         if kept is not None:
             return kept
         receiver_from_sender = self._sensor_from_world(evidence, receiver) @ delivery.pose
         now = self._now(evidence, then)
-        if delivery.kind in ("full", "sparse"):
+        if is_map:
             sparse = delivery.kind == "sparse"
-            kept = _map_rows(then.boxes[k], then.points[k], now, receiver_from_sender, evidence.boxes[receiver],
+            boxes = then.boxes[k]
+            if delivery.velocities is not None:  # the map carries its sender's boxes and their velocities
+                detections, objects = self._ego(then, k)
+                moved = delivery.moved(detections)
+                if moving:  # each object the sender detected moves as its track says, from where it was
+                    boxes = boxes.copy()
+                    seen = objects >= 0
+                    boxes[objects[seen], :2] += (moved.boxes[seen, :2] - detections.boxes[seen, :2])
+                if prior is not None:
+                    receiver_from_sender = self._aligned_pose(evidence, receiver, moved, objects, now,
+                                                              receiver_from_sender, prior)
+            kept = _map_rows(boxes, then.points[k], now, receiver_from_sender, evidence.boxes[receiver],
                              self._request(evidence, receiver), sparse, self.cell_area,
                              max(1, round(delivery.fraction * self.cells)) if sparse else 0)
         else:
@@ -303,6 +321,23 @@ class OracleDetector:
             kept = (Detections(moved, detections.scores[keep], detections.labels[keep]), current, stale)
         evidence.kept[key] = kept = _frozen(kept)
         return kept
+
+    def _aligned_pose(self, evidence: OracleFrame, receiver: int, theirs: Detections, objects: np.ndarray,
+                      now: np.ndarray, receiver_from_sender: np.ndarray, prior: tuple[float, float]) -> np.ndarray:
+        """``receiver_from_sender`` corrected by the sender's boxes ``theirs`` (of the capture's ``objects``, at
+        the receiver's time) of the objects the receiver also found, mapped onto the receiver's
+        (:func:`perception.models.alignment.correction_from_pairs`); as it is when they share none."""
+        mine, my_objects = self._ego(evidence, receiver)
+        current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
+        shared, i, j = np.intersect1d(my_objects, current, return_indices=True)
+        i, j = i[shared >= 0], j[shared >= 0]
+        if not len(i):
+            return receiver_from_sender
+        placed = transform_boxes_trusted(np.asarray(theirs.boxes[j], np.float64), receiver_from_sender)
+        weights = np.minimum(mine.scores[i], theirs.scores[j]).astype(np.float64)
+        correction = correction_from_pairs(placed[:, :2], np.asarray(mine.boxes[i, :2], np.float64), weights,
+                                           receiver_from_sender[:2, 3], prior)
+        return correction @ receiver_from_sender
 
 
 @numba.njit(cache=True, nogil=True)

@@ -76,5 +76,33 @@ def test_maps_sent_with_boxes_cost_their_bytes_and_their_object_cells_move_by_ve
 
 
 def test_map_compensation_is_refused_where_it_is_not_built():
-    with pytest.raises(ValueError, match="not built for the oracle"):
-        coopenv.parallel_env(detector="oracle", map_compensation="object-motion", **SCENE)
+    with pytest.raises(ValueError, match="not built for the lite-att"):  # AttFuse fuses every backbone stage
+        coopenv.parallel_env(detector="lite-att", map_compensation="object-motion", **SCENE)
+
+
+def _centre_error(**settings) -> float:
+    """Mean distance from each ground-truth vehicle to the nearest detection within 3 m, over the receivers of
+    an oracle episode in which everyone asks everyone for its full map."""
+    env = coopenv.parallel_env(detector="oracle", budget=10_000_000, max_cycles=8, lidar=LidarSimulator(16, 512),
+                               **settings)
+    env.reset(seed=2)
+    errors = []
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.full(env.action_space(a).shape, 5) for a in env.agents})
+        for info in infos.values():
+            truth = info["ground_truth"]["boxes"][info["ground_truth"]["labels"] == 0]
+            found = info["detections"]["boxes"]
+            if len(truth) and len(found):
+                distance = np.hypot(*(truth[:, None, :2] - found[None, :, :2]).transpose(2, 0, 1)).min(axis=1)
+                errors += distance[distance < 3.0].tolist()
+    return float(np.mean(errors))
+
+
+def test_the_oracle_moves_a_late_maps_objects_and_aligns_its_pose():
+    from coopenv.conditions import Conditions, Latency
+
+    late = Conditions("late", (0.0, 0.0), Latency((100.0, 100.0), 0.0, transmission=False, staleness="whole-frames"))
+    assert _centre_error(conditions=late, map_compensation="object-motion") < _centre_error(conditions=late)
+    noisy = Conditions("noisy", (0.5, 0.5))
+    aligned = _centre_error(conditions=noisy, map_compensation="object-motion")
+    assert aligned < _centre_error(conditions=noisy, map_compensation="object-motion", box_alignment=False)

@@ -99,7 +99,6 @@ def test_a_cache_of_live_traffic_bounds_the_episode_length_at_construction():
     ({"team_reward": "yes", "reward": Reward()}, "team_reward"),
     ({"box_compensation": "yes"}, "box_compensation"), ({"late_merge": "nms"}, "late_merge"),
     ({"map_compensation": "flow"}, "map_compensation"),
-    ({"map_compensation": "object-motion"}, "not built for the oracle"),  # FAST is on the oracle
 ])
 def test_numbers_are_not_strings_or_bools_and_are_bounded_at_construction(kwargs, message):
     with pytest.raises(ValueError, match=message):
