@@ -325,19 +325,14 @@ class OracleDetector:
     def _aligned_pose(self, evidence: OracleFrame, receiver: int, theirs: Detections, objects: np.ndarray,
                       now: np.ndarray, receiver_from_sender: np.ndarray, prior: tuple[float, float]) -> np.ndarray:
         """``receiver_from_sender`` corrected by the sender's boxes ``theirs`` (of the capture's ``objects``, at
-        the receiver's time) of the objects the receiver also found, mapped onto the receiver's
-        (:func:`perception.models.alignment.correction_from_pairs`); as it is when they share none."""
-        mine, my_objects = self._ego(evidence, receiver)
+        the receiver's time) of the objects the receiver also found, mapped onto the receiver's; as it is when
+        they share none."""
         current = np.where(objects >= 0, now[np.maximum(objects, 0)], -1)
-        shared, i, j = np.intersect1d(my_objects, current, return_indices=True)
-        i, j = i[shared >= 0], j[shared >= 0]
-        if not len(i):
-            return receiver_from_sender
-        placed = transform_boxes_trusted(np.asarray(theirs.boxes[j], np.float64), receiver_from_sender)
-        weights = np.minimum(mine.scores[i], theirs.scores[j]).astype(np.float64)
-        correction = correction_from_pairs(placed[:, :2], np.asarray(mine.boxes[i, :2], np.float64), weights,
-                                           receiver_from_sender[:2, 3], prior)
-        return correction @ receiver_from_sender
+        placed = Detections(transform_boxes_trusted(np.asarray(theirs.boxes, np.float64), receiver_from_sender),
+                            theirs.scores, theirs.labels)
+        correction = _id_correction(self._ego(evidence, receiver), (placed, current), receiver_from_sender[:2, 3],
+                                    prior)
+        return receiver_from_sender if correction is None else correction @ receiver_from_sender
 
 
 @numba.njit(cache=True, nogil=True)
@@ -526,19 +521,28 @@ def _merge_by_object(own: tuple[Detections, np.ndarray], alarms: tuple[Detection
     return Detections(boxes[keep], best, labels[keep])
 
 
-def _aligned(own: tuple[Detections, np.ndarray], part: tuple[Detections, np.ndarray], origin: np.ndarray,
-             prior: tuple[float, float]) -> tuple[Detections, np.ndarray]:
-    """A partner's boxes ``part`` (its reported position in the receiver's frame: ``origin``) moved by the
-    correction that maps its boxes of the objects ``own`` also found onto ``own``'s, under the pose ``prior``
-    (:func:`perception.models.alignment.correction_from_pairs`); as it is when they share none."""
+def _id_correction(own: tuple[Detections, np.ndarray], part: tuple[Detections, np.ndarray], origin: np.ndarray,
+                   prior: tuple[float, float]) -> np.ndarray | None:
+    """The correction that maps a partner's boxes ``part`` (in the receiver's frame, its reported position
+    ``origin``) of the objects ``own`` also found (by id) onto ``own``'s, under the pose ``prior``
+    (:func:`perception.models.alignment.correction_from_pairs`); None when they share none."""
     (mine, my_objects), (theirs, objects) = own, part
     shared, i, j = np.intersect1d(my_objects, objects, return_indices=True)
     i, j = i[shared >= 0], j[shared >= 0]
     if not len(i):
-        return part
+        return None
     weights = np.minimum(mine.scores[i], theirs.scores[j]).astype(np.float64)
-    correction = correction_from_pairs(np.asarray(theirs.boxes[j, :2], np.float64),
-                                       np.asarray(mine.boxes[i, :2], np.float64), weights, origin, prior)
+    return correction_from_pairs(np.asarray(theirs.boxes[j, :2], np.float64), np.asarray(mine.boxes[i, :2], np.float64),
+                                 weights, origin, prior)
+
+
+def _aligned(own: tuple[Detections, np.ndarray], part: tuple[Detections, np.ndarray], origin: np.ndarray,
+             prior: tuple[float, float]) -> tuple[Detections, np.ndarray]:
+    """A partner's boxes ``part`` moved by :func:`_id_correction`; as it is when they share no object."""
+    correction = _id_correction(own, part, origin, prior)
+    if correction is None:
+        return part
+    theirs, objects = part
     moved = transform_boxes_trusted(theirs.boxes, correction).astype(theirs.boxes.dtype)
     return Detections(moved, theirs.scores, theirs.labels), objects
 

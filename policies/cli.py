@@ -234,8 +234,8 @@ def _run_evaluate(args) -> int:
 
 def _run_render(args) -> int:
     from coopenv.coop_perception import CoopPerceptionEnv
-    from coopenv.video import VIDEO_SUFFIXES, episode_frames, write_video
     from policies.sb3 import PolicyMismatchError
+    from policies.video import VIDEO_SUFFIXES, episode_frames, write_video
 
     if not args.out.lower().endswith(VIDEO_SUFFIXES):
         raise SystemExit(f"coopenv render-episode: --out must end in {' or '.join(VIDEO_SUFFIXES)}, got {args.out!r}")

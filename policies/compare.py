@@ -30,7 +30,8 @@ from coopenv.episode_cache import EpisodeCache
 from perception.evaluation.metrics import APEvaluator
 from perception.utils.io import atomic_write
 
-__all__ = ["Evaluation", "evaluate", "sweep", "t_interval", "markdown_table", "write_csv", "pareto_plot"]
+__all__ = ["Evaluation", "evaluate", "policy_actions", "sweep", "t_interval", "markdown_table", "write_csv",
+           "pareto_plot"]
 
 AP_THRESHOLDS = {0: (0.5, 0.7), 1: (0.1,)}
 
@@ -67,7 +68,7 @@ def _act(policy, observation, space):
     return policy.act(observation) if hasattr(policy, "act") else policy(observation, space)
 
 
-def _actions(policy, env: CoopPerceptionEnv, observations: dict) -> dict:
+def policy_actions(policy, env: CoopPerceptionEnv, observations: dict) -> dict:
     """Every live agent's action: from ``act_all(env, observations)`` where the policy has it, else agent by agent."""
     if hasattr(policy, "act_all"):
         return policy.act_all(env, observations)
@@ -95,7 +96,7 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
         per_episode = APEvaluator(iou_thresholds={0: (0.7,)})
         start = len(reward)
         while env.agents:
-            observations, rewards, _, _, infos = env.step(_actions(policy, env, observations))
+            observations, rewards, _, _, infos = env.step(policy_actions(policy, env, observations))
             for agent, info in infos.items():
                 d, gt = info["detections"], info["ground_truth"]
                 for scored in (evaluator, per_episode):

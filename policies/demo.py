@@ -11,9 +11,9 @@ from tqdm import tqdm
 
 from coopenv.baselines import make_policy
 from coopenv.coop_perception import CoopPerceptionEnv
-from coopenv.video import episode_frames, write_video
 from policies.compare import Evaluation, markdown_table, pareto_plot, sweep, write_csv
 from policies.pretrained import DEFAULT_POLICY, load_pretrained_policy
+from policies.video import episode_frames, write_video
 
 __all__ = ["BASELINES", "BUDGETS", "run_demo"]
 

@@ -19,7 +19,7 @@ LAYERS = [
     # the environment
     {"coop_perception"},
     # views of it and tools on top
-    {"", "gym_env", "clairvoyant", "export", "coop_synth", "cli", "video"},
+    {"", "gym_env", "clairvoyant", "export", "coop_synth", "cli"},
 ]
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from perception.utils.io import atomic_write
+from policies.compare import policy_actions
 
 __all__ = ["VIDEO_SUFFIXES", "episode_frames", "write_video"]
 
@@ -29,13 +30,7 @@ def episode_frames(env, policy, seed: int) -> list[np.ndarray]:
     observations, _ = env.reset(seed=seed)
     frames = []
     while env.agents:
-        if hasattr(policy, "act_all"):
-            actions = policy.act_all(env, observations)
-        elif hasattr(policy, "act"):
-            actions = {a: policy.act(observations[a]) for a in env.agents}
-        else:
-            actions = {a: policy(observations[a], env.action_space(a)) for a in env.agents}
-        observations, *_ = env.step(actions)
+        observations, *_ = env.step(policy_actions(policy, env, observations))
         frames.append(env.render())
     return frames
 

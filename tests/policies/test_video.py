@@ -1,11 +1,11 @@
-"""Episodes as video (coopenv.video)."""
+"""Episodes as video (policies.video)."""
 
 import numpy as np
 import pytest
 
 import coopenv
 from coopenv.lidar import LidarSimulator
-from coopenv.video import episode_frames, write_video
+from policies.video import episode_frames, write_video
 
 
 def test_a_gif_holds_every_frame_in_order(tmp_path):
