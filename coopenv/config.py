@@ -122,18 +122,23 @@ class DetectorChoice:
 class AgentConfig:
     """What an agent sees and does: ``partners`` slots (None: every other CAV), ``action_mode`` "levels"
     (nothing / boxes / sparse / full per slot) or "whom" (full map or nothing), ``observation`` "flat" or
-    "dict" (adds a ``bev_size`` raster, at most :data:`MAX_BEV_SIZE` cells a side)."""
+    "dict" (adds a ``bev_size`` raster, at most :data:`MAX_BEV_SIZE` cells a side), ``infos`` "flat" (the same
+    keys on reset and every step, numbers and arrays per partner slot: :mod:`coopenv.infos`) or "rich" (dicts by
+    partner id, with the detections and ground truth)."""
 
     partners: int | None = None
     action_mode: str = "levels"
     observation: str = "flat"
     bev_size: int = 32
+    infos: str = "flat"
 
     def __post_init__(self):
         if self.action_mode not in ("levels", "whom"):
             raise ValueError(f"action_mode must be 'levels' or 'whom', got {self.action_mode!r}")
         if self.observation not in ("flat", "dict"):
             raise ValueError(f"observation must be 'flat' or 'dict', got {self.observation!r}")
+        if self.infos not in ("flat", "rich"):
+            raise ValueError(f"infos must be 'flat' or 'rich', got {self.infos!r}")
         if integer(self.bev_size, "bev_size", 1) > MAX_BEV_SIZE:
             raise ValueError(f"bev_size must be an integer from 1 to {MAX_BEV_SIZE}, got {self.bev_size!r}")
         object.__setattr__(self, "bev_size", int(self.bev_size))

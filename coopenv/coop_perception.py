@@ -39,6 +39,7 @@ from coopenv.channel import Channel, Requests, Served
 from coopenv.comm import NOTHING
 from coopenv.config import KEYWORDS, RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
+from coopenv.infos import StepRecord, flat_infos, reset_infos, rich_infos
 from coopenv.observation import (
     AGE_CAP,
     FrameView,
@@ -171,6 +172,8 @@ class CoopPerceptionEnv(ParallelEnv):
         self.agents: list[str] = []
         self._renderer = None
         self._last: dict = {}
+        self._record: StepRecord | None = None
+        self._term_names = list(self.reward.terms(Outcome(np.zeros(1), np.zeros(1), np.zeros(1), 1, np.zeros(1))))
 
     # The settings other code reads, by their keyword names.
     budget = property(lambda self: self.config.channel.budget, doc="Bytes per frame (per receiver, or shared).")
@@ -225,7 +228,9 @@ class CoopPerceptionEnv(ParallelEnv):
         self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
         self._last = {}
         observations = {agent: self._observe(view, agent) for agent in self.agents}
-        infos = {agent: {"frame": 0} for agent in self.agents}
+        self._record = None
+        infos = {agent: {"frame": 0} for agent in self.agents} if self.config.agents.infos == "rich" else \
+            reset_infos(view, self.agents, self.possible_agents, self.budget, self._term_names)
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -236,7 +241,8 @@ class CoopPerceptionEnv(ParallelEnv):
             raise RuntimeError("the episode is over (no live agents); call reset()")
         view = self._now()
         s = self._serve(view, actions)  # stages 1-5: requests, channel, fusion, quality, reward
-        infos = self._infos(view, s.requests, s.served, s.fused.detections, s.quality, s.terms)
+        self._record = StepRecord(self._t, view, s.requests, s.served, s.fused.detections, s.quality, s.terms)
+        infos = self._infos(self._record)
         self._remember(view, s.served, s.fused.detections, s.rewards)
         return self._advance(view, s.rewards, infos)
 
@@ -359,44 +365,18 @@ class CoopPerceptionEnv(ParallelEnv):
         return Outcome(quality, view.ego_quality[live], served.allocation.bytes[live], self.budget,
                        served.allocation.dropped[live])
 
-    def _infos(self, view: FrameView, requests: Requests, served: Served, detections: list[Detections],
-               quality: np.ndarray, terms: dict[str, np.ndarray]) -> dict[str, dict]:
-        """Infos: per live agent what it asked, was served and paid, its detections, ground truth, quality and
-        reward terms."""
-        allocation = served.allocation
-        errors = served.draws.pose_errors.tolist()
-        names, ids, budget = self._level_names, view.ids, self.budget
-        taken, costs = allocation.bytes.tolist(), view.costs.tolist()
-        quality, ego_quality, handshake = quality.tolist(), view.ego_quality.tolist(), view.handshake_in.tolist()
-        terms = {name: np.asarray(term, dtype=np.float64).tolist() for name, term in terms.items()}
-        infos = {}
-        for j, agent in enumerate(self.agents):
-            i = view.index[agent]
-            got = served.transmitted[i]
-            slots = view.slots[i].tolist()
-            requested = {ids[k]: names[level] for k, level in zip(slots, requests.per_slot[agent].tolist(), strict=True)
-                         if level != NOTHING and k >= 0}
-            served_names = {ids[k]: names[level] for k, level in got.items()}
-            lost = served.lost[i]
-            gt_boxes, gt_labels = view.ground_truth[i]
-            detections_j = detections[j]
-            infos[agent] = {
-                "frame": self._t, "quality": quality[j], "quality_ego": ego_quality[i],
-                "bytes": taken[i], "budget": budget, "requested": requested,
-                "served": served_names,
-                "link_bytes": {ids[k]: costs[k][level] for k, level in got.items()},
-                "handshake_bytes": handshake[i], "dropped": sorted(set(requested) - set(served_names)),
-                "lost": sorted(ids[k] for k in lost),
-                "latency_ms": {ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in lost},
-                "age_ms": {ids[k]: (0.0 if served.deliveries is None else served.deliveries[i][k].age_ms)
-                           for k in served.arrived(i)},
-                "pose_errors": {ids[k]: tuple(errors[k]) for k in slots if k >= 0},
-                "detections": {"boxes": detections_j.boxes, "scores": detections_j.scores,
-                               "labels": detections_j.labels},
-                "ground_truth": {"boxes": gt_boxes, "labels": gt_labels},
-                "reward_terms": {name: term[j] for name, term in terms.items()},
-            }
-        return infos
+    def _infos(self, record: StepRecord) -> dict[str, dict]:
+        """Infos of one step, flat or rich as ``infos`` says (:mod:`coopenv.infos`)."""
+        if self.config.agents.infos == "rich":
+            return rich_infos(record, self.agents, self._level_names, self.budget)
+        return flat_infos(record, self.agents, self.possible_agents, self.budget)
+
+    def details(self) -> dict[str, dict]:
+        """The last step's rich infos (dicts by partner id, detections and ground truth), whatever ``infos``
+        says; empty before the first step of an episode."""
+        if self._record is None:
+            return {}
+        return rich_infos(self._record, list(self._record.requests.per_slot), self._level_names, self.budget)
 
     def _remember(self, view: FrameView, served: Served, detections: list[Detections], rewards) -> None:
         """Memory: the age of each slot's last data (observed next frame) and what the render shows (what each

@@ -96,8 +96,8 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
         per_episode = APEvaluator(iou_thresholds={0: (0.7,)})
         start = len(reward)
         while env.agents:
-            observations, rewards, _, _, infos = env.step(policy_actions(policy, env, observations))
-            for agent, info in infos.items():
+            observations, rewards, _, _, _ = env.step(policy_actions(policy, env, observations))
+            for agent, info in env.details().items():  # the rich infos, whatever the env returns
                 d, gt = info["detections"], info["ground_truth"]
                 for scored in (evaluator, per_episode):
                     scored.add(d["boxes"], d["scores"], gt["boxes"], d["labels"], gt["labels"])

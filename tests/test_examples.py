@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,3 +37,10 @@ def test_train_ppo_runs(tmp_path):
 def test_ap_vs_bandwidth_runs(tmp_path):
     out = run("ap_vs_bandwidth.py", "--episodes", "1", "--frames", "5", "--out", str(tmp_path)).stdout
     assert "| knapsack | dsrc-27 |" in out and (tmp_path / "pareto.png").exists()
+
+
+def test_train_mappo_torchrl_runs(tmp_path):
+    pytest.importorskip("torchrl")
+    out = run("train_mappo_torchrl.py", "--total-frames", "64", "--frames-per-batch", "32", "--episodes", "1",
+              "--frames", "8", "--out", str(tmp_path)).stdout
+    assert "frames     64: mean reward" in out and "| mappo |" in out and (tmp_path / "actor.pt").exists()

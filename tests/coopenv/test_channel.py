@@ -13,7 +13,7 @@ from coopenv.conditions import PRESETS, Conditions
 from coopenv.config import KEYWORDS, EnvConfig
 from coopenv.lidar import LidarSimulator
 
-FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 4}
+FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 4, "infos": "rich"}
 ASK_ALL = np.array([1, 1, 1])
 
 

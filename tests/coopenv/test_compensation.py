@@ -84,7 +84,7 @@ def _centre_error(**settings) -> float:
     """Mean distance from each ground-truth vehicle to the nearest detection within 3 m, over the receivers of
     an oracle episode in which everyone asks everyone for its full map."""
     env = coopenv.parallel_env(detector="oracle", budget=10_000_000, max_cycles=8, lidar=LidarSimulator(16, 512),
-                               **settings)
+                               infos="rich", **settings)
     env.reset(seed=2)
     errors = []
     while env.agents:

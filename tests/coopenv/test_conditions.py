@@ -11,7 +11,7 @@ from perception.datasets.scene import CAV, Frame, Objects
 from perception.models.structures import Request
 from perception.utils.geometry import pose_matrix
 
-FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 6}
+FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 6, "infos": "rich"}
 
 
 def test_pose_noise_statistics_per_sender_and_frame():
@@ -203,7 +203,7 @@ def test_the_learned_backend_fuses_deliveries_as_the_frame_would():
     from coopenv.backends import make_backend
 
     backend = make_backend("lite-sada")
-    env = coopenv.parallel_env(detector=backend, max_cycles=3, conditions="ideal", budget="dsrc-27")
+    env = coopenv.parallel_env(detector=backend, max_cycles=3, infos="rich", conditions="ideal", budget="dsrc-27")
     env.reset(seed=4)
     view = env._now()
     pose = lambda k: view.frame.cavs[view.ids[k]].pose  # noqa: E731
@@ -214,7 +214,7 @@ def test_the_learned_backend_fuses_deliveries_as_the_frame_would():
     assert len(direct[0]) >= 2
     np.testing.assert_allclose(direct[0].boxes, delivered[0].boxes, atol=1e-4)
     np.testing.assert_allclose(direct[0].scores, delivered[0].scores, atol=1e-5)
-    noisy = coopenv.parallel_env(detector=backend, max_cycles=3, budget="dsrc-27")
+    noisy = coopenv.parallel_env(detector=backend, max_cycles=3, infos="rich", budget="dsrc-27")
     noisy.reset(seed=4)
     _, rewards, _, _, _ = noisy.step({a: np.array([5, 4, 1]) for a in noisy.agents})
     assert all(np.isfinite(list(rewards.values())))
@@ -374,8 +374,8 @@ def test_a_moving_car_only_a_partner_sees_is_placed_where_it_was_or_moved_to_now
     (200 ms): to where the car is now, once the partner's track has a velocity (from its second frame)."""
     backend = OracleBackend(false_alarms=0.0, min_points=(5, 3), position_noise=0.0, yaw_noise=0.0, size_noise=0.0)
     lag = Conditions("lag", latency=Latency((150.0, 150.0), 0.0))
-    env = coopenv.parallel_env(detector=backend, conditions=lag, budget="dsrc-27", box_compensation=compensated,
-                               **moving_scene)
+    env = coopenv.parallel_env(detector=backend, conditions=lag, infos="rich", budget="dsrc-27",
+                               box_compensation=compensated, **moving_scene)
     env.reset(seed=0)
     assert env.levels.kind(1) == "boxes" and env.partners == 1
     places = []

@@ -83,7 +83,7 @@ def test_the_render_shows_every_vehicle_and_the_links_served():
         assert pixels_of(start, VEHICLE_COLOURS[k]) > 0, f"no pixel of vehicle {k}'s colour"
     assert not any(pixels_of(start, colour) for colour in LINK_COLOURS.values())  # nothing served yet
     _, _, _, _, infos = env.step({a: np.ones(env.partners, dtype=np.int64) for a in env.agents})  # boxes
-    assert all(set(i["served"].values()) == {"boxes"} for i in infos.values())
+    assert all((i["served"][i["partner"] >= 0] == 1).all() for i in infos.values())
     boxes = env.render()
     assert pixels_of(boxes, LINK_COLOURS["boxes"]) > 0 and not pixels_of(boxes, LINK_COLOURS["sparse"])
     env.step({a: np.full(env.partners, 2) for a in env.agents})  # the smallest sparse maps
@@ -132,7 +132,7 @@ def rollout(env, seed, steps, policy_seed=0):
         actions = {a: rng.integers(0, 4, env.partners) for a in env.agents}
         observations, rewards, terminations, truncations, infos = env.step(actions)
         record.append(({a: o.copy() for a, o in observations.items()}, rewards,
-                       {a: (i["bytes"], i["served"], i["quality"]) for a, i in infos.items()}))
+                       {a: (i["bytes"], i["served"].tolist(), i["quality"]) for a, i in infos.items()}))
     return record
 
 
@@ -170,9 +170,9 @@ def test_budget_serves_cheapest_first_and_penalises_drops():
     _, rewards, _, _, infos = env.step(actions)
     for agent, info in infos.items():
         assert info["bytes"] <= 30_000
-        assert "full" not in info["served"].values()
-        assert len(info["dropped"]) >= 1
-        expected = info["quality"] - info["quality_ego"] - info["bytes"] / 30_000 - 0.1 * len(info["dropped"])
+        assert env.levels.full not in info["served"]
+        assert info["dropped"].sum() >= 1
+        expected = info["quality"] - info["quality_ego"] - info["bytes"] / 30_000 - 0.1 * info["dropped"].sum()
         assert rewards[agent] == pytest.approx(expected)
 
 
@@ -181,7 +181,7 @@ def test_shared_channel_caps_the_total():
     env.reset(seed=1)
     _, _, _, _, infos = env.step({a: np.array([4, 4, 4]) for a in env.agents})
     assert sum(i["bytes"] for i in infos.values()) <= 50_000
-    served = sum(len(i["served"]) for i in infos.values())
+    served = sum(int((i["served"] > 0).sum()) for i in infos.values())
     assert 0 < served < 12
 
 
@@ -201,13 +201,38 @@ def test_more_data_finds_more():
     assert totals[5] >= totals[4] >= totals[3] >= totals[2] >= 0.0 and totals[5] > 0.0
 
 
-def test_infos_carry_detections_and_ground_truth():
-    env = coopenv.parallel_env(**FAST)
-    env.reset(seed=0)
-    _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
-    info = infos["cav0"]
-    assert info["detections"]["boxes"].shape[1] == 7 and info["ground_truth"]["boxes"].shape[1] == 7
-    assert set(info) >= {"quality", "quality_ego", "bytes", "budget", "requested", "served", "dropped", "frame"}
+def test_infos_have_the_same_fixed_shape_keys_on_reset_and_every_step():
+    """What a MARL library builds tensor specs from: reset's keys, each a number or an array per partner slot."""
+    env = coopenv.parallel_env(**FAST, budget=30_000)
+    _, reset_infos = env.reset(seed=0)
+    assert env.details() == {}
+
+    def shapes(infos):
+        return {a: {k: np.shape(v) for k, v in i.items()} for a, i in infos.items()}
+
+    expected = shapes(reset_infos)
+    assert expected["cav0"]["served"] == (env.partners,) and expected["cav0"]["pose_error"] == (env.partners, 3)
+    assert all(np.isscalar(v) or isinstance(v, np.ndarray) for i in reset_infos.values() for v in i.values())
+    for _ in range(3):
+        _, _, _, _, infos = env.step({a: np.array([5, 4, 1]) for a in env.agents})
+        assert shapes(infos) == expected
+    details = env.details()
+    for agent, info in infos.items():
+        rich = details[agent]
+        assert rich["detections"]["boxes"].shape == (info["detections"], 7)
+        assert rich["ground_truth"]["boxes"].shape[1] == 7
+        names = [env.possible_agents[k] for k in info["partner"] if k >= 0]
+        assert {names[s]: env.levels.names[v] for s, v in enumerate(info["served"][:len(names)]) if v} \
+            == rich["served"]
+        assert sorted(names[s] for s in np.flatnonzero(info["dropped"])) == rich["dropped"]
+        assert info["bytes"] == rich["bytes"] and info["quality"] == rich["quality"]
+    rich_env = coopenv.parallel_env(**FAST, budget=30_000, infos="rich")
+    rich_env.reset(seed=0)
+    for _ in range(3):
+        _, _, _, _, rich_infos = rich_env.step({a: np.array([5, 4, 1]) for a in rich_env.agents})
+    assert same(rich_infos, details)
+    with pytest.raises(ValueError, match="infos must be 'flat' or 'rich'"):
+        coopenv.parallel_env(**FAST, infos="dicts")
 
 
 def test_the_bev_raster_shows_own_detections_and_the_partners():
@@ -248,8 +273,8 @@ def test_whom_mode_asks_the_chosen_partner_for_its_full_map():
     asked = 0
     for agent, info in infos.items():
         nearest = slot_features(observations[agent])[0, SLOT.index("valid")] == 1
-        assert list(info["requested"].values()) == (["full"] if nearest else [])
-        assert info["served"] == info["requested"]
+        assert info["requested"].tolist() == ([env.levels.full, 0, 0] if nearest else [0, 0, 0])
+        np.testing.assert_array_equal(info["served"], info["requested"])
         asked += nearest
     assert asked >= 2
 
@@ -366,12 +391,15 @@ def test_infos_carry_the_reward_terms_and_a_custom_reward_replaces_the_default()
     env.reset(seed=3)
     _, rewards, _, _, infos = env.step({a: np.full(env.partners, 5) for a in env.agents})
     for agent, info in infos.items():
-        assert set(info["reward_terms"]) == {"gain", "bytes", "dropped"}
-        assert sum(info["reward_terms"].values()) == pytest.approx(rewards[agent])
+        terms = {key: value for key, value in info.items() if key.startswith("reward_")}
+        assert set(terms) == {"reward_gain", "reward_bytes", "reward_dropped"}
+        assert sum(terms.values()) == pytest.approx(rewards[agent])
     custom = coopenv.parallel_env(**FAST, reward=Flat())
     custom.reset(seed=3)
     _, rewards, _, _, infos = custom.step({a: np.full(custom.partners, 5) for a in custom.agents})
-    assert set(rewards.values()) == {1.0} and all(i["reward_terms"] == {"flat": 1.0} for i in infos.values())
+    assert set(rewards.values()) == {1.0} and all(i["reward_flat"] == 1.0 for i in infos.values())
+    _, infos = custom.reset(seed=3)
+    assert all(i["reward_flat"] == 0.0 and "reward_gain" not in i for i in infos.values())
     with pytest.raises(ValueError, match="reward"):
         coopenv.parallel_env(**FAST, reward=lambda outcome: 0)
 
@@ -382,7 +410,7 @@ def test_the_gymnasium_view_takes_any_baseline_as_the_others_policy():
     env = gymnasium.make("coopenv/CoopPerception-v0", others="knapsack", action_mode="whom", **FAST)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.int8))
-    assert info["requested"] == {}
+    assert not info["requested"].any()
     with pytest.raises(ValueError, match="others must be one of"):
         gymnasium.make("coopenv/CoopPerception-v0", others="nearest", **FAST)
 

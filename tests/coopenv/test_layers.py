@@ -15,7 +15,7 @@ LAYERS = [
      "sources.layouts", "sources.pedestrians", "sources.drivers", "sources.frame_assembly", "backends",
      "observation"},
     # the step's stages and the settings
-    {"channel", "config", "baselines", "render"},
+    {"channel", "config", "baselines", "render", "infos"},
     # the environment
     {"coop_perception"},
     # views of it and tools on top

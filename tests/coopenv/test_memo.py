@@ -14,7 +14,7 @@ from coopenv.quality import qualities, step_qualities
 from perception.models.head import Detections
 from tests.coopenv.test_env import tiny_detector
 
-SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 10}
+SCENE = {"lidar": LidarSimulator(8, 256), "max_cycles": 10, "infos": "rich"}  # rich: detections compared
 
 
 def sensitive_detector():

@@ -52,7 +52,8 @@ def test_the_default_and_a_subclassed_reward_still_pass_the_check():
         env.reset(seed=0)
         _, rewards, _, _, infos = env.step({a: np.full(env.partners, 5) for a in env.agents})
         assert all(np.isfinite(list(rewards.values())))
-        assert all(sum(i["reward_terms"].values()) == pytest.approx(rewards[a]) for a, i in infos.items())
+        assert all(sum(v for k, v in i.items() if k.startswith("reward_")) == pytest.approx(rewards[a])
+                   for a, i in infos.items())
 
 
 def test_the_bev_raster_is_bounded():

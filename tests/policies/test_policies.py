@@ -9,7 +9,7 @@ from coopenv.lidar import LidarSimulator
 from policies.compare import evaluate, markdown_table, pareto_front, pareto_plot, sweep, write_csv
 from policies.sb3 import PaddedAgents, SB3Policy, make_vec_env, train
 
-FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 15}
+FAST = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 15, "infos": "rich"}
 
 
 @pytest.mark.parametrize("mode", ["levels", "whom"])
