@@ -10,7 +10,7 @@ config key of the same role), computed from a step's :class:`Outcome`:
 Quality is each receiver's detection quality (:mod:`coopenv.quality`). With ``team`` every agent gets the mean.
 
 A new term is one entry in :meth:`Reward.terms` (and its weight in the constructor); the environment puts
-every term in ``infos[agent]["reward_terms"]``.
+every term in ``infos[agent]["reward_<term>"]`` (and ``env.details()[agent]["reward_terms"]``).
 """
 
 from __future__ import annotations
