@@ -27,6 +27,7 @@ from coopenv.baselines import make_policy
 from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
 from coopenv.config import LATE_MERGES, MAP_COMPENSATIONS
+from perception.evaluation.conventions import CONVENTIONS
 
 __all__ = ["main"]
 
@@ -85,6 +86,9 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--episodes", type=int, default=3)
     evaluate.add_argument("--frames", type=int, default=60)
     evaluate.add_argument("--seed", type=int, default=1000)
+    evaluate.add_argument("--conventions", default="coopenv", choices=CONVENTIONS,
+                          help="how AP is scored: coopenv (default: every agent on what any CAV sees) or opencood "
+                               "(OpenCOOD's: one ego a frame, its ground truth and range, frame-order AP)")
     evaluate.add_argument("--csv", default=None, help="also write the table as CSV here")
     evaluate.add_argument("--plot", default=None, help="also write a Pareto plot (PNG) here")
 
@@ -221,7 +225,8 @@ def _run_evaluate(args) -> int:
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
     try:
         results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
-                        max_cycles=args.frames, conditions=args.conditions, **_late_data_config(args), **scene)
+                        max_cycles=args.frames, conditions=args.conditions, conventions=args.conventions,
+                        **_late_data_config(args), **scene)
     except PolicyMismatchError as error:
         raise SystemExit(f"coopenv evaluate: --policy: {error}") from None
     print(markdown_table(results))

@@ -27,6 +27,16 @@ from coopenv.backends import make_backend
 from coopenv.comm import FRAME_RATE
 from coopenv.coop_perception import CoopPerceptionEnv
 from coopenv.episode_cache import EpisodeCache
+from perception.datasets.samples import SceneLayout, fixed_group
+from perception.datasets.scene import Frame
+from perception.evaluation.conventions import (
+    ap_sort,
+    cav_names,
+    check_conventions,
+    evaluation_ground_truth,
+    kept_detections,
+    opencood_order,
+)
 from perception.evaluation.metrics import APEvaluator
 from perception.utils.io import atomic_write
 
@@ -75,32 +85,58 @@ def policy_actions(policy, env: CoopPerceptionEnv, observations: dict) -> dict:
     return {a: _act(policy, observations[a], env.action_space(a)) for a in env.agents}
 
 
+def _scene(env: CoopPerceptionEnv) -> Frame:
+    """The frame the environment's next step scores (read before the step)."""
+    return env._now().frame
+
+
+def _scored(agent: str, info: dict, scene: Frame | None, env: CoopPerceptionEnv) -> list[tuple[dict, dict]]:
+    """The (detections, ground truth) pairs one agent's rich info adds to AP. coopenv's conventions (``scene`` None):
+    the info's own. OpenCOOD's: only the frame's OpenCOOD ego scores, on the ground truth its partner slots' CAVs
+    list, with its detections cropped (:mod:`perception.evaluation.conventions`)."""
+    if scene is None:
+        return [(info["detections"], info["ground_truth"])]
+    ego = opencood_order(cav_names(scene))[0]
+    if list(scene.cavs)[ego] != agent:
+        return []
+    layout = SceneLayout.from_frame(scene)
+    group = fixed_group(layout, 1 + env.partners, env.config.scene.communication_range, ego)
+    boxes, labels, _ = evaluation_ground_truth(layout, group, None, "opencood")
+    detections = info["detections"]
+    keep = kept_detections(detections["boxes"], None, "opencood")
+    return [({key: np.asarray(value)[keep] for key, value in detections.items()}, {"boxes": boxes, "labels": labels})]
+
+
 def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, budget: str | int = "cv2x-7.2",
-             env: CoopPerceptionEnv | None = None, **env_config) -> Evaluation:
+             env: CoopPerceptionEnv | None = None, conventions: str = "coopenv", **env_config) -> Evaluation:
     """Run ``policy`` (``act(observation)``, ``(observation, action_space) -> action`` or ``act_all(env,
     observations) -> actions``) for every agent of ``episodes`` episodes with seeds ``seed``, ``seed + 1``, ... in
     ``env`` (or one built from ``env_config`` and ``budget``; pre-rolled for an ``act_all`` policy, so that the
-    fusion memo serves what it previews again)."""
+    fusion memo serves what it previews again). ``conventions="opencood"`` scores AP as OpenCOOD does: one receiver
+    a frame (OpenCOOD's ego), its ground truth rebuilt by OpenCOOD's rules, frame-order AP; the other measures
+    are the same."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    sort = ap_sort(check_conventions(conventions))
     if env is None:
         config = {"cache": 1, **env_config} if hasattr(policy, "act_all") else env_config
         env = CoopPerceptionEnv(budget=budget, **config)
     if hasattr(policy, "check_env"):  # a policy file for other levels or partner slots: refused before it acts
         policy.check_env(env)
-    evaluator = APEvaluator(iou_thresholds=AP_THRESHOLDS)
+    evaluator = APEvaluator(iou_thresholds=AP_THRESHOLDS, sort=sort)
     frames = requests = dropped = 0
     taken, link, reward, gain, episode_rewards, episode_aps = [], [], [], [], [], []
     for episode in range(episodes):
         observations, _ = env.reset(seed=seed + episode)
-        per_episode = APEvaluator(iou_thresholds={0: (0.7,)})
+        per_episode = APEvaluator(iou_thresholds={0: (0.7,)}, sort=sort)
         start = len(reward)
         while env.agents:
+            scene = None if conventions == "coopenv" else _scene(env)
             observations, rewards, _, _, _ = env.step(policy_actions(policy, env, observations))
             for agent, info in env.details().items():  # the rich infos, whatever the env returns
-                d, gt = info["detections"], info["ground_truth"]
-                for scored in (evaluator, per_episode):
-                    scored.add(d["boxes"], d["scores"], gt["boxes"], d["labels"], gt["labels"])
+                for d, gt in _scored(agent, info, scene, env):
+                    for scored in (evaluator, per_episode):
+                        scored.add(d["boxes"], d["scores"], gt["boxes"], d["labels"], gt["labels"])
                 frames += 1
                 taken.append(info["bytes"])
                 link += list(info["link_bytes"].values())
@@ -142,16 +178,18 @@ def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float
 
 def sweep(policies: Mapping[str, object], budgets: Sequence[str | int] = ("dsrc-3.6", "cv2x-7.2", "dsrc-27"),
           episodes: int = 5, seed: int = 0, detector="oracle", progress: Callable | None = None,
-          **env_config) -> list[Evaluation]:
+          conventions: str = "coopenv", **env_config) -> list[Evaluation]:
     """Every policy at every budget on the same episodes. The episodes are rolled once (traffic, LiDAR,
-    detector work) and shared by all runs; ``progress(done, total)`` is called after each run."""
+    detector work) and shared by all runs; ``progress(done, total)`` is called after each run; AP under
+    ``conventions`` (:func:`evaluate`)."""
+    check_conventions(conventions)
     backend = make_backend(detector)
     cache = EpisodeCache(episodes)
     results, total = [], len(policies) * len(budgets)
     for budget in budgets:
         env = CoopPerceptionEnv(detector=backend, cache=cache, budget=budget, **env_config)
         for name, policy in policies.items():
-            results.append(evaluate(policy, name, episodes, seed, budget, env=env))
+            results.append(evaluate(policy, name, episodes, seed, budget, env=env, conventions=conventions))
             if progress is not None:
                 progress(len(results), total)
     return results

@@ -10,7 +10,11 @@ Every frame is scored for one receiver, the frame's first CAV (the ego), with th
 group (the OPV2V convention), the same for every model and every number of CAVs. With ``k`` CAVs the ego
 fuses its ``k - 1`` nearest partners (all of them in a frame whose group is smaller); ``k = 1`` is the ego
 alone. Detections are cropped to the ego's range (the shipped detectors report only those already). AP ranks
-detections globally by score (VOC; ``perception.evaluation.metrics``'s ``sort="global"``).
+detections globally by score (VOC; ``perception.evaluation.metrics``'s ``sort="global"``). That is
+``conventions="coopenv"``; ``conventions="opencood"`` (``--conventions opencood``) scores as OpenCOOD's evaluation
+does instead: its ego and group, its ground truth (the ego's own box kept when a partner sees it, all corners
+inside its fixed 280 x 80 m range), its crop of the detections and frame-order AP
+(:mod:`perception.evaluation.conventions` lists the differences).
 
 Besides AP, the recall of the whole group's detections on two subsets of the ground truth: the
 objects the ego has no LiDAR point on but some other member of the group has (``partner_only``: what only
@@ -47,13 +51,20 @@ from perception.datasets.common import EpisodeSequence
 from perception.datasets.latency import delay_pair, delayed_frame
 from perception.datasets.samples import (
     SceneLayout,
-    crop_to_range,
-    fixed_group,
     group_ground_truth,
     open_frames,
     perturb_poses,
 )
 from perception.datasets.scene import Frame
+from perception.evaluation.conventions import (
+    CONVENTIONS,
+    ap_sort,
+    cav_names,
+    check_conventions,
+    evaluation_ground_truth,
+    evaluation_group,
+    kept_detections,
+)
 from perception.evaluation.metrics import APEvaluator, matched_ground_truth
 from perception.models.detector import CooperativeDetector
 from perception.models.pretrained import pretrained_names
@@ -105,25 +116,35 @@ class _SubsetRecall:
                 for name in CLASS_NAMES.values()}
 
 
-def _cropped(detections, config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Boxes, scores and labels of the detections whose centre lies inside the preset's x, y range."""
-    inside = config.in_range(detections.boxes)
+def _extent(config) -> tuple[float, float, float, float]:
+    """The preset's x, y range as (x_min, y_min, x_max, y_max)."""
+    x0, y0, _, x1, y1, _ = config.point_range
+    return x0, y0, x1, y1
+
+
+def _cropped(detections, config, conventions: str = "coopenv") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes, scores and labels of the detections the conventions score (coopenv: centre inside the preset's x, y
+    range; :func:`perception.evaluation.conventions.kept_detections`)."""
+    inside = kept_detections(detections.boxes, _extent(config), conventions)
     return detections.boxes[inside], detections.scores[inside], detections.labels[inside]
 
 
 def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: int | None = None,
              by_cavs: bool = True, max_frames: int | None = None, stride: int = 1, progress: bool = True,
              pose_noise: Sequence[float] = (0.0, 0.0), seed: int = 0,
-             delay_ms: Sequence[float] = (0.0, 0.0)) -> dict:
+             delay_ms: Sequence[float] = (0.0, 0.0), conventions: str = "coopenv") -> dict:
     """AP of ``detector`` over ``frames`` (every ``stride``-th of the first ``max_frames``), overall (the whole
     fixed group) and, with ``by_cavs``, for 1 to ``max_cav`` cooperating CAVs; the median time of one frame
     (every member encoded with its own detections, then the ego's fused detection) in ms; with the partners'
     poses off by ``pose_noise`` (metres, degrees) drawn from ``(seed, frame index)``; with ``delay_ms = (low,
     high)``, each partner's cloud and pose those of the earlier frame a message of a latency uniform in that
     range carries (:func:`perception.datasets.latency.delayed_frame`; drawn from ``(seed, frame index, 2)``; the
-    ground truth stays the ego's current one). Returns a JSON-able dict."""
+    ground truth stays the ego's current one). ``conventions`` (:data:`perception.evaluation.conventions.CONVENTIONS`)
+    picks the ego, its group, the ground truth, the detections scored and the AP order: ``"coopenv"`` (this
+    module's description) or ``"opencood"`` (OpenCOOD's evaluation). Returns a JSON-able dict."""
     from tqdm import tqdm
 
+    check_conventions(conventions)
     config = detector.config
     max_cav = config.max_cav if max_cav is None else int(max_cav)
     if not 1 <= max_cav <= config.max_cav:
@@ -136,8 +157,9 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     delay_ms = delay_pair(delay_ms)
     indices = range(0, len(frames) if max_frames is None else min(len(frames), int(max_frames)), stride)
     kind = detector.default_request
-    overall = APEvaluator(IOU_THRESHOLDS)
-    per_k = {k: APEvaluator(IOU_THRESHOLDS) for k in range(1, max_cav + 1)} if by_cavs else {}
+    sort = ap_sort(conventions)
+    overall = APEvaluator(IOU_THRESHOLDS, sort=sort)
+    per_k = {k: APEvaluator(IOU_THRESHOLDS, sort=sort) for k in range(1, max_cav + 1)} if by_cavs else {}
     group_sizes, times = [], []
     ground_truth = {name: 0 for name in CLASS_NAMES.values()}
     partner_only, ego_seen = _SubsetRecall(), _SubsetRecall()
@@ -145,8 +167,8 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
     for index in tqdm(indices, desc=f"evaluate {detector.fusion_name}", disable=not progress):
         frame = frames[index]
         layout = SceneLayout.from_frame(frame)
-        group = fixed_group(layout, max_cav, config.communication_range)
-        gt_boxes, gt_labels = crop_to_range(*group_ground_truth(layout, group, "group"), config)
+        group = evaluation_group(layout, cav_names(frame), max_cav, config.communication_range, conventions)
+        gt_boxes, gt_labels, only_partners = evaluation_ground_truth(layout, group, _extent(config), conventions)
         for label, name in CLASS_NAMES.items():
             ground_truth[name] += int(np.sum(gt_labels == label))
         members = group[:1] if kind is None else group
@@ -166,14 +188,13 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
             fewer = [Request(0, {j: kind for j in range(1, k)}) for k in range(1, len(members))] if per_k else []
             detections = detector.detect_batch(encoding, fewer) + [full]
         group_sizes.append(len(group))
-        boxes, scores, labels = _cropped(full, config)
+        boxes, scores, labels = _cropped(full, config, conventions)
         overall.add(boxes, scores, gt_boxes, labels, gt_labels)
         matched = matched_ground_truth(boxes, scores, gt_boxes, labels, gt_labels, RECALL_IOU, RECALL_MIN_SCORE)
-        only_partners = partner_only_mask(layout, group, config)
         partner_only.add(only_partners, matched, gt_labels)
         ego_seen.add(~only_partners, matched, gt_labels)
         for k, evaluator in per_k.items():
-            boxes, scores, labels = _cropped(detections[min(k, len(detections)) - 1], config)
+            boxes, scores, labels = _cropped(detections[min(k, len(detections)) - 1], config, conventions)
             evaluator.add(boxes, scores, gt_boxes, labels, gt_labels)
     sizes = np.array(group_sizes)
     return {
@@ -191,7 +212,8 @@ def evaluate(detector: CooperativeDetector, frames: EpisodeSequence, max_cav: in
         "frames_with_at_least": {str(k): int(np.sum(sizes >= k)) for k in per_k},
         "inference_ms": 1000 * statistics.median(times) if times else None,
         "threads": torch.get_num_threads(),
-        "sort": "global",
+        "conventions": conventions,
+        "sort": sort,
         "partner_only": partner_only.result(),
         "ego_seen": ego_seen.result(),
         "recall_iou": {CLASS_NAMES[k]: v for k, v in RECALL_IOU.items()},
@@ -307,6 +329,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "uniform in LOW..HIGH ms delivers them (with --pose-noise's errors too, if given); "
                              "frames recorded at the environment's 10 Hz give its staleness")
     parser.add_argument("--seed", type=int, default=0, help="seed of the pose errors and latencies (default 0)")
+    parser.add_argument("--conventions", default="coopenv", choices=CONVENTIONS,
+                        help="coopenv (default: this project's) or opencood (OpenCOOD's evaluation, as the OPV2V, "
+                             "V2X-ViT and AdaFusion papers report: its ego, group, ground truth, range and "
+                             "frame-order AP; docs/conventions.md)")
     parser.add_argument("--json", help="write every result to this JSON file")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -329,12 +355,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             for pose_noise, delay_ms in conditions:
                 result = evaluate(detector, frames, max_cav=args.max_cav, by_cavs=not args.no_by_cavs,
                                   max_frames=args.max_frames, stride=args.stride, progress=not args.quiet,
-                                  pose_noise=pose_noise, seed=args.seed, delay_ms=delay_ms)
+                                  pose_noise=pose_noise, seed=args.seed, delay_ms=delay_ms,
+                                  conventions=args.conventions)
                 runs.append({"checkpoint": name, "data": path, **result})
                 if not args.no_by_cavs:
                     print(f"\n{name} on {_split(runs[-1])}: AP (%) by number of CAVs\n\n"
                           f"{format_by_cavs(runs[-1])}")
-    print(f"\nAP (%), frames scored for their first CAV, global sort, {args.threads} thread(s):\n")
+    scored = ("frames scored for their first CAV, global sort" if args.conventions == "coopenv" else
+              "OpenCOOD's conventions (its ego, group and ground truth; frame-order AP)")
+    print(f"\nAP (%), {scored}, {args.threads} thread(s):\n")
     print(format_table(runs))
     if args.json:
         from perception.utils.io import atomic_write
