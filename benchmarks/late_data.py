@@ -5,7 +5,7 @@ Two tables on the same pre-rolled episodes (the learned default detector, inters
 1. Per channel preset: the ego alone, a partner's boxes as OpenCOOD's late fusion merges them (by score, where
    they were captured), compensated (moved by their tracks' velocity x age), merged own-first, aligned onto
    the receiver's detections (pose correction; with the two before, the default), and Where2comm's maps
-   without and with object-motion compensation.
+   without compensation, with object-motion and with feature-flow compensation.
 2. Vehicle AP@0.7 against the data's age (0, 100, 200, 300 ms, V2X-ViT's localisation error), with and without
    compensation.
 
@@ -42,6 +42,7 @@ METHODS = [
     ("boxes, own-first, compensated, aligned (default)", "boxes", True, "own-first", True, "none"),
     ("where2comm maps", "where2comm", True, "own-first", True, "none"),
     ("where2comm maps, object-motion", "where2comm", True, "own-first", True, "object-motion"),
+    ("where2comm maps, feature-flow", "where2comm", True, "own-first", True, "feature-flow"),
 ]
 PRESET_NAMES = ("ideal", "v2x-vit", "v2x-vit-real", "at-least-delay", "harsh")
 AGES_MS = (0, 100, 200, 300)

@@ -23,13 +23,13 @@ from perception.models.config import DetectorConfig, load_preset
 from perception.models.detector import CooperativeDetector
 from perception.models.head import Detections
 from perception.models.merging import BY_SCORE, LateMerge, in_view
-from perception.models.motion import move_object_cells
+from perception.models.motion import extrapolate_features, move_object_cells
 from perception.models.orientation import to_map_frame
 from perception.models.resolve import resolve_detector
 from perception.models.structures import Encoding, Request
-from perception.utils.geometry import relative, transform_boxes
+from perception.utils.geometry import invert_trusted, relative, transform_boxes
 
-__all__ = ["Backend", "Delivery", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR",
+__all__ = ["Backend", "Delivery", "Previous", "OracleBackend", "LearnedBackend", "make_backend", "DEFAULT_DETECTOR",
            "DEFAULT_PRESET"]
 
 # The environment's default detector: the shipped S-AdaFusion with the ego gate on the default world's 89.6 m
@@ -42,13 +42,26 @@ DEFAULT_PRESET = "lite-wide"
 
 
 @dataclass(frozen=True)
+class Previous:
+    """What a map's feature flow is computed from: the sender's ``state`` of the frame before the capture, its
+    index there, ``now_from_before`` (4, 4): the sender's own motion between the two frames (its odometry, exact),
+    and ``interval_ms`` between them."""
+
+    state: object
+    sender: int
+    now_from_before: np.ndarray
+    interval_ms: float
+
+
+@dataclass(frozen=True)
 class Delivery:
     """A partner's message as a receiver gets it under channel conditions: its ``kind`` ("boxes", "sparse",
     "full"), the per-frame ``state`` of the frame it was captured in (older than the receiver's under latency),
     the sender's index in that frame, the pose it reported with it (with its localisation error), for a
     sparse map the fraction of the cells it carries, ``age_ms``: how long before the receiver's frame the
     data were captured, and for boxes sent with their tracks' ``velocities`` (K, 2) (m/s, in the sender's frame
-    of the capture; None: sent without), what lets the receiver move them to its own time (:meth:`moved`)."""
+    of the capture; None: sent without), what lets the receiver move them to its own time (:meth:`moved`);
+    ``previous``: for a map sent with its feature flow, the sender's frame before the capture."""
 
     kind: str
     state: object
@@ -57,6 +70,7 @@ class Delivery:
     fraction: float | None = None
     age_ms: float = 0.0
     velocities: np.ndarray | None = None
+    previous: Previous | None = None
 
     @property
     def movable(self) -> bool:
@@ -85,6 +99,8 @@ class Backend:
     batch_invariant: bool = False
     # Whether it moves a late map's object cells by the velocities sent with it (Delivery.velocities).
     moves_map_objects: bool = False
+    # Whether it extrapolates a late map by the feature flow sent with it (Delivery.previous).
+    extrapolates_maps: bool = False
 
     def prepare(self, frame: Frame, key: int) -> tuple[object, list[Detections]]:
         """Per-frame state and every vehicle's own detections (in its own frame)."""
@@ -154,7 +170,7 @@ class LearnedBackend(Backend):
         self.payload = PayloadSizes(rows * cols, detector.values_per_cell, bytes_per_value)
         self.extent = _extent(detector.config)
         self._decoded: OrderedDict[tuple[int, int], tuple[_Stored, torch.Tensor]] = OrderedDict()
-        self.moves_map_objects = not detector.fuses_stages
+        self.moves_map_objects = self.extrapolates_maps = not detector.fuses_stages
         self._decoded_capacity = decoded_maps
 
     @property
@@ -219,6 +235,10 @@ class LearnedBackend(Backend):
                 rotation = np.eye(2) if frame is None else frame[:2, :2]
                 boxes = to_map_frame(np.asarray(then.ego_detections[k].boxes, np.float64).reshape(-1, 7), frame)
                 batch.motions[v] = (boxes, np.asarray(d.velocities) @ rotation.T * (d.age_ms / 1000.0))
+        for key in order:  # maps sent with their feature flow, extrapolated by the data's age
+            d = messages[key]
+            if d.previous is not None and d.kind != "boxes" and d.age_ms != 0:
+                batch.flows[vehicle[key]] = (d.previous, d.age_ms / d.previous.interval_ms)
         requests = []
         for receiver, row in enumerate(keyed):
             partners, fractions = {}, {}
@@ -263,6 +283,9 @@ class LearnedBackend(Backend):
         for k, (boxes, shifts) in state.motions.items():
             if k in decoded:
                 decoded[k] = move_object_cells(decoded[k], boxes, shifts, self.extent)
+        for k, (previous, steps) in state.flows.items():
+            if k in decoded:
+                decoded[k] = self._extrapolated(decoded[k], state.origin(k), previous, steps)
         # Row k: vehicle k's own map (float32, converted as it is copied in), or the map decoded from it if k is
         # a sender only.
         first = next(iter(decoded.values()))
@@ -280,6 +303,18 @@ class LearnedBackend(Backend):
             for k in receivers & decoded.keys():
                 encoding.received[k] = decoded[k]
         return encoding
+
+    def _extrapolated(self, decoded: torch.Tensor, origin: tuple[_Stored, int], previous: Previous,
+                      steps: float) -> torch.Tensor:
+        """A sender's decoded map (of ``origin``: its frame's state and index) extrapolated ``steps`` frames by its
+        feature flow: its change since the sender's previous frame, decoded alike and moved into the map's frame
+        by the sender's own motion."""
+        then, k = origin
+        now_frame = np.eye(4) if then.map_frames is None else then.map_frames[k]
+        before_frame = np.eye(4) if previous.state.map_frames is None else previous.state.map_frames[previous.sender]
+        now_from_before = now_frame @ previous.now_from_before @ invert_trusted(before_frame)
+        return extrapolate_features(decoded, self._received(previous.state, previous.sender), now_from_before,
+                                    steps, self.extent)
 
     def _received(self, state: _Stored, vehicle: int) -> torch.Tensor:
         """(C, H, W) float32: ``vehicle``'s map of ``state``'s frame as a receiver decodes it, each decoded on
@@ -314,6 +349,9 @@ class _Stored:
     # Per vehicle of a batch whose map arrived late with its boxes' velocities: the boxes in its map frame and
     # each one's displacement since the capture (metres), which move its objects' cells (perception.models.motion).
     motions: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    # Per vehicle of a batch whose map arrived late with its feature flow: the sender's frame before the capture
+    # and the data's age in frames, how far the map is extrapolated (perception.models.motion).
+    flows: dict[int, tuple[Previous, float]] = field(default_factory=dict)
 
     def origin(self, vehicle: int) -> tuple[_Stored, int]:
         """The prepared frame's state ``vehicle`` is of, and its index there."""

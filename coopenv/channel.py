@@ -20,11 +20,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coopenv.backends import Delivery
+from coopenv.backends import Delivery, Previous
 from coopenv.comm import Allocation, Link, MessageLevels, PayloadSizes, allocate
 from coopenv.conditions import Conditions, FrameDraws
 from coopenv.observation import FrameView
 from perception.datasets.latency import delayed_frame
+from perception.utils.geometry import relative
 
 __all__ = ["Requests", "Served", "FrameLinks", "Channel"]
 
@@ -77,12 +78,14 @@ class Channel:
     """The links between the vehicles of one environment: ``link`` (the budget and the rate it stands for),
     per receiver or ``shared`` by all, the request ``levels``, the ``conditions`` and the ``payload`` sizes;
     ``velocities_with``: the message kinds that carry the sender's box velocities (its tracks, kept with each
-    frame's view), so that a receiver can move late data to its own time."""
+    frame's view), so that a receiver can move late data to its own time; ``feature_flow``: maps carry their
+    change since the sender's previous frame (the previous frame's state goes with each map delivery)."""
 
     def __init__(self, link: Link, levels: MessageLevels, conditions: Conditions, payload: PayloadSizes,
-                 shared: bool = False, velocities_with: Sequence[str] = ()):
+                 shared: bool = False, velocities_with: Sequence[str] = (), feature_flow: bool = False):
         self.link = link
         self.velocities_with = frozenset(velocities_with)
+        self.feature_flow = bool(feature_flow)
         self.levels = levels
         self.conditions = conditions
         self.payload = payload
@@ -98,7 +101,7 @@ class Channel:
         self._seed = int(seed)
         self._t = 0
         self._episode = None
-        self._history = deque(maxlen=self.conditions.history + 1)
+        self._history = deque(maxlen=self.conditions.history + 1 + self.feature_flow)  # + the frame before
 
     def hold(self, episode: Sequence[FrameView]) -> None:
         """Every frame of the episode is at hand (a pre-rolled episode): late messages read any of them."""
@@ -182,7 +185,18 @@ class Channel:
         velocities = past.velocities[index] if kind in self.velocities_with and past.velocities is not None \
             else None
         return Delivery(kind, past.state, index, record.reported[index],
-                        self.levels.fraction(level) if kind == "sparse" else None, age_ms, velocities)
+                        self.levels.fraction(level) if kind == "sparse" else None, age_ms, velocities,
+                        self._previous(past, t, cav_id) if self.feature_flow and kind != "boxes" else None)
+
+    def _previous(self, past: FrameView, t: int, cav_id: str) -> Previous | None:
+        """The sender's frame before ``t`` as its feature flow needs it (None at an episode's first frame, or
+        where the sender was not in it)."""
+        before = self._past(t - 1) if t > 0 else None
+        if before is None or cav_id not in before.index:
+            return None
+        now_pose, then_pose = past.frame.cavs[cav_id].pose, before.frame.cavs[cav_id].pose
+        return Previous(before.state, before.index[cav_id], relative(now_pose, then_pose),
+                        (past.frame.timestamp - before.frame.timestamp) * 1000.0)
 
     def _past(self, t: int) -> FrameView | None:
         """Frame ``t`` of this episode, if still held (all of a pre-rolled episode; the recent ones live)."""

@@ -40,7 +40,7 @@ MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of f
 MAX_BYTES_PER_VALUE = 8  # a float64
 MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
 LATE_MERGES = ("own-first", "score")
-MAP_COMPENSATIONS = ("none", "object-motion")
+MAP_COMPENSATIONS = ("none", "object-motion", "feature-flow")
 
 
 @dataclass(frozen=True)
@@ -87,8 +87,9 @@ class DetectorChoice:
     detections of the objects both found before merging, correcting the partner's reported pose, and fuses a map
     that carries its sender's boxes at the pose they align to (:mod:`perception.models.alignment`; False: placed
     at the reported pose); ``map_compensation``: "object-motion" (a map carries the sender's boxes
-    and their velocities, and the receiver moves each object's cells by velocity x age,
-    :mod:`perception.models.motion`) or "none"."""
+    and their velocities, and the receiver moves each object's cells by velocity x age), "feature-flow" (a map
+    carries its change since the sender's previous frame, twice the values, and the receiver extrapolates it by
+    the data's age: FFNet's feature flow, to first order) or "none" (:mod:`perception.models.motion`)."""
 
     detector: object = DEFAULT_DETECTOR
     device: str | None = None
@@ -115,7 +116,12 @@ class DetectorChoice:
     def velocities_with(self) -> tuple[str, ...]:
         """The message kinds that carry the sender's box velocities under these settings (none: no tracks)."""
         return (("boxes",) if self.box_compensation else ()) + (
-            ("sparse", "full") if self.map_compensation != "none" else ())
+            ("sparse", "full") if self.map_compensation == "object-motion" else ())
+
+    @property
+    def feature_flow(self) -> bool:
+        """Whether maps carry their feature flow (``map_compensation="feature-flow"``)."""
+        return self.map_compensation == "feature-flow"
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import inspect
 from collections import OrderedDict
 from collections.abc import Hashable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from gymnasium import spaces
@@ -128,11 +128,18 @@ class CoopPerceptionEnv(ParallelEnv):
         self.backend = make_backend(config.detector.detector, device=config.detector.device,
                                     bytes_per_value=config.channel.bytes_per_value)
         scene, channel = config.scene, config.channel
-        if config.detector.map_compensation != "none" and not self.backend.moves_map_objects:
-            raise ValueError(f"map_compensation={config.detector.map_compensation!r} is not built for the "
-                             f"{self.backend.name} detector (it needs a learned detector that fuses one map)")
-        self.channel = Channel(channel.link, channel.levels, channel.conditions, self.backend.payload,
-                               channel.shared_channel, config.detector.velocities_with)
+        compensation = config.detector.map_compensation
+        built = {"none": True, "object-motion": self.backend.moves_map_objects,
+                 "feature-flow": self.backend.extrapolates_maps}[compensation]
+        if not built:
+            raise ValueError(f"map_compensation={compensation!r} is not built for the {self.backend.name} detector "
+                             f"(it needs a learned detector that fuses one map"
+                             f"{'' if compensation == 'feature-flow' else ', or the oracle'})")
+        # A map sent with its feature flow carries twice the values.
+        self.payload = replace(self.backend.payload, values_per_cell=2 * self.backend.payload.values_per_cell) \
+            if config.detector.feature_flow else self.backend.payload
+        self.channel = Channel(channel.link, channel.levels, channel.conditions, self.payload,
+                               channel.shared_channel, config.detector.velocities_with, config.detector.feature_flow)
         self._tracks = OwnTracks() if config.detector.velocities_with else None
         self._merge = config.detector.merge(config.channel.conditions)
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
@@ -257,6 +264,14 @@ class CoopPerceptionEnv(ParallelEnv):
             raise RuntimeError("the episode is over (no live agents); call reset()")
         rewards = self._serve(self._now(), actions).rewards.tolist()
         return dict(zip(self.agents, rewards, strict=True))
+
+    @property
+    def scene_frame(self):
+        """The scene's frame (a :class:`perception.Frame`: CAVs, points, poses, objects) that the next ``step``
+        serves and scores; for evaluation that reads the scene itself (:mod:`policies.compare`)."""
+        if self._seed is None:
+            raise RuntimeError("call reset() before reading scene_frame")
+        return self._now().frame
 
     @property
     def independent_rewards(self) -> bool:
@@ -480,7 +495,7 @@ class CoopPerceptionEnv(ParallelEnv):
         """Prepared frame ``t`` as this environment sees it (costs against its budget, its slots, and each
         link's delay this frame as the partner's handshake measured it)."""
         view = build_view(prep.frame, prep.state, prep.ego_detections, prep.ground_truth, prep.ego_quality,
-                          self.backend.payload, self.levels, self.budget, self.partners,
+                          self.payload, self.levels, self.budget, self.partners,
                           self.config.scene.communication_range, self.backend.extent,
                           boxes_with_maps="full" in self.channel.velocities_with)
         set_link_delays(view, self.channel.link_delays(view, t))

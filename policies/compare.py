@@ -85,11 +85,6 @@ def policy_actions(policy, env: CoopPerceptionEnv, observations: dict) -> dict:
     return {a: _act(policy, observations[a], env.action_space(a)) for a in env.agents}
 
 
-def _scene(env: CoopPerceptionEnv) -> Frame:
-    """The frame the environment's next step scores (read before the step)."""
-    return env._now().frame
-
-
 def _scored(agent: str, info: dict, scene: Frame | None, env: CoopPerceptionEnv) -> list[tuple[dict, dict]]:
     """The (detections, ground truth) pairs one agent's rich info adds to AP. coopenv's conventions (``scene`` None):
     the info's own. OpenCOOD's: only the frame's OpenCOOD ego scores, on the ground truth its partner slots' CAVs
@@ -131,7 +126,7 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
         per_episode = APEvaluator(iou_thresholds={0: (0.7,)}, sort=sort)
         start = len(reward)
         while env.agents:
-            scene = None if conventions == "coopenv" else _scene(env)
+            scene = None if conventions == "coopenv" else env.scene_frame
             observations, rewards, _, _, _ = env.step(policy_actions(policy, env, observations))
             for agent, info in env.details().items():  # the rich infos, whatever the env returns
                 for d, gt in _scored(agent, info, scene, env):

@@ -1,11 +1,17 @@
-"""A late map moved to the receiver's time by the motion of the objects in it (CoBEVFlow's idea: the cells of a
-partner's map that belong to a moving object move with it; the static scene needs no move, the poses align it).
+"""A late map moved to the receiver's time: by the motion of the objects in it (CoBEVFlow's idea: the cells of a
+partner's map that belong to a moving object move with it; the static scene needs no move, the poses align it), or
+by the map's own change over time (FFNet's feature flow, to first order).
 
 :func:`move_object_cells` takes a map, the boxes of the objects in it (in the map's frame), each object's
 displacement since the capture, and returns the map with every object's cells moved: the cells of the box where
 the object is now read the map where it was (bilinear), and the cells it left, read nowhere else, are emptied
 (zeros: no evidence). CoBEVFlow estimates the motion with a learned flow from a partner's last messages; here it
 comes from the sender's tracks of its own detections (:mod:`perception.models.tracking`), sent with the map.
+
+:func:`extrapolate_features` takes the sender's map and its previous one (warped into the map's frame by the
+sender's own motion) and extrapolates the map linearly to the receiver's time: map + steps x (map - previous).
+FFNet's flow is a learned prediction of that change; here it is the finite difference of the two maps, which the
+sender sends with its map (twice the values).
 """
 
 from __future__ import annotations
@@ -14,7 +20,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["move_object_cells"]
+from perception.models.warp import bev_affine, warp
+
+__all__ = ["move_object_cells", "extrapolate_features"]
 
 
 def _inside(xs: np.ndarray, ys: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
@@ -66,3 +74,17 @@ def move_object_cells(features: torch.Tensor, boxes: np.ndarray, shifts: np.ndar
     left = torch.as_tensor(before & ~covered, device=features.device)
     out[:, left] = 0
     return out
+
+
+def extrapolate_features(now: torch.Tensor, before: torch.Tensor, now_from_before: np.ndarray, steps: float,
+                         extent: tuple[float, float, float, float]) -> torch.Tensor:
+    """``now`` (C, H, W) plus ``steps`` times its change since ``before`` (the same sender's map one frame earlier,
+    warped into ``now``'s frame by the (4, 4) ``now_from_before``; no change where it did not see): the map
+    extrapolated ``steps`` frames ahead, never below ``now``'s smallest value (a map of ReLU outputs stays >= 0)."""
+    if now.shape != before.shape or now.ndim != 3:
+        raise ValueError(f"now and before must be (C, H, W) maps of one shape, got {tuple(now.shape)} and "
+                         f"{tuple(before.shape)}")
+    current = now.float()
+    warped, inside = warp(before[None].float(), bev_affine(now_from_before, extent))
+    flow = (current - warped[0]) * inside[0]
+    return (current + float(steps) * flow).clamp_min(float(current.min())).to(now.dtype)

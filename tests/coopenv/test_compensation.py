@@ -75,9 +75,42 @@ def test_maps_sent_with_boxes_cost_their_bytes_and_their_object_cells_move_by_ve
     assert len(still) == len(moved) == 1
 
 
+def test_maps_sent_with_their_feature_flow_cost_twice_the_values_and_are_extrapolated_by_their_age(monkeypatch):
+    detector = sensitive_detector()
+    plain = coopenv.parallel_env(detector=detector, cache=1, **SCENE)
+    env = coopenv.parallel_env(detector=detector, cache=1, map_compensation="feature-flow", **SCENE)
+    plain.reset(seed=0)
+    env.reset(seed=0)
+    view, before = env._now(), plain._now()
+    np.testing.assert_array_equal(view.costs[:, :2], before.costs[:, :2])  # boxes cost what they did
+    full = env.levels.full
+    assert view.costs[0, full] - before.costs[0, full] == env.backend.payload.cells * \
+        env.backend.payload.values_per_cell * env.backend.payload.bytes_per_value
+    assert env.channel.feature_flow and not plain.channel.feature_flow
+
+    calls = []
+    real = backends.extrapolate_features
+
+    def spy(now, previous, now_from_before, steps, extent):
+        calls.append((steps, now_from_before))
+        return real(now, previous, now_from_before, steps, extent)
+
+    monkeypatch.setattr(backends, "extrapolate_features", spy)
+    ages = []
+    for _ in range(3):  # frame 0 has no past; frame 1's data (of frame 0) have no frame before them; frame 2's do
+        env.step({a: np.full(env.partners, full - 1) for a in env.agents})
+        ages += [age for info in env.details().values() for age in info["age_ms"].values()]
+    assert calls and all(steps == 1.0 for steps, _ in calls)  # V2X-ViT's test: data exactly one frame old
+    assert set(ages) == {0.0, 100.0}  # frame 0 serves its own data
+    moved = [m for _, m in calls]
+    assert all(m.shape == (4, 4) for m in moved) and any(not np.allclose(m, np.eye(4)) for m in moved)  # some drove
+
+
 def test_map_compensation_is_refused_where_it_is_not_built():
     with pytest.raises(ValueError, match="not built for the lite-att"):  # AttFuse fuses every backbone stage
         coopenv.parallel_env(detector="lite-att", map_compensation="object-motion", **SCENE)
+    with pytest.raises(ValueError, match="'feature-flow' is not built for the oracle"):
+        coopenv.parallel_env(detector="oracle", map_compensation="feature-flow", **SCENE)
 
 
 def _centre_error(**settings) -> float:

@@ -9,7 +9,7 @@ from perception.datasets.samples import SceneLayout, fixed_group
 from perception.evaluation.conventions import OPENCOOD_RANGE, cav_names, corners_inside, opencood_order
 from perception.utils.geometry import invert_pose, transform_boxes
 from policies.cli import main
-from policies.compare import _scene, _scored, evaluate, policy_actions, sweep
+from policies.compare import _scored, evaluate, policy_actions, sweep
 
 SCENE = {"detector": "oracle", "max_cycles": 6}
 
@@ -32,7 +32,7 @@ def test_one_receiver_a_frame_scores_on_opencoods_ground_truth():
     observations, _ = env.reset(seed=5)
     policy, owns = make_policy("knapsack"), []
     for _ in range(3):
-        scene = _scene(env)
+        scene = env.scene_frame
         observations, *_ = env.step(policy_actions(policy, env, observations))
         pairs = {agent: _scored(agent, info, scene, env) for agent, info in env.details().items()}
         ego = list(scene.cavs)[opencood_order(cav_names(scene))[0]]
