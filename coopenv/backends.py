@@ -132,7 +132,7 @@ class OracleBackend(Backend):
 
     name = "oracle"
     batch_invariant = True  # each receiver on its own
-    moves_map_objects = True
+    moves_map_objects = extrapolates_maps = True
 
     def __init__(self, preset: str = DEFAULT_PRESET, bytes_per_value: int = 2, seed: int = 0, **oracle_options):
         config = load_preset(preset)

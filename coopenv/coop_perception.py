@@ -133,8 +133,7 @@ class CoopPerceptionEnv(ParallelEnv):
                  "feature-flow": self.backend.extrapolates_maps}[compensation]
         if not built:
             raise ValueError(f"map_compensation={compensation!r} is not built for the {self.backend.name} detector "
-                             f"(it needs a learned detector that fuses one map"
-                             f"{'' if compensation == 'feature-flow' else ', or the oracle'})")
+                             f"(it needs the oracle or a learned detector that fuses one map)")
         # A map sent with its feature flow carries twice the values.
         self.payload = replace(self.backend.payload, values_per_cell=2 * self.backend.payload.values_per_cell) \
             if config.detector.feature_flow else self.backend.payload

@@ -288,9 +288,11 @@ class OracleDetector:
         then, k = delivery.state, delivery.sender
         moving = delivery.movable
         is_map = delivery.kind in ("full", "sparse")
+        flowing = is_map and delivery.previous is not None and delivery.age_ms != 0
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
-               delivery.pose.tobytes(), delivery.age_ms if moving else 0.0,
-               prior if is_map and delivery.velocities is not None else None)
+               delivery.pose.tobytes(), delivery.age_ms if moving or flowing else 0.0,
+               prior if is_map and delivery.velocities is not None else None,
+               delivery.previous.state.serial if flowing else None)
         kept = evidence.kept.get(key)
         if kept is not None:
             return kept
@@ -309,6 +311,8 @@ class OracleDetector:
                 if prior is not None:
                     receiver_from_sender = self._aligned_pose(evidence, receiver, moved, objects, now,
                                                               receiver_from_sender, prior)
+            if flowing:  # the map's feature flow: what the sender saw move since its frame before, moved on
+                boxes = self._extrapolated(then, k, delivery.previous, delivery.age_ms)
             kept = _map_rows(boxes, then.points[k], now, receiver_from_sender, evidence.boxes[receiver],
                              self._request(evidence, receiver), sparse, self.cell_area,
                              max(1, round(delivery.fraction * self.cells)) if sparse else 0)
@@ -321,6 +325,21 @@ class OracleDetector:
             kept = (Detections(moved, detections.scores[keep], detections.labels[keep]), current, stale)
         evidence.kept[key] = kept = _frozen(kept)
         return kept
+
+    def _extrapolated(self, then: OracleFrame, k: int, previous, age_ms: float) -> np.ndarray:
+        """(M, 7) the objects of ``then`` in sender ``k``'s frame, each it had points on in both its frame before
+        (``previous``: a :class:`coopenv.backends.Previous`) and this one moved on by its displacement between
+        them times the data's age in frames: what extrapolating the sender's map by its feature flow does to the
+        evidence on it (the oracle's flow moves it exactly, where the learned map's first-order flow smears it)."""
+        before, kb = previous.state, previous.sender
+        index = self._now(then, before)
+        both = (before.points[kb] > 0) & (index >= 0)
+        both[both] = then.points[k][index[both]] > 0
+        boxes = then.boxes[k].copy()
+        if both.any():
+            was = transform_boxes_trusted(before.boxes[kb][both], previous.now_from_before)
+            boxes[index[both], :2] += (then.boxes[k][index[both], :2] - was[:, :2]) * (age_ms / previous.interval_ms)
+        return boxes
 
     def _aligned_pose(self, evidence: OracleFrame, receiver: int, theirs: Detections, objects: np.ndarray,
                       now: np.ndarray, receiver_from_sender: np.ndarray, prior: tuple[float, float]) -> np.ndarray:

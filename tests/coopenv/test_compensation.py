@@ -109,8 +109,8 @@ def test_maps_sent_with_their_feature_flow_cost_twice_the_values_and_are_extrapo
 def test_map_compensation_is_refused_where_it_is_not_built():
     with pytest.raises(ValueError, match="not built for the lite-att"):  # AttFuse fuses every backbone stage
         coopenv.parallel_env(detector="lite-att", map_compensation="object-motion", **SCENE)
-    with pytest.raises(ValueError, match="'feature-flow' is not built for the oracle"):
-        coopenv.parallel_env(detector="oracle", map_compensation="feature-flow", **SCENE)
+    with pytest.raises(ValueError, match="'feature-flow' is not built for the lite-att"):
+        coopenv.parallel_env(detector="lite-att", map_compensation="feature-flow", **SCENE)
 
 
 def _centre_error(**settings) -> float:
@@ -139,3 +139,10 @@ def test_the_oracle_moves_a_late_maps_objects_and_aligns_its_pose():
     noisy = Conditions("noisy", (0.5, 0.5))
     aligned = _centre_error(conditions=noisy, map_compensation="object-motion")
     assert aligned < _centre_error(conditions=noisy, map_compensation="object-motion", box_alignment=False)
+
+
+def test_the_oracle_extrapolates_a_late_map_by_its_feature_flow():
+    from coopenv.conditions import Conditions, Latency
+
+    late = Conditions("late", (0.0, 0.0), Latency((200.0, 200.0), 0.0, transmission=False, staleness="whole-frames"))
+    assert _centre_error(conditions=late, map_compensation="feature-flow") < _centre_error(conditions=late)
