@@ -23,7 +23,7 @@ from perception.models.config import DetectorConfig, load_preset
 from perception.models.detector import CooperativeDetector
 from perception.models.head import Detections
 from perception.models.merging import BY_SCORE, LateMerge, in_view
-from perception.models.motion import extrapolate_features, move_object_cells
+from perception.models.motion import extrapolate_features, flow_steps, move_object_cells
 from perception.models.orientation import to_map_frame
 from perception.models.resolve import resolve_detector
 from perception.models.structures import Encoding, Request
@@ -170,7 +170,9 @@ class LearnedBackend(Backend):
         self.payload = PayloadSizes(rows * cols, detector.values_per_cell, bytes_per_value)
         self.extent = _extent(detector.config)
         self._decoded: OrderedDict[tuple[int, int], tuple[_Stored, torch.Tensor]] = OrderedDict()
-        self.moves_map_objects = self.extrapolates_maps = not detector.fuses_stages
+        # Maps of one fused stage can be moved or extrapolated (early fusion sends clouds, late fusion boxes).
+        self.moves_map_objects = not detector.fuses_stages
+        self.extrapolates_maps = detector.intermediate and not detector.fuses_stages
         self._decoded_capacity = decoded_maps
 
     @property
@@ -223,9 +225,15 @@ class LearnedBackend(Backend):
         parts = [(state, receivers, state.poses[receivers])] + [
             (messages[key].state, [messages[key].sender], messages[key].pose[None]) for key in order]
         batch = _Stored.combine(parts)
-        for key in order:  # data sent with velocities, moved to the receivers' time
+        for key in order:  # maps with a flow young enough for it: extrapolated by it
+            d = messages[key]
+            steps = None if d.previous is None or d.kind == "boxes" or d.age_ms == 0 else \
+                flow_steps(d.age_ms, d.previous.interval_ms)
+            if steps is not None:
+                batch.flows[vehicle[key]] = (d.previous, steps)
+        for key in order:  # the other data sent with velocities, moved to the receivers' time
             d, v = messages[key], vehicle[key]
-            if not d.movable:
+            if not d.movable or v in batch.flows:
                 continue
             if d.kind == "boxes":
                 batch.ego_detections[v] = d.moved(batch.ego_detections[v])
@@ -235,10 +243,6 @@ class LearnedBackend(Backend):
                 rotation = np.eye(2) if frame is None else frame[:2, :2]
                 boxes = to_map_frame(np.asarray(then.ego_detections[k].boxes, np.float64).reshape(-1, 7), frame)
                 batch.motions[v] = (boxes, np.asarray(d.velocities) @ rotation.T * (d.age_ms / 1000.0))
-        for key in order:  # maps sent with their feature flow, extrapolated by the data's age
-            d = messages[key]
-            if d.previous is not None and d.kind != "boxes" and d.age_ms != 0:
-                batch.flows[vehicle[key]] = (d.previous, d.age_ms / d.previous.interval_ms)
         requests = []
         for receiver, row in enumerate(keyed):
             partners, fractions = {}, {}

@@ -40,7 +40,7 @@ MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of f
 MAX_BYTES_PER_VALUE = 8  # a float64
 MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
 LATE_MERGES = ("own-first", "score")
-MAP_COMPENSATIONS = ("none", "object-motion", "feature-flow")
+MAP_COMPENSATIONS = ("auto", "none", "object-motion", "feature-flow")
 
 
 @dataclass(frozen=True)
@@ -89,14 +89,15 @@ class DetectorChoice:
     at the reported pose); ``map_compensation``: "object-motion" (a map carries the sender's boxes
     and their velocities, and the receiver moves each object's cells by velocity x age), "feature-flow" (a map
     carries its change since the sender's previous frame, twice the values, and the receiver extrapolates it by
-    the data's age: FFNet's feature flow, to first order) or "none" (:mod:`perception.models.motion`)."""
+    the data's age: FFNet's feature flow, to first order), "none" (:mod:`perception.models.motion`) or "auto" (the
+    default: feature-flow where the detector extrapolates maps and data can be late, else none)."""
 
     detector: object = DEFAULT_DETECTOR
     device: str | None = None
     box_compensation: bool = True
     late_merge: str = "own-first"
     box_alignment: bool = True
-    map_compensation: str = "none"
+    map_compensation: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "box_compensation", flag(self.box_compensation, "box_compensation"))
@@ -112,16 +113,19 @@ class DetectorChoice:
         return LateMerge(own_first=self.late_merge == "own-first",
                          alignment_prior=conditions.pose_noise if self.box_alignment else None)
 
-    @property
-    def velocities_with(self) -> tuple[str, ...]:
-        """The message kinds that carry the sender's box velocities under these settings (none: no tracks)."""
+    def velocities_with(self, map_compensation: str) -> tuple[str, ...]:
+        """The message kinds that carry the sender's boxes and their velocities under these settings and the map
+        compensation in force (none: no tracks); maps carry them to be moved (object-motion) and aligned by them
+        (object-motion and feature-flow)."""
         return (("boxes",) if self.box_compensation else ()) + (
-            ("sparse", "full") if self.map_compensation == "object-motion" else ())
+            ("sparse", "full") if map_compensation in ("object-motion", "feature-flow") else ())
 
-    @property
-    def feature_flow(self) -> bool:
-        """Whether maps carry their feature flow (``map_compensation="feature-flow"``)."""
-        return self.map_compensation == "feature-flow"
+    def map_compensation_for(self, flow_pays: bool) -> str:
+        """The map compensation in force: "auto" resolved (feature-flow where ``flow_pays``: the detector
+        extrapolates maps and the channel can make data late), the others as they are."""
+        if self.map_compensation != "auto":
+            return self.map_compensation
+        return "feature-flow" if flow_pays else "none"
 
 
 @dataclass(frozen=True)

@@ -128,7 +128,10 @@ class CoopPerceptionEnv(ParallelEnv):
         self.backend = make_backend(config.detector.detector, device=config.detector.device,
                                     bytes_per_value=config.channel.bytes_per_value)
         scene, channel = config.scene, config.channel
-        compensation = config.detector.map_compensation
+        # The map compensation in force ("auto": feature flow where this detector extrapolates maps and data can be
+        # late).
+        self.map_compensation = compensation = config.detector.map_compensation_for(
+            self.backend.extrapolates_maps and not channel.conditions.ideal)
         built = {"none": True, "object-motion": self.backend.moves_map_objects,
                  "feature-flow": self.backend.extrapolates_maps}[compensation]
         if not built:
@@ -136,10 +139,11 @@ class CoopPerceptionEnv(ParallelEnv):
                              f"(it needs the oracle or a learned detector that fuses one map)")
         # A map sent with its feature flow carries twice the values.
         self.payload = replace(self.backend.payload, values_per_cell=2 * self.backend.payload.values_per_cell) \
-            if config.detector.feature_flow else self.backend.payload
+            if compensation == "feature-flow" else self.backend.payload
         self.channel = Channel(channel.link, channel.levels, channel.conditions, self.payload,
-                               channel.shared_channel, config.detector.velocities_with, config.detector.feature_flow)
-        self._tracks = OwnTracks() if config.detector.velocities_with else None
+                               channel.shared_channel, config.detector.velocities_with(compensation),
+                               compensation == "feature-flow")
+        self._tracks = OwnTracks() if self.channel.velocities_with else None
         self._merge = config.detector.merge(config.channel.conditions)
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
                                                               data_dir=scene.data_dir, lidar=scene.lidar,

@@ -27,6 +27,7 @@ from perception.datasets.scene import Frame
 from perception.models.alignment import correction_from_pairs
 from perception.models.head import Detections
 from perception.models.merging import BY_SCORE, LateMerge
+from perception.models.motion import flow_steps
 from perception.models.structures import Request
 from perception.utils.geometry import invert_pose, invert_trusted, transform_boxes, transform_boxes_trusted
 
@@ -288,7 +289,8 @@ class OracleDetector:
         then, k = delivery.state, delivery.sender
         moving = delivery.movable
         is_map = delivery.kind in ("full", "sparse")
-        flowing = is_map and delivery.previous is not None and delivery.age_ms != 0
+        flowing = is_map and delivery.previous is not None and delivery.age_ms != 0 and \
+            flow_steps(delivery.age_ms, delivery.previous.interval_ms) is not None
         key = ("delivered", signature, receiver, then.serial, k, delivery.kind, delivery.fraction,
                delivery.pose.tobytes(), delivery.age_ms if moving or flowing else 0.0,
                prior if is_map and delivery.velocities is not None else None,
@@ -304,7 +306,7 @@ class OracleDetector:
             if delivery.velocities is not None:  # the map carries its sender's boxes and their velocities
                 detections, objects = self._ego(then, k)
                 moved = delivery.moved(detections)
-                if moving:  # each object the sender detected moves as its track says, from where it was
+                if moving and not flowing:  # each object the sender detected moves as its track says
                     boxes = boxes.copy()
                     seen = objects >= 0
                     boxes[objects[seen], :2] += (moved.boxes[seen, :2] - detections.boxes[seen, :2])
@@ -329,8 +331,9 @@ class OracleDetector:
     def _extrapolated(self, then: OracleFrame, k: int, previous, age_ms: float) -> np.ndarray:
         """(M, 7) the objects of ``then`` in sender ``k``'s frame, each it had points on in both its frame before
         (``previous``: a :class:`coopenv.backends.Previous`) and this one moved on by its displacement between
-        them times the data's age in frames: what extrapolating the sender's map by its feature flow does to the
-        evidence on it (the oracle's flow moves it exactly, where the learned map's first-order flow smears it)."""
+        them times the data's age in frames (at most one: older maps move by velocity x age): what extrapolating
+        the sender's map by its feature flow does to the evidence on it (the oracle's flow moves it exactly, where
+        the learned map's first-order flow smears it)."""
         before, kb = previous.state, previous.sender
         index = self._now(then, before)
         both = (before.points[kb] > 0) & (index >= 0)

@@ -198,8 +198,10 @@ def _late_data_arguments(parser) -> None:
     parser.add_argument("--no-box-alignment", action="store_true",
                         help="place partners' boxes at their reported poses, not moved onto the receiver's "
                              "detections of the objects both found")
-    parser.add_argument("--map-compensation", default="none", choices=MAP_COMPENSATIONS,
-                        help="object-motion: late maps' object cells moved by their velocity x age (default none)")
+    parser.add_argument("--map-compensation", default="auto", choices=MAP_COMPENSATIONS,
+                        help="feature-flow: late maps extrapolated by the change they carry (twice the bytes); "
+                             "object-motion: their object cells moved by velocity x age; none; auto (default): "
+                             "feature-flow where the detector can")
 
 
 def _late_data_config(args) -> dict:

@@ -22,7 +22,13 @@ import torch.nn.functional as F
 
 from perception.models.warp import bev_affine, warp
 
-__all__ = ["move_object_cells", "extrapolate_features"]
+__all__ = ["move_object_cells", "extrapolate_features", "flow_steps", "FLOW_HORIZON"]
+
+# The oldest data (in frames) a first-order feature flow extrapolates. The difference of two maps one frame apart
+# says where evidence moved over one frame; extrapolating it further only scales that difference up (the evidence
+# grows where the object went a frame ago, it does not move on), which the detector reads as a confident object in
+# the wrong place. Older maps are better moved by their objects' velocities (move_object_cells).
+FLOW_HORIZON = 1.0
 
 
 def _inside(xs: np.ndarray, ys: np.ndarray, boxes: np.ndarray, margin: float) -> np.ndarray:
@@ -88,3 +94,12 @@ def extrapolate_features(now: torch.Tensor, before: torch.Tensor, now_from_befor
     warped, inside = warp(before[None].float(), bev_affine(now_from_before, extent))
     flow = (current - warped[0]) * inside[0]
     return (current + float(steps) * flow).clamp_min(float(current.min())).to(now.dtype)
+
+
+def flow_steps(age_ms: float, interval_ms: float) -> float | None:
+    """Frames to extrapolate data ``age_ms`` old by a flow over ``interval_ms``: the age in frames, or None past
+    :data:`FLOW_HORIZON` (too old for the flow)."""
+    if interval_ms <= 0 or age_ms < 0:
+        raise ValueError(f"need interval_ms > 0 and age_ms >= 0, got {interval_ms} and {age_ms}")
+    steps = age_ms / interval_ms
+    return steps if steps <= FLOW_HORIZON + 1e-9 else None

@@ -31,15 +31,17 @@ def test_every_cav_tracks_its_own_boxes_and_the_channel_sends_their_velocities_w
     view = env.unwrapped._now()
     assert len(view.velocities) == len(view.ids)
     assert all(v.shape == (len(d), 2) for v, d in zip(view.velocities, view.ego_detections, strict=True))
-    assert env.unwrapped.channel.velocities_with == {"boxes"}
-    off = coopenv.parallel_env(detector="oracle", box_compensation=False, **SCENE)
+    assert env.unwrapped.channel.velocities_with == {"boxes", "sparse", "full"}  # feature-flow maps align by them
+    ideal = coopenv.parallel_env(detector="oracle", conditions="ideal", **SCENE)
+    assert ideal.map_compensation == "none" and ideal.channel.velocities_with == {"boxes"}
+    off = coopenv.parallel_env(detector="oracle", box_compensation=False, map_compensation="none", **SCENE)
     off.reset(seed=1)
     assert off.unwrapped._now().velocities is None and not off.unwrapped.channel.velocities_with
 
 
 def test_maps_sent_with_boxes_cost_their_bytes_and_their_object_cells_move_by_velocity_times_age(monkeypatch):
     detector = sensitive_detector()
-    plain = coopenv.parallel_env(detector=detector, cache=1, **SCENE)
+    plain = coopenv.parallel_env(detector=detector, cache=1, map_compensation="none", **SCENE)
     env = coopenv.parallel_env(detector=detector, cache=1, map_compensation="object-motion", **SCENE)
     plain.reset(seed=0)
     env.reset(seed=0)
@@ -77,16 +79,17 @@ def test_maps_sent_with_boxes_cost_their_bytes_and_their_object_cells_move_by_ve
 
 def test_maps_sent_with_their_feature_flow_cost_twice_the_values_and_are_extrapolated_by_their_age(monkeypatch):
     detector = sensitive_detector()
-    plain = coopenv.parallel_env(detector=detector, cache=1, **SCENE)
-    env = coopenv.parallel_env(detector=detector, cache=1, map_compensation="feature-flow", **SCENE)
+    plain = coopenv.parallel_env(detector=detector, cache=1, map_compensation="none", **SCENE)
+    env = coopenv.parallel_env(detector=detector, cache=1, **SCENE)  # the default: feature flow
     plain.reset(seed=0)
     env.reset(seed=0)
     view, before = env._now(), plain._now()
     np.testing.assert_array_equal(view.costs[:, :2], before.costs[:, :2])  # boxes cost what they did
-    full = env.levels.full
-    assert view.costs[0, full] - before.costs[0, full] == env.backend.payload.cells * \
-        env.backend.payload.values_per_cell * env.backend.payload.bytes_per_value
-    assert env.channel.feature_flow and not plain.channel.feature_flow
+    full, payload = env.levels.full, env.backend.payload
+    boxes = np.array([len(d) for d in view.ego_detections])  # a map carries its sender's boxes too (to align it)
+    np.testing.assert_array_equal(view.costs[:, full] - before.costs[:, full],
+                                  payload.cells * payload.values_per_cell * payload.bytes_per_value + BOX_BYTES * boxes)
+    assert env.map_compensation == "feature-flow" and env.channel.feature_flow and not plain.channel.feature_flow
 
     calls = []
     real = backends.extrapolate_features
@@ -104,6 +107,22 @@ def test_maps_sent_with_their_feature_flow_cost_twice_the_values_and_are_extrapo
     assert set(ages) == {0.0, 100.0}  # frame 0 serves its own data
     moved = [m for _, m in calls]
     assert all(m.shape == (4, 4) for m in moved) and any(not np.allclose(m, np.eye(4)) for m in moved)  # some drove
+
+    # Data two frames old are past the flow's horizon: their objects' cells move by velocity x age instead.
+    moves = []
+    real_move = backends.move_object_cells
+    monkeypatch.setattr(backends, "move_object_cells", lambda *a, **kw: moves.append(a) or real_move(*a, **kw))
+    calls.clear()
+    view, state = env._now(), env._now().state
+    sender = int(np.argmax([len(d) for d in view.ego_detections]))
+    receiver = (sender + 1) % len(view.ids)
+    previous = backends.Previous(env._episode[0].state, sender, np.eye(4), 100.0)
+    velocities = np.ones((len(view.ego_detections[sender]), 2))
+    pose = view.frame.cavs[view.ids[sender]].pose
+    for age, flowed in ((100.0, True), (200.0, False)):
+        env.backend.detect_delivered(state, [receiver], [[Delivery("full", state, sender, pose, age_ms=age,
+                                                                   velocities=velocities, previous=previous)]])
+        assert (len(calls), len(moves)) == ((1, 0) if flowed else (1, 1))
 
 
 def test_map_compensation_is_refused_where_it_is_not_built():
@@ -135,7 +154,8 @@ def test_the_oracle_moves_a_late_maps_objects_and_aligns_its_pose():
     from coopenv.conditions import Conditions, Latency
 
     late = Conditions("late", (0.0, 0.0), Latency((100.0, 100.0), 0.0, transmission=False, staleness="whole-frames"))
-    assert _centre_error(conditions=late, map_compensation="object-motion") < _centre_error(conditions=late)
+    assert _centre_error(conditions=late, map_compensation="object-motion") < \
+        _centre_error(conditions=late, map_compensation="none")
     noisy = Conditions("noisy", (0.5, 0.5))
     aligned = _centre_error(conditions=noisy, map_compensation="object-motion")
     assert aligned < _centre_error(conditions=noisy, map_compensation="object-motion", box_alignment=False)
@@ -144,5 +164,6 @@ def test_the_oracle_moves_a_late_maps_objects_and_aligns_its_pose():
 def test_the_oracle_extrapolates_a_late_map_by_its_feature_flow():
     from coopenv.conditions import Conditions, Latency
 
-    late = Conditions("late", (0.0, 0.0), Latency((200.0, 200.0), 0.0, transmission=False, staleness="whole-frames"))
-    assert _centre_error(conditions=late, map_compensation="feature-flow") < _centre_error(conditions=late)
+    late = Conditions("late", (0.0, 0.0), Latency((100.0, 100.0), 0.0, transmission=False, staleness="whole-frames"))
+    assert _centre_error(conditions=late, map_compensation="feature-flow") < \
+        _centre_error(conditions=late, map_compensation="none")

@@ -177,7 +177,7 @@ def test_budget_serves_cheapest_first_and_penalises_drops():
 
 
 def test_shared_channel_caps_the_total():
-    env = coopenv.parallel_env(budget=50_000, shared_channel=True, **FAST)
+    env = coopenv.parallel_env(budget=50_000, shared_channel=True, map_compensation="none", **FAST)
     env.reset(seed=1)
     _, _, _, _, infos = env.step({a: np.array([4, 4, 4]) for a in env.agents})
     assert sum(i["bytes"] for i in infos.values()) <= 50_000
@@ -267,7 +267,7 @@ def test_the_bev_raster_shows_own_detections_and_the_partners():
 
 
 def test_whom_mode_asks_the_chosen_partner_for_its_full_map():
-    env = coopenv.parallel_env(action_mode="whom", budget=500_000, **FAST)  # room for one full map each
+    env = coopenv.parallel_env(action_mode="whom", budget=900_000, **FAST)  # one full map with its flow each
     observations, _ = env.reset(seed=3)
     _, _, _, _, infos = env.step({a: np.array([1, 0, 0], dtype=np.int8) for a in env.agents})
     asked = 0

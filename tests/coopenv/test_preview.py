@@ -52,6 +52,6 @@ def test_independent_rewards_hold_where_the_env_says_so(config, independent):
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     last = env.agents[-1]  # served after the others' requests of equal cost
-    mine = np.full(env.partners, 4)  # 10 % of every partner's map: more than a shared dsrc-3.6 takes
+    mine = np.full(env.partners, 3)  # 2 % of every partner's map with its flow: more than a shared dsrc-3.6 takes
     seen = {env.preview({**random_actions(env, rng), last: mine})[last] for _ in range(12)}
     assert (len(seen) == 1) is independent

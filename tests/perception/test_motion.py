@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from perception.models.motion import extrapolate_features, move_object_cells
+from perception.models.motion import FLOW_HORIZON, extrapolate_features, flow_steps, move_object_cells
 
 EXTENT = (-4.0, -4.0, 4.0, 4.0)  # 10 x 10 cells of 0.8 m
 
@@ -60,3 +60,11 @@ def test_feature_flow_takes_out_the_senders_own_motion_before_differencing():
     torch.testing.assert_close(out[:, :, 8:], now[:, :, 8:])  # beyond it: no change known, none added
     with pytest.raises(ValueError, match="one shape"):
         extrapolate_features(now, before[:, :5], np.eye(4), 1.0, EXTENT)
+
+
+def test_a_flow_extrapolates_data_at_most_its_horizon_old():
+    assert FLOW_HORIZON == 1.0
+    assert flow_steps(50.0, 100.0) == 0.5 and flow_steps(100.0, 100.0) == 1.0
+    assert flow_steps(200.0, 100.0) is None  # too old: moved by its objects' velocities instead
+    with pytest.raises(ValueError, match="interval_ms"):
+        flow_steps(100.0, 0.0)

@@ -139,7 +139,7 @@ def test_the_late_data_flags_reach_the_environments_keywords():
     parser = argparse.ArgumentParser()
     _late_data_arguments(parser)
     assert _late_data_config(parser.parse_args([])) == {"box_compensation": True, "late_merge": "own-first",
-                                                        "box_alignment": True, "map_compensation": "none"}
+                                                        "box_alignment": True, "map_compensation": "auto"}
     flags = ["--no-box-compensation", "--late-merge", "score", "--no-box-alignment", "--map-compensation",
              "object-motion"]
     assert _late_data_config(parser.parse_args(flags)) == {"box_compensation": False, "late_merge": "score",
