@@ -29,14 +29,16 @@ from coopenv.coop_perception import CoopPerceptionEnv  # noqa: E402
 from coopenv.episode_cache import EpisodeCache  # noqa: E402
 
 HIGHWAY_ENV_TRAFFIC = {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}
-WORLDS = {"before (lite-sada-gate, 64 m, highway-env's traffic)": ("lite-sada-gate", HIGHWAY_ENV_TRAFFIC),
-          f"default ({DEFAULT_DETECTOR})": (DEFAULT_DETECTOR, None)}
+# (detector, source options, environment settings): the world before had no map compensation.
+WORLDS = {"before (lite-sada-gate, 64 m, highway-env's traffic)": ("lite-sada-gate", HIGHWAY_ENV_TRAFFIC,
+                                                                   {"map_compensation": "none"}),
+          f"default ({DEFAULT_DETECTOR}, its feature flow)": (DEFAULT_DETECTOR, None, {})}
 
 
-def timed_episode(backend, source_options, frames: int, seed: int) -> tuple[float, float]:
+def timed_episode(backend, source_options, settings: dict, frames: int, seed: int) -> tuple[float, float]:
     """(pre-roll seconds per frame, step seconds per agent-step) of one pre-rolled episode of random requests."""
     env = CoopPerceptionEnv(detector=backend, budget="dsrc-27", max_cycles=frames, source_options=source_options,
-                            cache=EpisodeCache(1), fusion_memo=0)
+                            cache=EpisodeCache(1), fusion_memo=0, **settings)
     start = time.perf_counter()
     env.reset(seed=seed)
     pre_roll = (time.perf_counter() - start) / frames
@@ -56,11 +58,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=9300)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    backends = {name: (make_backend(detector), options) for name, (detector, options) in WORLDS.items()}
+    backends = {name: (make_backend(detector), options, settings)
+                for name, (detector, options, settings) in WORLDS.items()}
     times = {name: [] for name in WORLDS}
     for episode in range(args.episodes):
-        for name, (backend, options) in backends.items():
-            measured = timed_episode(backend, options, args.frames, args.seed + episode)
+        for name, (backend, options, settings) in backends.items():
+            measured = timed_episode(backend, options, settings, args.frames, args.seed + episode)
             if episode:
                 times[name].append(measured)
     rows = {name: (statistics.median(t[0] for t in v), statistics.median(t[1] for t in v)) for name, v in times.items()}

@@ -287,9 +287,14 @@ class LearnedBackend(Backend):
         for k, (boxes, shifts) in state.motions.items():
             if k in decoded:
                 decoded[k] = move_object_cells(decoded[k], boxes, shifts, self.extent)
+        extrapolated = {}  # a message that reached several receivers (at poses aligned per receiver) once
         for k, (previous, steps) in state.flows.items():
             if k in decoded:
-                decoded[k] = self._extrapolated(decoded[k], state.origin(k), previous, steps)
+                then, index = state.origin(k)
+                key = (id(then), index, id(previous.state), previous.sender, steps)
+                if key not in extrapolated:
+                    extrapolated[key] = self._extrapolated(decoded[k], (then, index), previous, steps)
+                decoded[k] = extrapolated[key]
         # Row k: vehicle k's own map (float32, converted as it is copied in), or the map decoded from it if k is
         # a sender only.
         first = next(iter(decoded.values()))

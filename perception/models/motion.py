@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from perception.models.warp import bev_affine, warp
+from perception.models.warp import bev_affine
 
 __all__ = ["move_object_cells", "extrapolate_features", "flow_steps", "FLOW_HORIZON"]
 
@@ -91,9 +91,14 @@ def extrapolate_features(now: torch.Tensor, before: torch.Tensor, now_from_befor
         raise ValueError(f"now and before must be (C, H, W) maps of one shape, got {tuple(now.shape)} and "
                          f"{tuple(before.shape)}")
     current = now.float()
-    warped, inside = warp(before[None].float(), bev_affine(now_from_before, extent))
-    flow = (current - warped[0]) * inside[0]
-    return (current + float(steps) * flow).clamp_min(float(current.min())).to(now.dtype)
+    # grid_sample, not warp's exact-copy sampling (several times slower): rounding in a finite difference is noise.
+    c, h, w = now.shape
+    theta = torch.as_tensor(bev_affine(now_from_before, extent), dtype=torch.float32, device=now.device)
+    grid = F.affine_grid(theta, [1, c, h, w], align_corners=False)
+    inside = (grid.abs() <= 1 + 1e-6).all(dim=-1)[0]  # the cell centre falls in the previous map
+    warped = F.grid_sample(before[None].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+    flow = torch.sub(current, warped, out=warped).mul_(inside)  # in place: four passes over the map in all
+    return torch.add(current, flow, alpha=float(steps)).clamp_min_(float(current.min())).to(now.dtype)
 
 
 def flow_steps(age_ms: float, interval_ms: float) -> float | None:
