@@ -7,8 +7,8 @@ ask for their full map. Which levels exist, and what each costs, the policies re
     policy = make_policy("knapsack")
     action = policy.act(observation)           # also: policy(observation, action_space)
 
-The budget-aware ones (``where2comm``, ``where2comm-fresh``, ``when2com``, ``knapsack``) never ask for more
-than fits.
+The budget-aware ones (``where2comm``, ``where2comm-fresh``, ``when2com``, ``knapsack``, ``oldest-first``)
+never ask for more than fits.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from coopenv.observation import COSTS, SLOT, slot_features
 __all__ = ["Policy", "POLICIES", "make_policy", "policy_names"]
 
 _VALID, _NOVELTY, _MEAN_SCORE = SLOT.index("valid"), SLOT.index("novelty"), SLOT.index("mean_score")
-_LATENCY = SLOT.index("latency")
+_LATENCY, _AGE = SLOT.index("latency"), SLOT.index("age")
 
 
 def _costs(slots: np.ndarray) -> np.ndarray:
@@ -195,6 +195,25 @@ class Knapsack(Policy):
         return out
 
 
+class OldestFirst(Policy):
+    """An age-of-information rule: ask the one partner whose last data are oldest (the slot's ``age``; ties
+    nearest first) for the largest sparse map that fits the budget, the others for nothing; with a ``memory``
+    the receiver keeps fusing what each sent, so the partners take turns (in "whom" mode, that partner's full
+    map if it fits)."""
+
+    name = "oldest-first"
+
+    def levels(self, slots, costs):
+        out = np.zeros(len(slots), dtype=np.int64)
+        valid = np.flatnonzero(slots[:, _VALID] > 0)
+        if not len(valid):
+            return out
+        oldest = valid[np.argmax(slots[valid, _AGE])]  # argmax keeps the first (nearest) of equal ages
+        full = costs.shape[1] - 1
+        levels = (full,) if self.action_mode == "whom" else range(full - 1, BOXES, -1)
+        return _greedy(out, [oldest], costs, levels)
+
+
 def _greedy(out: np.ndarray, slots, costs: np.ndarray, levels) -> np.ndarray:
     """For each slot in order, the first of ``levels`` that still fits the budget (costs are its shares)."""
     spent = 0.0
@@ -218,6 +237,7 @@ POLICIES = {
     "where2comm-fresh": FreshWhere2comm,
     "when2com": When2com,
     "knapsack": Knapsack,
+    "oldest-first": OldestFirst,
 }
 
 

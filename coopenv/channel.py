@@ -2,8 +2,9 @@
 on its way under the channel conditions (:mod:`coopenv.conditions`): loss, latency and the sender's pose error.
 
 :meth:`Channel.serve` takes a frame's :class:`~coopenv.observation.FrameView` and the step's :class:`Requests`
-and returns :class:`Served`. Requests are served cheapest first within the receiver's byte budget (or one
-budget for all links, ``shared_channel``), handshakes first (:func:`coopenv.comm.allocate`). Under non-ideal
+and returns :class:`Served`. Requests are served cheapest first within the receiver's byte budget, handshakes
+first (:func:`coopenv.comm.allocate`), or on one medium shared by the vehicles in range (``shared_channel``:
+broadcasts sent once, what does not fit queued for later frames, :mod:`coopenv.medium`). Under non-ideal
 conditions each served message may be lost; the others arrive ``latency_ms`` late and carry the sender's data
 of an earlier frame (the conditions' staleness rule says which), at the pose the sender reported then. The channel
 therefore keeps the episode's recent frames (:meth:`Channel.start`, :meth:`Channel.advance`); what it works
@@ -16,13 +17,14 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from coopenv.backends import Delivery, Previous
 from coopenv.comm import Allocation, Link, MessageLevels, PayloadSizes, allocate
 from coopenv.conditions import Conditions, FrameDraws
+from coopenv.medium import Backlog, Message, domains, schedule
 from coopenv.observation import FrameView
 from perception.datasets.latency import delayed_frame
 from perception.utils.geometry import relative
@@ -48,7 +50,11 @@ class Served:
     """The channel's answer: the allocation, per receiver index ``{sender index: level}`` transmitted within
     the budget, and under non-ideal conditions what arrived (``deliveries``, None when the channel is ideal and
     every transmitted message arrives as the partner's current data), each link's latency and the lost
-    messages; ``draws``: the frame's draws of the conditions."""
+    messages; ``draws``: the frame's draws of the conditions. With a memory, per receiver the partners' last
+    messages fused again (``held``: no newer one arrived) and what arrived, to keep (``kept``, by receiver and
+    sender id, with the frame's timestamp). On the shared medium also per receiver the
+    senders whose message this frame asked for waits in their queue (``queued``), the medium's bytes on the air
+    this frame and waiting after it in the receiver's group (``medium``), and the queue to keep (``backlog``)."""
 
     allocation: Allocation
     transmitted: dict[int, dict[int, int]]
@@ -56,6 +62,18 @@ class Served:
     latency_ms: dict[int, dict[int, float]]
     lost: dict[int, list[int]]
     draws: FrameDraws
+    queued: dict[int, list[int]] = field(default_factory=dict)
+    backlog: Backlog | None = None
+    medium: dict[int, tuple[int, int]] = field(default_factory=dict)
+    sent_bytes: dict[int, dict[int, int]] = field(default_factory=dict)
+    held: dict[int, dict[int, Delivery]] = field(default_factory=dict)
+    kept: dict[tuple[str, str], tuple[Delivery, float]] = field(default_factory=dict)
+
+    def link_bytes(self, receiver: int, sender: int, costs) -> int:
+        """Bytes of what ``sender`` transmitted to ``receiver`` this frame (a queued message costs what it did
+        when asked for; ``costs``: the frame's (n, levels) bytes per level)."""
+        held = self.sent_bytes.get(receiver, {})
+        return int(held[sender]) if sender in held else int(costs[sender][self.transmitted[receiver][sender]])
 
     def arrived(self, receiver: int) -> Iterable[int]:
         """The senders whose message reached ``receiver``."""
@@ -79,11 +97,20 @@ class Channel:
     per receiver or ``shared`` by all, the request ``levels``, the ``conditions`` and the ``payload`` sizes;
     ``velocities_with``: the message kinds that carry the sender's box velocities (its tracks, kept with each
     frame's view), so that a receiver can move late data to its own time; ``feature_flow``: maps carry their
-    change since the sender's previous frame (the previous frame's state goes with each map delivery)."""
+    change since the sender's previous frame (the previous frame's state goes with each map delivery). On the
+    ``shared`` medium each sender queues at most ``queue_bytes`` (one frame of the link by default). With a
+    ``memory`` of some frames a receiver fuses a partner's last message again, older, for that many frames while
+    nothing newer arrives from it."""
 
     def __init__(self, link: Link, levels: MessageLevels, conditions: Conditions, payload: PayloadSizes,
-                 shared: bool = False, velocities_with: Sequence[str] = (), feature_flow: bool = False):
+                 shared: bool = False, velocities_with: Sequence[str] = (), feature_flow: bool = False,
+                 queue_bytes: int | None = None, memory: int = 0):
         self.link = link
+        self.memory = int(memory)
+        # (receiver, sender id): the last delivery, the frame it arrived in and that frame's timestamp
+        self._held: dict[tuple[str, str], tuple[Delivery, int, float]] = {}
+        self.queue_bytes = link.frame_bytes if queue_bytes is None else int(queue_bytes)
+        self._backlog = Backlog()
         self.velocities_with = frozenset(velocities_with)
         self.feature_flow = bool(feature_flow)
         self.levels = levels
@@ -101,6 +128,8 @@ class Channel:
         self._seed = int(seed)
         self._t = 0
         self._episode = None
+        self._backlog = Backlog()
+        self._held = {}
         self._history = deque(maxlen=self.conditions.history + 1 + self.feature_flow)  # + the frame before
 
     def hold(self, episode: Sequence[FrameView]) -> None:
@@ -129,11 +158,17 @@ class Channel:
         return self.conditions.latency_ms(jitter, np.broadcast_to(handshakes[None, :], jitter.shape), self.link.rate)
 
     def serve(self, view: FrameView, requests: Requests, receivers: Sequence[int]) -> Served:
-        """Serve ``requests`` on the current frame for the live ``receivers`` (frame indices): cheapest first
-        within the budget (handshakes first); then, under the conditions, lose some messages and deliver the
-        others late, at the poses their senders reported."""
-        allocation = allocate(requests.receivers, requests.costs, view.handshake_in, self.link.frame_bytes,
-                              self.shared)
+        """Serve ``requests`` on the current frame for the live ``receivers`` (frame indices): per receiver,
+        cheapest first within its budget (handshakes first), or on the shared medium (:mod:`coopenv.medium`);
+        then, under the conditions, lose some messages and deliver the others late, at the poses their senders
+        reported. Changes nothing: :meth:`commit` keeps the medium's queue after a step."""
+        served = self._serve_medium(view, requests, receivers) if self.shared else \
+            self._serve_per_receiver(view, requests, receivers)
+        return self._with_memory(view, served, receivers) if self.memory else served
+
+    def _serve_per_receiver(self, view: FrameView, requests: Requests, receivers: Sequence[int]) -> Served:
+        """:meth:`serve` with a budget per receiver."""
+        allocation = allocate(requests.receivers, requests.costs, view.handshake_in, self.link.frame_bytes)
         transmitted: dict[int, dict[int, int]] = {r: {} for r in receivers}
         served = allocation.served
         for r, k, level in zip(requests.receivers[served].tolist(), requests.senders[served].tolist(),
@@ -146,9 +181,63 @@ class Channel:
             return Served(allocation, transmitted, None, latency, lost, record.draws)
         deliveries: dict[int, dict[int, Delivery]] = {r: {} for r in transmitted}
         links = [(r, k, level) for r, got in transmitted.items() for k, level in got.items()]
+        outcomes = self._outcomes(view, links)
+        for r, k, level in links:
+            outcome = outcomes[r, k, level]
+            if outcome is None:
+                lost[r].append(k)
+            else:
+                latency[r][k], deliveries[r][k] = outcome
+        return Served(allocation, transmitted, deliveries, latency, lost, record.draws)
+
+    def commit(self, served: Served) -> None:
+        """After a step: the shared medium's queue becomes what ``served`` left waiting, and the memory holds the
+        messages that arrived (those older than the memory are let go)."""
+        if served.backlog is not None:
+            self._backlog = served.backlog
+        if self.memory:
+            for key, (delivery, at_s) in served.kept.items():
+                self._held[key] = (delivery, self._t, at_s)
+            self._held = {key: held for key, held in self._held.items() if self._t - held[1] < self.memory}
+
+    def _with_memory(self, view: FrameView, served: Served, receivers: Sequence[int]) -> Served:
+        """``served`` with every partner's last message held again, as old as it now is, where nothing newer
+        arrived from it this frame (lost or not asked for) and it arrived at most ``memory`` frames ago."""
+        ids, now_s = view.ids, float(view.frame.timestamp)
+        kept, held = {}, {r: {} for r in receivers}
+        for r in receivers:
+            for k in served.arrived(r):
+                delivery = served.deliveries[r][k] if served.deliveries is not None else \
+                    self._outcomes(view, [(r, k, served.transmitted[r][k])])[r, k, served.transmitted[r][k]][1]
+                kept[ids[r], ids[k]] = (delivery, now_s)
+            for k in view.slots[r][view.slots[r] >= 0].tolist():
+                entry = self._held.get((ids[r], ids[k]))
+                if (ids[r], ids[k]) in kept or entry is None or self._t - entry[1] > self.memory:
+                    continue
+                delivery, _, at_s = entry
+                held[r][k] = replace(delivery, age_ms=delivery.age_ms + (now_s - at_s) * 1000.0)
+        deliveries = served.deliveries
+        if deliveries is None and any(held.values()):  # the current data as deliveries, beside the held ones
+            deliveries = {r: {k: kept[ids[r], ids[k]][0] for k in served.arrived(r)} for r in receivers}
+        return replace(served, deliveries=deliveries, held=held, kept=kept)
+
+    @property
+    def backlog(self) -> Backlog:
+        """The messages waiting in the senders' queues of the shared medium (none per receiver)."""
+        return self._backlog
+
+    def _outcomes(self, view: FrameView, links: Sequence[tuple[int, int, int]]
+                  ) -> dict[tuple[int, int, int], tuple[float, Delivery] | None]:
+        """Each (receiver, sender, level) link's outcome in the current frame: None if lost, else its latency
+        (ms) and delivery; worked out once per frame and link (kept with the frame's view). Under ideal
+        conditions nothing is lost and the data are the current frame's."""
+        record = self.frame(view, self._t)
         known = record.outcomes
-        missing = [link for link in links if link not in known]
-        if missing:
+        missing = [link for link in dict.fromkeys(links) if link not in known]
+        if missing and self.conditions.ideal:
+            for r, k, level in missing:
+                known[r, k, level] = (0.0, self._delivery(view, k, level, 0.0))
+        elif missing:
             r_, k_, level_ = (np.array(column, dtype=np.int64) for column in zip(*missing, strict=True))
             # Every new link's latency and loss at once (elementwise: the same numbers one at a time).
             ms = self.conditions.latency_ms(record.draws.jitter[r_, k_], view.costs[k_, level_],
@@ -157,13 +246,105 @@ class Channel:
                                         np.linalg.norm(view.relative[r_, k_, :2, 3], axis=-1)).tolist()
             for (r, k, level), link_ms, is_lost in zip(missing, ms, gone, strict=True):
                 known[r, k, level] = None if is_lost else (link_ms, self._delivery(view, k, level, link_ms))
-        for r, k, level in links:
-            outcome = known[r, k, level]
-            if outcome is None:
-                lost[r].append(k)
-            else:
-                latency[r][k], deliveries[r][k] = outcome
-        return Served(allocation, transmitted, deliveries, latency, lost, record.draws)
+        return known
+
+    def _serve_medium(self, view: FrameView, requests: Requests, receivers: Sequence[int]) -> Served:
+        """:meth:`serve` on the shared medium: the queued messages and the frame's new ones scheduled per group
+        of vehicles in range (:func:`coopenv.medium.schedule`), the new ones that wait prepared now (their data
+        are the ones asked for), those that leave the queue delivered older by the frames they waited."""
+        ids, now_s = view.ids, float(view.frame.timestamp)
+        live = set(receivers)
+        # The frame's new messages: a broadcast per sender and level of boxes or a full map, a unicast per sparse map.
+        grouped: dict[tuple, list[int]] = {}
+        for j, (r, k, level) in enumerate(zip(requests.receivers.tolist(), requests.senders.tolist(),
+                                              requests.asked.tolist(), strict=True)):
+            key = (k, level) if self.levels.kind(level) in ("boxes", "full") else (k, level, r)
+            grouped.setdefault(key, []).append(j)
+        new = {Message(ids[key[0]], key[1], tuple(ids[requests.receivers[j]] for j in js),
+                       int(requests.costs[js[0]]), now_s): js for key, js in grouped.items()}
+        group = domains(view.slots)
+        talking = (view.slots >= 0).any(axis=1)
+        handshakes = self.payload.handshake(np.array([len(d) for d in view.ego_detections])) * talking
+        sent, waiting, dropped, airtime = [], [], [], {}
+        for g in np.unique(group).tolist():
+            members = {ids[i] for i in np.flatnonzero(group == g).tolist()}
+            plan = schedule([m for m in self._backlog.messages if m.sender in members],
+                            [m for m in new if m.sender in members], int(handshakes[group == g].sum()),
+                            self.link.frame_bytes, self.queue_bytes)
+            sent += plan.sent
+            waiting += plan.waiting
+            dropped += plan.dropped
+            airtime[g] = plan.airtime
+        fresh = set(new)
+        asked = requests.receivers
+        queued: dict[int, list[int]] = {r: [] for r in receivers}
+        for m in waiting:
+            for j in new.get(m, ()):
+                queued[int(asked[j])].append(int(requests.senders[j]))
+        # New messages that wait carry the data of this frame's links, prepared now.
+        prepared = self._outcomes(view, [(view.index[r], view.index[m.sender], m.level)
+                                         for m in waiting if m in fresh for r in m.receivers])
+        waiting = [replace(m, outcomes=tuple(prepared[view.index[r], view.index[m.sender], m.level]
+                                             for r in m.receivers)) if m in fresh else m for m in waiting]
+        transmitted: dict[int, dict[int, int]] = {r: {} for r in receivers}
+        arrivals: dict[int, dict[int, tuple[float, Delivery] | None]] = {r: {} for r in receivers}
+        sent_bytes: dict[int, dict[int, int]] = {r: {} for r in receivers}
+        queued_from_before = False
+        for m in sent:
+            k = view.index.get(m.sender)
+            for position, receiver in enumerate(m.receivers):
+                r = view.index.get(receiver)
+                if k is None or r not in live:
+                    continue  # the sender or the receiver has left the scene since it was asked for
+                if m in fresh:
+                    outcome = None if self.conditions.ideal else self._outcomes(view, [(r, k, m.level)])[r, k, m.level]
+                    outcome = (0.0, None) if self.conditions.ideal else outcome
+                else:  # it waited: its data are as old as when asked for, plus the wait
+                    queued_from_before = True
+                    outcome = m.outcomes[position]
+                    if outcome is not None:
+                        waited_ms = (now_s - m.asked_s) * 1000.0
+                        outcome = (outcome[0] + waited_ms, replace(outcome[1], age_ms=outcome[1].age_ms + waited_ms))
+                held = arrivals[r].get(k)
+                if k not in transmitted[r] or _fresher(outcome, held):
+                    transmitted[r][k], arrivals[r][k], sent_bytes[r][k] = m.level, outcome, m.cost
+        if self.conditions.ideal and queued_from_before:  # current data now need deliveries beside the late ones
+            for r, got in arrivals.items():
+                for k, outcome in got.items():
+                    if outcome == (0.0, None):
+                        got[k] = self._outcomes(view, [(r, k, transmitted[r][k])])[r, k, transmitted[r][k]]
+        deliveries = None if self.conditions.ideal and not queued_from_before else {r: {} for r in receivers}
+        latency = {r: {} for r in receivers}
+        lost: dict[int, list[int]] = {r: [] for r in receivers}
+        for r, got in arrivals.items():
+            for k, outcome in got.items():
+                if outcome is None:
+                    lost[r].append(k)
+                else:
+                    latency[r][k] = outcome[0]
+                    if deliveries is not None:
+                        deliveries[r][k] = outcome[1]
+        on_air = np.zeros(len(requests.costs), dtype=bool)
+        for m in sent:
+            if m in fresh:
+                on_air[new[m]] = True
+        n = len(ids)
+        taken = view.handshake_in.astype(np.int64).copy()
+        for m in sent:
+            for receiver in m.receivers:
+                if receiver in view.index:
+                    taken[view.index[receiver]] += m.cost
+        gone = np.zeros(len(requests.costs), dtype=bool)
+        for m in dropped:
+            gone[new[m]] = True
+        allocation = Allocation(on_air, taken, np.bincount(asked[gone], minlength=n))
+        backlog = Backlog(tuple(sorted(waiting, key=lambda m: m.asked_s)))
+        medium = {r: (airtime[group[r]], sum(m.cost for m in backlog.messages
+                                             if view.index.get(m.sender, -1) >= 0
+                                             and group[view.index[m.sender]] == group[r]))
+                  for r in receivers}
+        return Served(allocation, transmitted, deliveries, latency, lost, self.frame(view, self._t).draws,
+                      queued=queued, backlog=backlog, medium=medium, sent_bytes=sent_bytes)
 
     # ------------------------------------------------------------------------------------ late data
     def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
@@ -204,3 +385,13 @@ class Channel:
             return self._episode[t]
         back = self._t - t
         return self._history[-1 - back] if back < len(self._history) else None
+
+
+def _fresher(outcome, held) -> bool:
+    """Whether a second message from one sender in one frame replaces the first: it arrived and carries newer data."""
+    if outcome is None:
+        return False
+    if held is None:
+        return True
+    age = 0.0 if outcome[1] is None else outcome[1].age_ms  # no delivery: the current frame's data (ideal)
+    return age < (0.0 if held[1] is None else held[1].age_ms)

@@ -178,33 +178,26 @@ class Allocation:
     dropped: np.ndarray
 
 
-def allocate(receivers: np.ndarray, costs: np.ndarray, handshake: np.ndarray, budget: int,
-             shared_channel: bool = False) -> Allocation:
-    """Serve requests cheapest first within the budget; drop the rest.
+def allocate(receivers: np.ndarray, costs: np.ndarray, handshake: np.ndarray, budget: int) -> Allocation:
+    """Serve requests cheapest first within each receiver's budget; drop the rest.
 
     ``receivers`` (R,) is the receiver of each request, ``costs`` (R,) its bytes, ``handshake`` (A,) the
-    handshake bytes each of the A receivers takes in first. Per receiver (default) each has ``budget`` bytes;
-    with ``shared_channel`` all transmissions share one ``budget`` for the frame. Ties keep request order.
+    handshake bytes each of the A receivers takes in first; each receiver has ``budget`` bytes. Ties keep
+    request order. (The shared medium's schedule is :func:`coopenv.medium.schedule`.)
     """
     receivers = np.asarray(receivers, dtype=np.int64)
     costs = np.asarray(costs, dtype=np.int64)
     handshake = np.asarray(handshake, dtype=np.int64)
     n_agents = len(handshake)
     served = np.zeros(len(costs), dtype=bool)
-    order = np.argsort(costs, kind="stable")
-    if shared_channel:
-        left = budget - int(handshake.sum())
-        cumulative = np.cumsum(costs[order])
-        served[order[cumulative <= left]] = True
-    else:
-        # Per receiver: sort by (receiver, cost), cumulative cost within each receiver.
-        order = np.lexsort((np.arange(len(costs)), costs, receivers))
-        sorted_receivers, sorted_costs = receivers[order], costs[order]
-        cumulative = np.cumsum(sorted_costs)
-        starts = np.searchsorted(sorted_receivers, np.arange(n_agents))
-        before = np.concatenate([[0], cumulative])[starts]
-        within = cumulative - before[sorted_receivers]
-        served[order[within <= (budget - handshake)[sorted_receivers]]] = True
+    # Per receiver: sort by (receiver, cost), cumulative cost within each receiver.
+    order = np.lexsort((np.arange(len(costs)), costs, receivers))
+    sorted_receivers, sorted_costs = receivers[order], costs[order]
+    cumulative = np.cumsum(sorted_costs)
+    starts = np.searchsorted(sorted_receivers, np.arange(n_agents))
+    before = np.concatenate([[0], cumulative])[starts]
+    within = cumulative - before[sorted_receivers]
+    served[order[within <= (budget - handshake)[sorted_receivers]]] = True
     taken = handshake + np.bincount(receivers[served], weights=costs[served], minlength=n_agents).astype(np.int64)
     dropped = np.bincount(receivers[~served], minlength=n_agents)
     return Allocation(served, taken, dropped)

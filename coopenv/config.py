@@ -39,6 +39,7 @@ MAX_EPISODE_SEEDS = 2 ** 31  # the pool unseeded resets draw from when episode_s
 MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of float32 per agent and frame
 MAX_BYTES_PER_VALUE = 8  # a float64
 MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
+MAX_MEMORY = 10  # frames a receiver may keep fusing a partner's last message (1 s at 10 Hz; the observation's age cap)
 LATE_MERGES = ("own-first", "score")
 MAP_COMPENSATIONS = ("auto", "none", "object-motion", "feature-flow")
 
@@ -158,7 +159,9 @@ class AgentConfig:
 class ChannelConfig:
     """The links: ``budget`` bytes per frame (a link preset such as "dsrc-27", "cv2x-7.2", "dsrc-3.6", or a
     number of bytes up to :data:`~coopenv.comm.MAX_BUDGET`; after checking, the bytes), per receiver or for all
-    links at once (``shared_channel``); the request ``levels`` (the sparse cell fractions between boxes and the
+    links on one medium with queues (``shared_channel``: :mod:`coopenv.medium`); ``memory``: for how many frames
+    a receiver fuses a partner's last message again, moved to its time, while nothing newer arrives from it (0:
+    each message serves its frame only); the request ``levels`` (the sparse cell fractions between boxes and the
     full map: :class:`~coopenv.comm.MessageLevels`), ``bytes_per_value`` (1 to :data:`MAX_BYTES_PER_VALUE`)
     each; ``conditions`` (a preset name or a :class:`~coopenv.conditions.Conditions`) with
     ``pose_noise=(metres, degrees)``, ``latency=`` and ``loss=`` overriding its knobs (after checking,
@@ -167,6 +170,7 @@ class ChannelConfig:
 
     budget: str | int = "cv2x-7.2"
     shared_channel: bool = False
+    memory: int = 0
     levels: tuple[float, ...] | MessageLevels = DEFAULT_SPARSE
     bytes_per_value: int = 2
     conditions: str | Conditions = "v2x-vit"
@@ -180,6 +184,9 @@ class ChannelConfig:
         object.__setattr__(self, "link", link)
         object.__setattr__(self, "budget", link.frame_bytes)
         object.__setattr__(self, "shared_channel", flag(self.shared_channel, "shared_channel"))
+        if integer(self.memory, "memory (frames)", 0) > MAX_MEMORY:
+            raise ValueError(f"memory must be an integer from 0 to {MAX_MEMORY} frames, got {self.memory!r}")
+        object.__setattr__(self, "memory", int(self.memory))
         if not isinstance(self.levels, MessageLevels):
             object.__setattr__(self, "levels", MessageLevels(self.levels))
         if integer(self.bytes_per_value, "bytes_per_value", 1) > MAX_BYTES_PER_VALUE:

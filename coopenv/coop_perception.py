@@ -142,7 +142,7 @@ class CoopPerceptionEnv(ParallelEnv):
             if compensation == "feature-flow" else self.backend.payload
         self.channel = Channel(channel.link, channel.levels, channel.conditions, self.payload,
                                channel.shared_channel, config.detector.velocities_with(compensation),
-                               compensation == "feature-flow")
+                               compensation == "feature-flow", memory=channel.memory)
         self._tracks = OwnTracks() if self.channel.velocities_with else None
         self._merge = config.detector.merge(config.channel.conditions)
         self._make_source, self.possible_agents = open_source(scenario=scene.scenario, n_cavs=scene.n_cavs,
@@ -253,6 +253,7 @@ class CoopPerceptionEnv(ParallelEnv):
         s = self._serve(view, actions)  # stages 1-5: requests, channel, fusion, quality, reward
         self._record = StepRecord(self._t, view, s.requests, s.served, s.fused.detections, s.quality, s.terms)
         infos = self._infos(self._record)
+        self.channel.commit(s.served)
         self._remember(view, s.served, s.fused.detections, s.rewards)
         return self._advance(view, s.rewards, infos)
 
@@ -319,7 +320,7 @@ class CoopPerceptionEnv(ParallelEnv):
         live = [view.index[a] for a in self.agents]
         detections = [view.ego_detections[i] for i in live]
         quality = view.ego_quality[live].astype(np.float64)
-        got = [j for j, i in enumerate(live) if served.arrived(i)]
+        got = [j for j, i in enumerate(live) if served.arrived(i) or served.held.get(i)]
         pending: list[tuple[Hashable, list[int]]] = []
         todo = got
         if got and self.fusion_memo and self._episode is not None:
@@ -351,8 +352,8 @@ class CoopPerceptionEnv(ParallelEnv):
                                    if levels.kind(level) == "sparse"})
                 for i in receivers], merge=self._merge)
         return self.backend.detect_delivered(view.state, receivers,
-                                             [list(served.deliveries[i].values()) for i in receivers],
-                                             merge=self._merge)
+                                             [[*served.deliveries[i].values(), *served.held.get(i, {}).values()]
+                                              for i in receivers], merge=self._merge)
 
     @staticmethod
     def _arrived_key(served: Served, receiver: int) -> tuple:
@@ -360,8 +361,14 @@ class CoopPerceptionEnv(ParallelEnv):
         sender's index and level. Under conditions that names each delivery exactly: which messages are lost,
         their latency, the frame their data were captured in and the pose reported with it are pure functions
         of the episode, the frame, the link and the level (the draws are seeded by them, the whole episode is
-        held), so the key needs no capture frame or pose."""
-        return tuple(served.transmitted[receiver].items())
+        held), so the key needs no capture frame or pose; a message that waited in the shared medium's queue is
+        named by its data's age too."""
+        if served.deliveries is None:
+            return tuple(served.transmitted[receiver].items())
+        got = served.deliveries[receiver]
+        held = tuple(("held", k, d.kind, d.fraction, d.age_ms) for k, d in served.held.get(receiver, {}).items())
+        return tuple((k, level, got[k].age_ms if k in got else None)
+                     for k, level in served.transmitted[receiver].items()) + held
 
     def _quality(self, view: FrameView, fused: Fused) -> np.ndarray:
         """Quality: each live receiver's detections against its ground truth (those not known yet scored in

@@ -9,10 +9,14 @@ and fill them on every step (TorchRL's ``PettingZooWrapper``, BenchMARL, Tiansho
     requested        (P,) int   the level asked of each slot (0 nothing)
     served           (P,) int   the level transmitted within the budget (0 nothing)
     arrived, lost, dropped (P,) bool   a message reached the receiver / was lost on the air / was requested
-                                but not transmitted
+                                but neither transmitted nor queued
+    queued           (P,) bool  the request waits in its sender's queue (the shared medium; never per receiver)
+    held             (P,) bool  nothing new arrived and the partner's last message was fused again (``memory``)
+    airtime_bytes, backlog_bytes   numbers   the bytes on the air this frame and waiting in the queues after it,
+                                in the receiver's medium (per receiver: its own bytes, and 0)
     link_bytes       (P,) int   bytes of what was transmitted
-    latency_ms, age_ms (P,) float   each arrived message's latency and the age of the data it carried (0 where
-                                nothing arrived: read ``arrived``)
+    latency_ms, age_ms (P,) float   each arrived message's latency and the age of the data fused from each slot
+                                (arrived or held; 0 where nothing was: read ``arrived`` and ``held``)
     pose_error       (P, 3) float   the error of each slot partner's reported pose (dx m, dy m, dyaw deg)
     reward_<term>    number     each term of the reward (:class:`coopenv.rewards.Reward`)
 
@@ -67,7 +71,8 @@ def reset_infos(view: FrameView, agents: Sequence[str], possible_agents: Sequenc
             "detections": 0, "partner": _slot_partners(view, view.index[agent], agent_index),
             "requested": np.zeros(partners, np.int64), "served": np.zeros(partners, np.int64),
             "arrived": np.zeros(partners, bool), "lost": np.zeros(partners, bool),
-            "dropped": np.zeros(partners, bool), "link_bytes": np.zeros(partners, np.int64),
+            "dropped": np.zeros(partners, bool), "queued": np.zeros(partners, bool), "held": np.zeros(partners, bool),
+            "airtime_bytes": 0, "backlog_bytes": 0, "link_bytes": np.zeros(partners, np.int64),
             "latency_ms": np.zeros(partners), "age_ms": np.zeros(partners), "pose_error": np.zeros((partners, 3)),
             **{f"reward_{name}": 0.0 for name in term_names},
         }
@@ -87,11 +92,12 @@ def flat_infos(record: StepRecord, agents: Sequence[str], possible_agents: Seque
         i = view.index[agent]
         slots = view.slots[i]
         got, lost = served.transmitted[i], set(served.lost[i])
-        arrived = set(served.arrived(i))
+        arrived, waits, held = set(served.arrived(i)), set(served.queued.get(i, ())), served.held.get(i, {})
+        airtime, backlog = served.medium.get(i, (int(served.allocation.bytes[i]), 0))
         requested = np.where(slots >= 0, np.asarray(record.requests.per_slot[agent], np.int64), NOTHING)
         level = np.zeros(partners, np.int64)
         link_bytes = np.zeros(partners, np.int64)
-        reached, was_lost = np.zeros(partners, bool), np.zeros(partners, bool)
+        reached, was_lost, queued, again = (np.zeros(partners, bool) for _ in range(4))
         latency, age = np.zeros(partners), np.zeros(partners)
         pose_error = np.zeros((partners, 3))
         for slot, k in enumerate(slots.tolist()):
@@ -100,18 +106,21 @@ def flat_infos(record: StepRecord, agents: Sequence[str], possible_agents: Seque
             pose_error[slot] = errors[k]
             if k in got:
                 level[slot] = got[k]
-                link_bytes[slot] = view.costs[k, got[k]]
-            was_lost[slot] = k in lost
+                link_bytes[slot] = served.link_bytes(i, k, view.costs)
+            was_lost[slot], queued[slot] = k in lost, k in waits
             if k in arrived:
                 reached[slot] = True
                 latency[slot] = served.latency_ms[i].get(k, 0.0)
                 age[slot] = 0.0 if served.deliveries is None else served.deliveries[i][k].age_ms
+            elif k in held:
+                again[slot], age[slot] = True, held[k].age_ms
         infos[agent] = {
             "frame": record.frame, "quality": float(record.quality[j]), "quality_ego": float(view.ego_quality[i]),
             "bytes": int(served.allocation.bytes[i]), "budget": int(budget),
             "handshake_bytes": int(view.handshake_in[i]), "detections": len(record.detections[j].scores),
             "partner": _slot_partners(view, i, agent_index), "requested": requested, "served": level,
-            "arrived": reached, "lost": was_lost, "dropped": (requested != NOTHING) & (level == NOTHING),
+            "arrived": reached, "lost": was_lost, "dropped": (requested != NOTHING) & (level == NOTHING) & ~queued,
+            "queued": queued, "held": again, "airtime_bytes": int(airtime), "backlog_bytes": int(backlog),
             "link_bytes": link_bytes, "latency_ms": latency, "age_ms": age, "pose_error": pose_error,
             **{f"reward_{name}": float(term[j]) for name, term in terms.items()},
         }
@@ -137,15 +146,18 @@ def rich_infos(record: StepRecord, agents: Sequence[str], level_names: Sequence[
                      for k, level in zip(slots, record.requests.per_slot[agent].tolist(), strict=True)
                      if level != NOTHING and k >= 0}
         served_names = {ids[k]: level_names[level] for k, level in got.items()}
-        lost = served.lost[i]
+        lost, waits = served.lost[i], {ids[k] for k in served.queued.get(i, ())}
+        airtime, backlog = served.medium.get(i, (taken[i], 0))
         gt_boxes, gt_labels = view.ground_truth[i]
         detections = record.detections[j]
         infos[agent] = {
             "frame": record.frame, "quality": quality[j], "quality_ego": ego_quality[i],
             "bytes": taken[i], "budget": budget, "requested": requested,
             "served": served_names,
-            "link_bytes": {ids[k]: costs[k][level] for k, level in got.items()},
-            "handshake_bytes": handshake[i], "dropped": sorted(set(requested) - set(served_names)),
+            "link_bytes": {ids[k]: served.link_bytes(i, k, costs) for k in got},
+            "handshake_bytes": handshake[i], "dropped": sorted(set(requested) - set(served_names) - waits),
+            "queued": sorted(waits), "airtime_bytes": int(airtime), "backlog_bytes": int(backlog),
+            "held": {ids[k]: d.age_ms for k, d in served.held.get(i, {}).items()},
             "lost": sorted(ids[k] for k in lost),
             "latency_ms": {ids[k]: ms for k, ms in served.latency_ms[i].items() if k not in lost},
             "age_ms": {ids[k]: (0.0 if served.deliveries is None else served.deliveries[i][k].age_ms)

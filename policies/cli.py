@@ -26,7 +26,7 @@ from coopenv.backends import DEFAULT_DETECTOR
 from coopenv.baselines import make_policy
 from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
-from coopenv.config import LATE_MERGES, MAP_COMPENSATIONS
+from coopenv.config import LATE_MERGES, MAP_COMPENSATIONS, MAX_MEMORY
 from perception.evaluation.conventions import CONVENTIONS
 
 __all__ = ["main"]
@@ -82,7 +82,7 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--data-dir", default=None, help="a recording to replay instead of live traffic")
     evaluate.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS),
                           help="channel conditions (default v2x-vit: localisation noise, data one frame old)")
-    _late_data_arguments(evaluate)
+    _channel_arguments(evaluate)
     evaluate.add_argument("--episodes", type=int, default=3)
     evaluate.add_argument("--frames", type=int, default=60)
     evaluate.add_argument("--seed", type=int, default=1000)
@@ -100,7 +100,7 @@ def _add_policy_commands(commands) -> None:
     render.add_argument("--budget", default="cv2x-7.2", help="a link preset or a byte count")
     render.add_argument("--scenario", default="intersection")
     render.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
-    _late_data_arguments(render)
+    _channel_arguments(render)
     render.add_argument("--frames", type=int, default=30, help="frames of the episode (default 30)")
     render.add_argument("--seed", type=int, default=1000)
     render.add_argument("--fps", type=float, default=10.0, help="video frames per second (default 10, real time)")
@@ -121,7 +121,7 @@ def _add_policy_commands(commands) -> None:
                        help="link presets or byte counts; with several, the environment copies cycle through them")
     train.add_argument("--scenario", default="intersection")
     train.add_argument("--conditions", default="v2x-vit", choices=sorted(PRESETS), help="channel conditions")
-    _late_data_arguments(train)
+    _channel_arguments(train)
     train.add_argument("--frames", type=int, default=60, help="frames per training episode")
     train.add_argument("--scenes", type=int, default=16, help="pool of pre-rolled training scenes (episode seeds)")
     train.add_argument("--envs", type=int, default=None,
@@ -188,8 +188,13 @@ def _run_demo(args) -> int:
     return 0
 
 
-def _late_data_arguments(parser) -> None:
-    """How receivers treat late partner data (coopenv.config.DetectorChoice)."""
+def _channel_arguments(parser) -> None:
+    """The medium, the receivers' memory and how they treat late partner data (coopenv.config.ChannelConfig and
+    DetectorChoice)."""
+    parser.add_argument("--shared-channel", action="store_true",
+                        help="one medium for the CAVs in range: broadcasts once, queues what a frame cannot carry")
+    parser.add_argument("--memory", type=int, default=0, choices=range(MAX_MEMORY + 1), metavar="FRAMES",
+                        help=f"frames a receiver fuses a partner's last message again (0 to {MAX_MEMORY}; 0)")
     parser.add_argument("--no-box-compensation", action="store_true",
                         help="merge partners' boxes where they were captured, not moved by their tracks' velocity")
     parser.add_argument("--late-merge", default="own-first", choices=LATE_MERGES,
@@ -204,8 +209,9 @@ def _late_data_arguments(parser) -> None:
                              "feature-flow where the detector can")
 
 
-def _late_data_config(args) -> dict:
-    return {"box_compensation": not args.no_box_compensation, "late_merge": args.late_merge,
+def _channel_config(args) -> dict:
+    return {"shared_channel": args.shared_channel, "memory": args.memory,
+            "box_compensation": not args.no_box_compensation, "late_merge": args.late_merge,
             "box_alignment": not args.no_box_alignment, "map_compensation": args.map_compensation}
 
 
@@ -228,7 +234,7 @@ def _run_evaluate(args) -> int:
     try:
         results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,
                         max_cycles=args.frames, conditions=args.conditions, conventions=args.conventions,
-                        **_late_data_config(args), **scene)
+                        **_channel_config(args), **scene)
     except PolicyMismatchError as error:
         raise SystemExit(f"coopenv evaluate: --policy: {error}") from None
     print(markdown_table(results))
@@ -251,7 +257,7 @@ def _run_render(args) -> int:
     policy = _policy(args.policy)
     budget = int(args.budget) if args.budget.isdigit() else args.budget
     env = CoopPerceptionEnv(detector=args.detector, budget=budget, scenario=args.scenario, max_cycles=args.frames,
-                            conditions=args.conditions, render_mode="rgb_array", **_late_data_config(args))
+                            conditions=args.conditions, render_mode="rgb_array", **_channel_config(args))
     if hasattr(policy, "check_env"):
         try:
             policy.check_env(env)
@@ -267,7 +273,7 @@ def _run_train(args) -> int:
 
     budgets = [int(b) if b.isdigit() else b for b in args.budget]
     config = {"detector": args.detector, "scenario": args.scenario, "max_cycles": args.frames, "cache": args.scenes,
-              "episode_seeds": args.scenes, "conditions": args.conditions, **_late_data_config(args)}
+              "episode_seeds": args.scenes, "conditions": args.conditions, **_channel_config(args)}
     variants = [{"budget": b} for b in budgets]
     path = Path(args.out) / "policy.pt"
     command = " ".join(["coopenv", *args.argv])

@@ -47,14 +47,6 @@ def test_allocation_per_receiver_serves_cheapest_first():
     assert allocation.bytes.tolist() == [500, 150] and allocation.dropped.tolist() == [1, 1]
 
 
-def test_allocation_on_a_shared_channel():
-    receivers = np.array([0, 1, 1, 2])
-    costs = np.array([400, 100, 300, 200])
-    allocation = allocate(receivers, costs, handshake=np.array([50, 50, 0]), budget=700, shared_channel=True)
-    assert allocation.served.tolist() == [False, True, True, True]  # 100 + 200 + 300 fit in 700 - 100
-    assert allocation.bytes.sum() <= 700 and allocation.dropped.tolist() == [1, 0, 0]
-
-
 def test_no_requests():
     allocation = allocate(np.zeros(0, np.int64), np.zeros(0, np.int64), np.array([10, 20]), 100)
     assert allocation.bytes.tolist() == [10, 20] and allocation.dropped.tolist() == [0, 0]

@@ -176,13 +176,15 @@ def test_budget_serves_cheapest_first_and_penalises_drops():
         assert rewards[agent] == pytest.approx(expected)
 
 
-def test_shared_channel_caps_the_total():
+def test_shared_channel_caps_the_airtime():
     env = coopenv.parallel_env(budget=50_000, shared_channel=True, map_compensation="none", **FAST)
-    env.reset(seed=1)
+    env.reset(seed=1)  # the four CAVs in range of each other: one medium
     _, _, _, _, infos = env.step({a: np.array([4, 4, 4]) for a in env.agents})
-    assert sum(i["bytes"] for i in infos.values()) <= 50_000
+    assert len({i["airtime_bytes"] for i in infos.values()}) == 1
+    assert 0 < next(iter(infos.values()))["airtime_bytes"] <= 50_000
     served = sum(int((i["served"] > 0).sum()) for i in infos.values())
-    assert 0 < served < 12
+    queued = sum(int(i["queued"].sum()) for i in infos.values())
+    assert 0 < served < 12 and queued > 0
 
 
 def test_more_data_finds_more():
@@ -420,7 +422,8 @@ def test_the_gymnasium_view_takes_any_baseline_as_the_others_policy():
     ({"partners": 4}, "partners"), ({"partners": 0}, "partners"), ({"partners": 1.5}, "partners"),
     ({"communication_range": float("nan")}, "communication_range"), ({"communication_range": 0}, "communication_range"),
     ({"budget": 0.5}, "budget"), ({"cost_weight": float("nan")}, "cost_weight"),
-    ({"drop_penalty": float("inf")}, "drop_penalty"),
+    ({"drop_penalty": float("inf")}, "drop_penalty"), ({"memory": -1}, "memory"), ({"memory": 11}, "memory"),
+    ({"memory": 1.0}, "memory"),
 ])
 def test_options_python_would_accept_silently_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):

@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # Bottom up, as docs/architecture.md draws them.
 LAYERS = [
     # messages, conditions, scoring and other parts that know nothing of the rest of coopenv
-    {"comm", "conditions", "quality", "rewards", "episode_cache", "lidar", "cluster", "oracle", "tracks"},
+    {"comm", "conditions", "quality", "rewards", "episode_cache", "lidar", "cluster", "oracle", "tracks", "medium"},
     # where frames come from, the detectors, what an agent observes
     {"sources", "sources.base", "sources.registry", "sources.highway", "sources.replay", "sources.scenarios",
      "sources.layouts", "sources.pedestrians", "sources.drivers", "sources.frame_assembly", "backends",

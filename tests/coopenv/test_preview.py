@@ -47,11 +47,12 @@ def test_preview_gives_the_steps_rewards_and_changes_nothing(shared_channel, cac
                                                  ({"team_reward": True}, False)])
 def test_independent_rewards_hold_where_the_env_says_so(config, independent):
     """With a budget per receiver and no team reward, what the others ask never changes an agent's reward."""
-    env = coopenv.parallel_env(**SCENE, budget="dsrc-3.6", **config)
+    env = coopenv.parallel_env(**SCENE, budget=30_000, **config)
     assert env.independent_rewards is independent
-    env.reset(seed=0)
+    env.reset(seed=1)  # all four in range of each other: one medium
+    env.step({a: np.zeros(env.partners, np.int64) for a in env.agents})  # the first frame's data are its own
     rng = np.random.default_rng(0)
     last = env.agents[-1]  # served after the others' requests of equal cost
-    mine = np.full(env.partners, 3)  # 2 % of every partner's map with its flow: more than a shared dsrc-3.6 takes
+    mine = np.full(env.partners, 3)  # 2 % of every partner's map with its flow: more than a shared 30 kB a frame takes
     seen = {env.preview({**random_actions(env, rng), last: mine})[last] for _ in range(12)}
     assert (len(seen) == 1) is independent

@@ -131,19 +131,23 @@ def test_train_policy_refuses_non_finite_or_out_of_range_numbers(tmp_path, optio
     assert not (tmp_path / "p").exists()  # refused by the parser, before any training starts
 
 
-def test_the_late_data_flags_reach_the_environments_keywords():
+def test_the_channel_flags_reach_the_environments_keywords():
     import argparse
 
-    from policies.cli import _late_data_arguments, _late_data_config
+    from policies.cli import _channel_arguments, _channel_config
 
     parser = argparse.ArgumentParser()
-    _late_data_arguments(parser)
-    assert _late_data_config(parser.parse_args([])) == {"box_compensation": True, "late_merge": "own-first",
-                                                        "box_alignment": True, "map_compensation": "auto"}
-    flags = ["--no-box-compensation", "--late-merge", "score", "--no-box-alignment", "--map-compensation",
-             "object-motion"]
-    assert _late_data_config(parser.parse_args(flags)) == {"box_compensation": False, "late_merge": "score",
-                                                           "box_alignment": False, "map_compensation": "object-motion"}
+    _channel_arguments(parser)
+    assert _channel_config(parser.parse_args([])) == {
+        "shared_channel": False, "memory": 0, "box_compensation": True, "late_merge": "own-first",
+        "box_alignment": True, "map_compensation": "auto"}
+    flags = ["--shared-channel", "--memory", "2", "--no-box-compensation", "--late-merge", "score",
+             "--no-box-alignment", "--map-compensation", "object-motion"]
+    assert _channel_config(parser.parse_args(flags)) == {
+        "shared_channel": True, "memory": 2, "box_compensation": False, "late_merge": "score",
+        "box_alignment": False, "map_compensation": "object-motion"}
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--memory", "11"])
 
 
 @pytest.mark.parametrize("suffix", [".gif", ".mp4"])

@@ -22,7 +22,7 @@ def test_baselines_fit_the_action_spaces(mode):
             assert env.action_space(agent).contains(policy.act(observation)), name
 
 
-@pytest.mark.parametrize("name", ["where2comm", "where2comm-fresh", "when2com", "knapsack"])
+@pytest.mark.parametrize("name", ["where2comm", "where2comm-fresh", "when2com", "knapsack", "oldest-first"])
 @pytest.mark.parametrize("budget", ["dsrc-3.6", "cv2x-7.2", 25_000])
 def test_budget_aware_baselines_never_get_dropped(name, budget):
     env = coopenv.parallel_env(budget=budget, **FAST)
@@ -55,6 +55,21 @@ def test_the_latency_aware_where2comm_gets_only_maps_that_arrive_within_the_fram
     assert len(fresh) > 40 and sum(ms > 100.0 for ms, _ in fresh) < sum(ms > 100.0 for ms, _ in plain)
     assert sum(ms <= 100.0 for ms, _ in fresh) / len(fresh) > 0.85
     assert len(served("where2comm-fresh", "v2x-vit")) > 40
+
+
+def test_the_age_of_information_rule_asks_its_partners_in_turn():
+    """oldest-first asks one partner a frame, the one whose last data are oldest: every partner in turn."""
+    env = coopenv.parallel_env(budget="dsrc-27", memory=3, **FAST)
+    policy = make_policy("oldest-first")
+    observations, _ = env.reset(seed=1)
+    asked = []
+    for _ in range(6):
+        actions = {a: policy.act(o) for a, o in observations.items()}
+        observations, _, _, _, infos = env.step(actions)
+        asked.append(sorted(infos["cav0"]["requested"]))
+    assert all(len(partners) == 1 for partners in asked)
+    partners = sum(1 for s in env.unwrapped._now().slots[env.unwrapped._now().index["cav0"]] if s >= 0)
+    assert len({p for a in asked[:partners] for p in a}) == partners  # none asked twice before all were asked
 
 
 def test_unbounded_baselines_ask_and_get_dropped():

@@ -1,0 +1,122 @@
+"""The shared medium (shared_channel=True): broadcasts once, the queue, and what a request does to later frames."""
+
+import numpy as np
+import pytest
+
+import coopenv
+from coopenv.lidar import LidarSimulator
+from coopenv.medium import Message, domains, schedule
+
+SCENE = {"detector": "oracle", "lidar": LidarSimulator(8, 256), "max_cycles": 5, "shared_channel": True}
+SPARSE_10 = 4  # nothing, boxes, sparse 0.5 %, 2 %, 10 %, full
+FULL = 5
+
+
+def message(sender: str, cost: int, asked_s: float = 0.0) -> Message:
+    return Message(sender, SPARSE_10, ("r",), cost, asked_s)
+
+
+def test_the_queue_goes_first_then_new_messages_cheapest_first_and_what_does_not_fit_waits_or_is_dropped():
+    old = message("a", 300, asked_s=0.0)
+    small, big, huge = message("b", 100, 0.1), message("a", 600, 0.1), message("c", 2000, 0.1)
+    plan = schedule([old], [big, small, huge], handshakes=100, frame_bytes=1000, queue_bytes=600)
+    assert plan.sent == (old, small) and plan.airtime == 500
+    assert plan.waiting == (big,)  # a 600-byte message in a queue of 600
+    assert plan.dropped == (huge,)  # it could never fit a frame
+    still = message("a", 500, 0.05)
+    full_queue = schedule([message("b", 600), still], [message("a", 300, 0.1)], 0, 1000, queue_bytes=600)
+    assert full_queue.waiting == (still,)  # b's went first; a's still waits
+    assert full_queue.dropped[0].cost == 300  # 500 + 300 exceed a's queue
+    with pytest.raises(ValueError, match="frame_bytes"):
+        schedule([], [], 0, 0, 10)
+
+
+def test_vehicles_share_a_medium_with_everyone_they_reach_through_one_another():
+    slots = np.array([[1, -1], [0, 2], [1, -1], [-1, -1], [5, -1], [4, -1]])
+    assert domains(slots).tolist() == [0, 0, 0, 3, 4, 4]
+
+
+def test_a_full_map_asked_by_two_receivers_is_broadcast_once():
+    env = coopenv.parallel_env(budget=500_000, conditions="ideal", **SCENE)
+    env.reset(seed=1)
+    view = env.unwrapped._now()
+    sender = view.ids.index("cav0")
+    askers = [a for a in env.agents if (view.slots[view.index[a]] == sender).any()]
+    assert len(askers) >= 2
+    actions = {a: np.where(view.slots[view.index[a]] == sender, FULL, 0) for a in env.agents}
+    _, _, _, _, infos = env.step(actions)
+    for a in askers:
+        assert infos[a]["served"].max() == FULL and infos[a]["arrived"].any()
+    handshakes = sum(int(env.unwrapped.payload.handshake(len(d))) for d in view.ego_detections)
+    assert infos[askers[0]]["airtime_bytes"] == handshakes + view.costs[sender, FULL]  # once, for both
+
+
+def test_what_a_frame_cannot_carry_arrives_in_the_next_one_a_frame_older():
+    env = coopenv.parallel_env(budget=100_000, conditions="ideal", **SCENE)
+    env.reset(seed=1)
+    _, _, _, _, infos = env.step({a: np.array([SPARSE_10, 0, 0]) for a in env.agents})
+    waited = [a for a, i in infos.items() if i["queued"][0]]
+    assert waited and all(not infos[a]["dropped"].any() for a in waited)
+    assert sum(i["served"][0] == SPARSE_10 for i in infos.values()) == len(env.agents) - len(waited)
+    assert infos[waited[0]]["backlog_bytes"] > 0
+    _, _, _, _, infos = env.step({a: np.zeros(3, np.int64) for a in env.agents})  # nothing asked now
+    for a in waited:
+        assert infos[a]["served"][0] == SPARSE_10 and infos[a]["arrived"][0]
+        assert infos[a]["age_ms"][0] == pytest.approx(100.0)  # the frame it waited
+    assert all(i["backlog_bytes"] == 0 for i in infos.values())
+
+
+def test_a_request_changes_the_rewards_of_a_later_frame():
+    """On the shared medium, asking now fills the queue: the next frame's reward changes with this frame's request."""
+    def second_rewards(first: int) -> dict:
+        env = coopenv.parallel_env(budget=100_000, conditions="v2x-vit", **SCENE)
+        env.reset(seed=1)
+        env.step({a: np.array([first, 0, 0]) for a in env.agents})
+        _, rewards, _, _, _ = env.step({a: np.array([SPARSE_10, SPARSE_10, 0]) for a in env.agents})
+        return rewards
+
+    assert second_rewards(0) != second_rewards(SPARSE_10)
+
+
+def test_a_preview_leaves_the_queue_as_it_was():
+    env = coopenv.parallel_env(budget=100_000, conditions="ideal", **SCENE)
+    env.reset(seed=1)
+    ask = {a: np.array([SPARSE_10, 0, 0]) for a in env.agents}
+    env.unwrapped.preview(ask)
+    assert env.unwrapped.channel.backlog.bytes == 0
+    env.step(ask)
+    assert env.unwrapped.channel.backlog.bytes > 0
+    env.reset(seed=1)
+    assert env.unwrapped.channel.backlog.bytes == 0  # a new episode starts with empty queues
+
+
+@pytest.mark.parametrize("shared_channel", [False, True])
+def test_a_memory_fuses_a_partners_last_message_again_for_its_frames(shared_channel):
+    config = {**SCENE, "shared_channel": shared_channel, "conditions": "v2x-vit", "budget": "dsrc-27"}
+    nothing = np.zeros(3, np.int64)
+
+    def run(memory: int):
+        env = coopenv.parallel_env(memory=memory, **config)
+        env.reset(seed=1)
+        env.step({a: nothing for a in env.agents})  # the first frame's data are its own: ask in the second
+        _, _, _, _, infos = env.step({a: np.ones(3, np.int64) for a in env.agents})  # every partner's boxes
+        arrived = {a: i["arrived"].copy() for a, i in infos.items()}
+        frames = []
+        for _ in range(3):  # then nothing
+            _, rewards, _, _, infos = env.step({a: nothing for a in env.agents})
+            assert all(i["served"].sum() == 0 and i["bytes"] == i["handshake_bytes"] for i in infos.values())
+            frames.append((infos, rewards))
+        return arrived, frames
+
+    arrived, plain = run(0)
+    _, kept = run(2)
+    agent = next(a for a in arrived if arrived[a].any())
+    assert not any(infos[agent]["held"].any() for infos, _ in plain)  # without a memory nothing is held
+    # A memory of two frames fuses what arrived again for two frames, a frame older each time (v2x-vit's data
+    # arrive a frame old: 200 ms, then 300 ms), then lets it go.
+    for (infos, _), age in zip(kept[:2], (200.0, 300.0), strict=True):
+        assert infos[agent]["held"].tolist() == arrived[agent].tolist()
+        np.testing.assert_allclose(infos[agent]["age_ms"][arrived[agent]], age)
+    assert not kept[2][0][agent]["held"].any()
+    assert [r for _, r in kept[:2]] != [r for _, r in plain[:2]]  # what was asked earlier changes later rewards
+    assert kept[2][1] == plain[2][1]
