@@ -131,8 +131,9 @@ def _add_policy_commands(commands) -> None:
     train.add_argument("--n-steps", type=_count, default=128,
                        help="PPO rollout length per agent slot (default 128; SB3's 2048 times every slot is huge)")
     train.add_argument("--gamma", type=_number(0.0, 1.0), default=0.99,
-                       help="discount in [0, 1]; requests do not change later rewards, so 0 (a contextual bandit) is "
-                            "exact")
+                       help="discount in [0, 1]; per receiver and without a memory a request changes no later "
+                            "reward, so 0 (a contextual bandit) is exact there; --shared-channel and --memory give "
+                            "requests later consequences")
     train.add_argument("--learning-rate", type=_number(0.0, low_open=True), default=3e-4, help="> 0")
     train.add_argument("--ent-coef", type=_number(0.0), default=0.0, help="entropy bonus, >= 0")
     train.add_argument("--init", default=None,
