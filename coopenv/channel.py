@@ -252,22 +252,13 @@ class Channel:
         """:meth:`serve` on the shared medium: the queued messages and the frame's new ones scheduled per group
         of vehicles in range (:func:`coopenv.medium.schedule`), the new ones that wait prepared now (their data
         are the ones asked for), those that leave the queue delivered older by the frames they waited."""
-        ids, now_s = view.ids, float(view.frame.timestamp)
-        live = set(receivers)
-        # The frame's new messages: a broadcast per sender and level of boxes or a full map, a unicast per sparse map.
-        grouped: dict[tuple, list[int]] = {}
-        for j, (r, k, level) in enumerate(zip(requests.receivers.tolist(), requests.senders.tolist(),
-                                              requests.asked.tolist(), strict=True)):
-            key = (k, level) if self.levels.kind(level) in ("boxes", "full") else (k, level, r)
-            grouped.setdefault(key, []).append(j)
-        new = {Message(ids[key[0]], key[1], tuple(ids[requests.receivers[j]] for j in js),
-                       int(requests.costs[js[0]]), now_s): js for key, js in grouped.items()}
+        new = self._new_messages(view, requests)
         group = domains(view.slots)
         talking = (view.slots >= 0).any(axis=1)
         handshakes = self.payload.handshake(np.array([len(d) for d in view.ego_detections])) * talking
         sent, waiting, dropped, airtime = [], [], [], {}
         for g in np.unique(group).tolist():
-            members = {ids[i] for i in np.flatnonzero(group == g).tolist()}
+            members = {view.ids[i] for i in np.flatnonzero(group == g).tolist()}
             plan = schedule([m for m in self._backlog.messages if m.sender in members],
                             [m for m in new if m.sender in members], int(handshakes[group == g].sum()),
                             self.link.frame_bytes, self.queue_bytes)
@@ -275,76 +266,84 @@ class Channel:
             waiting += plan.waiting
             dropped += plan.dropped
             airtime[g] = plan.airtime
-        fresh = set(new)
-        asked = requests.receivers
         queued: dict[int, list[int]] = {r: [] for r in receivers}
         for m in waiting:
             for j in new.get(m, ()):
-                queued[int(asked[j])].append(int(requests.senders[j]))
+                queued[int(requests.receivers[j])].append(int(requests.senders[j]))
         # New messages that wait carry the data of this frame's links, prepared now.
         prepared = self._outcomes(view, [(view.index[r], view.index[m.sender], m.level)
-                                         for m in waiting if m in fresh for r in m.receivers])
+                                         for m in waiting if m in new for r in m.receivers])
         waiting = [replace(m, outcomes=tuple(prepared[view.index[r], view.index[m.sender], m.level]
-                                             for r in m.receivers)) if m in fresh else m for m in waiting]
+                                             for r in m.receivers)) if m in new else m for m in waiting]
+        transmitted, deliveries, latency, lost, sent_bytes = self._arrivals(view, sent, set(new), receivers)
+        on_air, gone = np.zeros(len(requests.costs), dtype=bool), np.zeros(len(requests.costs), dtype=bool)
+        for m in sent:
+            on_air[new.get(m, [])] = True
+        for m in dropped:
+            gone[new[m]] = True
+        taken = view.handshake_in.astype(np.int64).copy()
+        for m in sent:
+            for receiver in m.receivers:
+                if receiver in view.index:
+                    taken[view.index[receiver]] += m.cost
+        allocation = Allocation(on_air, taken, np.bincount(requests.receivers[gone], minlength=len(view.ids)))
+        backlog = Backlog(tuple(sorted(waiting, key=lambda m: m.asked_s)))
+        medium = {r: (airtime[group[r]], sum(m.cost for m in backlog.messages if m.sender in view.index
+                                             and group[view.index[m.sender]] == group[r])) for r in receivers}
+        return Served(allocation, transmitted, deliveries, latency, lost, self.frame(view, self._t).draws,
+                      queued=queued, backlog=backlog, medium=medium, sent_bytes=sent_bytes)
+
+    def _new_messages(self, view: FrameView, requests: Requests) -> dict[Message, list[int]]:
+        """The frame's new messages, each with the requests it answers: a broadcast per sender and level of boxes
+        or a full map, a unicast per sparse map (in request order)."""
+        grouped: dict[tuple, list[int]] = {}
+        for j, (r, k, level) in enumerate(zip(requests.receivers.tolist(), requests.senders.tolist(),
+                                              requests.asked.tolist(), strict=True)):
+            key = (k, level) if self.levels.kind(level) in ("boxes", "full") else (k, level, r)
+            grouped.setdefault(key, []).append(j)
+        now_s = float(view.frame.timestamp)
+        return {Message(view.ids[key[0]], key[1], tuple(view.ids[requests.receivers[j]] for j in js),
+                        int(requests.costs[js[0]]), now_s): js for key, js in grouped.items()}
+
+    def _arrivals(self, view: FrameView, sent: Sequence[Message], fresh: set, receivers: Sequence[int]):
+        """What the messages on the air this frame bring each live receiver: (transmitted levels, deliveries or
+        None, latency, lost senders, bytes per link). A message asked for this frame meets this frame's links; one
+        that waited arrives as prepared, older by its wait; of two from one sender the newer data count."""
+        now_s, live = float(view.frame.timestamp), set(receivers)
         transmitted: dict[int, dict[int, int]] = {r: {} for r in receivers}
-        arrivals: dict[int, dict[int, tuple[float, Delivery] | None]] = {r: {} for r in receivers}
+        arrivals: dict[int, dict[int, tuple[float, Delivery | None] | None]] = {r: {} for r in receivers}
         sent_bytes: dict[int, dict[int, int]] = {r: {} for r in receivers}
-        queued_from_before = False
+        waited_any = False
         for m in sent:
             k = view.index.get(m.sender)
             for position, receiver in enumerate(m.receivers):
                 r = view.index.get(receiver)
                 if k is None or r not in live:
                     continue  # the sender or the receiver has left the scene since it was asked for
-                if m in fresh:
-                    outcome = None if self.conditions.ideal else self._outcomes(view, [(r, k, m.level)])[r, k, m.level]
-                    outcome = (0.0, None) if self.conditions.ideal else outcome
-                else:  # it waited: its data are as old as when asked for, plus the wait
-                    queued_from_before = True
+                if m in fresh:  # (0.0, None): the current frame's data, under an ideal channel
+                    outcome = (0.0, None) if self.conditions.ideal else \
+                        self._outcomes(view, [(r, k, m.level)])[r, k, m.level]
+                else:
+                    waited_any = True
                     outcome = m.outcomes[position]
                     if outcome is not None:
                         waited_ms = (now_s - m.asked_s) * 1000.0
                         outcome = (outcome[0] + waited_ms, replace(outcome[1], age_ms=outcome[1].age_ms + waited_ms))
-                held = arrivals[r].get(k)
-                if k not in transmitted[r] or _fresher(outcome, held):
+                if k not in transmitted[r] or _fresher(outcome, arrivals[r].get(k)):
                     transmitted[r][k], arrivals[r][k], sent_bytes[r][k] = m.level, outcome, m.cost
-        if self.conditions.ideal and queued_from_before:  # current data now need deliveries beside the late ones
-            for r, got in arrivals.items():
-                for k, outcome in got.items():
-                    if outcome == (0.0, None):
-                        got[k] = self._outcomes(view, [(r, k, transmitted[r][k])])[r, k, transmitted[r][k]]
-        deliveries = None if self.conditions.ideal and not queued_from_before else {r: {} for r in receivers}
-        latency = {r: {} for r in receivers}
+        deliveries = None if self.conditions.ideal and not waited_any else {r: {} for r in receivers}
+        latency: dict[int, dict[int, float]] = {r: {} for r in receivers}
         lost: dict[int, list[int]] = {r: [] for r in receivers}
         for r, got in arrivals.items():
             for k, outcome in got.items():
                 if outcome is None:
                     lost[r].append(k)
-                else:
-                    latency[r][k] = outcome[0]
-                    if deliveries is not None:
-                        deliveries[r][k] = outcome[1]
-        on_air = np.zeros(len(requests.costs), dtype=bool)
-        for m in sent:
-            if m in fresh:
-                on_air[new[m]] = True
-        n = len(ids)
-        taken = view.handshake_in.astype(np.int64).copy()
-        for m in sent:
-            for receiver in m.receivers:
-                if receiver in view.index:
-                    taken[view.index[receiver]] += m.cost
-        gone = np.zeros(len(requests.costs), dtype=bool)
-        for m in dropped:
-            gone[new[m]] = True
-        allocation = Allocation(on_air, taken, np.bincount(asked[gone], minlength=n))
-        backlog = Backlog(tuple(sorted(waiting, key=lambda m: m.asked_s)))
-        medium = {r: (airtime[group[r]], sum(m.cost for m in backlog.messages
-                                             if view.index.get(m.sender, -1) >= 0
-                                             and group[view.index[m.sender]] == group[r]))
-                  for r in receivers}
-        return Served(allocation, transmitted, deliveries, latency, lost, self.frame(view, self._t).draws,
-                      queued=queued, backlog=backlog, medium=medium, sent_bytes=sent_bytes)
+                    continue
+                latency[r][k] = outcome[0]
+                if deliveries is not None:  # current data beside late ones need their deliveries too
+                    deliveries[r][k] = outcome[1] if outcome[1] is not None else \
+                        self._outcomes(view, [(r, k, transmitted[r][k])])[r, k, transmitted[r][k]][1]
+        return transmitted, deliveries, latency, lost, sent_bytes
 
     # ------------------------------------------------------------------------------------ late data
     def _delivery(self, view: FrameView, sender: int, level: int, latency_ms: float) -> Delivery:
