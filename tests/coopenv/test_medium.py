@@ -120,3 +120,23 @@ def test_a_memory_fuses_a_partners_last_message_again_for_its_frames(shared_chan
     assert not kept[2][0][agent]["held"].any()
     assert [r for _, r in kept[:2]] != [r for _, r in plain[:2]]  # what was asked earlier changes later rewards
     assert kept[2][1] == plain[2][1]
+
+
+@pytest.mark.parametrize("config", [{"shared_channel": False, "memory": 2}, {"memory": 2}])
+def test_queues_and_memory_give_the_same_rewards_live_pre_rolled_and_remembered(config):
+    """The fusion memo of a pre-rolled episode names what waited and what was held, so it serves what fusing gives."""
+    from coopenv.episode_cache import EpisodeCache
+
+    def rewards(env):
+        env.reset(seed=1)
+        rng = np.random.default_rng(0)
+        out = []
+        while env.agents:
+            out.append(env.step({a: rng.integers(0, FULL + 1, 3) for a in env.agents})[1])
+        return out
+
+    scene = {**SCENE, "conditions": "v2x-vit", "max_cycles": 6, **config}
+    live = rewards(coopenv.parallel_env(**scene))
+    cached = coopenv.parallel_env(cache=EpisodeCache(1), **scene)
+    assert rewards(cached) == live == rewards(cached)  # the second run reads the fusion memo
+    assert rewards(coopenv.parallel_env(cache=EpisodeCache(1), fusion_memo=0, **scene)) == live
