@@ -208,11 +208,11 @@ class Channel:
         for r in receivers:
             for k in served.arrived(r):
                 delivery = served.deliveries[r][k] if served.deliveries is not None else \
-                    self._outcomes(view, [(r, k, served.transmitted[r][k])])[r, k, served.transmitted[r][k]][1]
+                    self._outcome(view, r, k, served.transmitted[r][k])[1]
                 kept[ids[r], ids[k]] = (delivery, now_s)
             for k in view.slots[r][view.slots[r] >= 0].tolist():
-                entry = self._held.get((ids[r], ids[k]))
-                if (ids[r], ids[k]) in kept or entry is None or self._t - entry[1] > self.memory:
+                entry = self._held.get((ids[r], ids[k]))  # commit lets go of what is older than the memory
+                if (ids[r], ids[k]) in kept or entry is None:
                     continue
                 delivery, _, at_s = entry
                 held[r][k] = replace(delivery, age_ms=delivery.age_ms + (now_s - at_s) * 1000.0)
@@ -247,6 +247,10 @@ class Channel:
             for (r, k, level), link_ms, is_lost in zip(missing, ms, gone, strict=True):
                 known[r, k, level] = None if is_lost else (link_ms, self._delivery(view, k, level, link_ms))
         return known
+
+    def _outcome(self, view: FrameView, receiver: int, sender: int, level: int) -> tuple[float, Delivery] | None:
+        """One link's outcome in the current frame (:meth:`_outcomes`)."""
+        return self._outcomes(view, [(receiver, sender, level)])[receiver, sender, level]
 
     def _serve_medium(self, view: FrameView, requests: Requests, receivers: Sequence[int]) -> Served:
         """:meth:`serve` on the shared medium: the queued messages and the frame's new ones scheduled per group
@@ -311,7 +315,7 @@ class Channel:
         that waited arrives as prepared, older by its wait; of two from one sender the newer data count."""
         now_s, live = float(view.frame.timestamp), set(receivers)
         transmitted: dict[int, dict[int, int]] = {r: {} for r in receivers}
-        arrivals: dict[int, dict[int, tuple[float, Delivery | None] | None]] = {r: {} for r in receivers}
+        arrivals: dict[int, dict[int, tuple[float, Delivery] | None]] = {r: {} for r in receivers}
         sent_bytes: dict[int, dict[int, int]] = {r: {} for r in receivers}
         waited_any = False
         for m in sent:
@@ -320,9 +324,8 @@ class Channel:
                 r = view.index.get(receiver)
                 if k is None or r not in live:
                     continue  # the sender or the receiver has left the scene since it was asked for
-                if m in fresh:  # (0.0, None): the current frame's data, under an ideal channel
-                    outcome = (0.0, None) if self.conditions.ideal else \
-                        self._outcomes(view, [(r, k, m.level)])[r, k, m.level]
+                if m in fresh:
+                    outcome = self._outcome(view, r, k, m.level)
                 else:
                     waited_any = True
                     outcome = m.outcomes[position]
@@ -340,9 +343,8 @@ class Channel:
                     lost[r].append(k)
                     continue
                 latency[r][k] = outcome[0]
-                if deliveries is not None:  # current data beside late ones need their deliveries too
-                    deliveries[r][k] = outcome[1] if outcome[1] is not None else \
-                        self._outcomes(view, [(r, k, transmitted[r][k])])[r, k, transmitted[r][k]][1]
+                if deliveries is not None:
+                    deliveries[r][k] = outcome[1]
         return transmitted, deliveries, latency, lost, sent_bytes
 
     # ------------------------------------------------------------------------------------ late data
@@ -388,9 +390,4 @@ class Channel:
 
 def _fresher(outcome, held) -> bool:
     """Whether a second message from one sender in one frame replaces the first: it arrived and carries newer data."""
-    if outcome is None:
-        return False
-    if held is None:
-        return True
-    age = 0.0 if outcome[1] is None else outcome[1].age_ms  # no delivery: the current frame's data (ideal)
-    return age < (0.0 if held[1] is None else held[1].age_ms)
+    return outcome is not None and (held is None or outcome[1].age_ms < held[1].age_ms)

@@ -53,9 +53,6 @@ class Backlog:
 
     messages: tuple[Message, ...] = ()
 
-    def bytes_of(self, sender: str) -> int:
-        return sum(m.cost for m in self.messages if m.sender == sender)
-
     @property
     def bytes(self) -> int:
         return sum(m.cost for m in self.messages)
