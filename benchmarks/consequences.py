@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from coopenv.backends import DEFAULT_DETECTOR, make_backend  # noqa: E402
 from coopenv.coop_perception import CoopPerceptionEnv  # noqa: E402
 
-SETTINGS = {"per receiver": {}, "shared_channel=True": {"shared_channel": True}, "memory=2": {"memory": 2},
-            "both": {"shared_channel": True, "memory": 2}}
+SETTINGS = {"per receiver, no memory": {"shared_channel": False, "memory": 0},
+            "shared medium, no memory": {"memory": 0}, "per receiver, memory=2": {"shared_channel": False, "memory": 2},
+            "shared medium, memory=2 (the default)": {}}
 
 
 def episode_rewards(backend, settings: dict, seed: int, frames: int, changed_at: int | None) -> list[dict]:

@@ -1,6 +1,7 @@
 """What late, misplaced partner data are worth, and what compensating them buys (docs/results.md, "Late data").
 
-Two tables on the same pre-rolled episodes (the learned default detector, intersection, 4 CAVs, DSRC 27 Mbit/s):
+Two tables on the same pre-rolled episodes (the learned default detector, intersection, 4 CAVs, DSRC 27 Mbit/s, a
+budget per receiver without a memory):
 
 1. Per channel preset: the ego alone, a partner's boxes as OpenCOOD's late fusion merges them (by score, where
    they were captured), compensated (moved by their tracks' velocity x age), merged own-first, aligned onto
@@ -59,9 +60,12 @@ def run(episodes: int, frames: int, seed: int, detector: str, budget: str) -> No
     cache = EpisodeCache(episodes)
 
     def score(conditions, policy, box_compensation, late_merge, box_alignment, map_compensation):
+        # A budget per receiver and no memory, as these tables were measured: what late data cost a receiver,
+        # apart from what the shared medium's queues and a memory do.
         env = CoopPerceptionEnv(detector=backend, cache=cache, budget=budget, conditions=conditions,
                                 box_compensation=box_compensation, late_merge=late_merge,
-                                box_alignment=box_alignment, map_compensation=map_compensation, max_cycles=frames)
+                                box_alignment=box_alignment, map_compensation=map_compensation, max_cycles=frames,
+                                shared_channel=False, memory=0)
         return evaluate(make_policy(policy), policy, episodes, seed, budget, env=env)
 
     start = time.time()

@@ -29,9 +29,11 @@ from coopenv.coop_perception import CoopPerceptionEnv  # noqa: E402
 from coopenv.episode_cache import EpisodeCache  # noqa: E402
 
 HIGHWAY_ENV_TRAFFIC = {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}
-# (detector, source options, environment settings): the world before had no map compensation.
+# (detector, source options, environment settings): the world before had no map compensation, and a budget per
+# receiver without a memory.
 WORLDS = {"before (lite-sada-gate, 64 m, highway-env's traffic)": ("lite-sada-gate", HIGHWAY_ENV_TRAFFIC,
-                                                                   {"map_compensation": "none"}),
+                                                                   {"map_compensation": "none",
+                                                                    "shared_channel": False, "memory": 0}),
           f"default ({DEFAULT_DETECTOR}, its feature flow)": (DEFAULT_DETECTOR, None, {})}
 
 

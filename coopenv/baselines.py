@@ -21,7 +21,7 @@ from coopenv.observation import COSTS, SLOT, slot_features
 __all__ = ["Policy", "POLICIES", "make_policy", "policy_names"]
 
 _VALID, _NOVELTY, _MEAN_SCORE = SLOT.index("valid"), SLOT.index("novelty"), SLOT.index("mean_score")
-_LATENCY, _AGE = SLOT.index("latency"), SLOT.index("age")
+_LATENCY, _AGE, _WAITING = SLOT.index("latency"), SLOT.index("age"), SLOT.index("waiting")
 
 
 def _costs(slots: np.ndarray) -> np.ndarray:
@@ -127,14 +127,16 @@ class FreshWhere2comm(Policy):
     arrive within the frame (the link's delay plus the map's airtime, at least its cost over the budget, at
     most one frame), nothing where even the smallest would arrive two frames old; the largest are shrunk first
     until all fit the budget. Where the handshake itself takes a frame (the default channel's fixed 100 ms),
-    every level's data are that old whatever is asked, and every level counts as in time. In "whom" mode, the full maps
-    that arrive within the frame, nearest first."""
+    every level's data are that old whatever is asked, and every level counts as in time. On the shared medium it
+    reads the queues too: a partner whose message for the receiver still waits in its queue is asked nothing (that
+    message arrives first, and a second would wait behind it). In "whom" mode, the full maps that arrive within
+    the frame, nearest first."""
 
     name = "where2comm-fresh"
 
     def levels(self, slots, costs):
         out = np.zeros(len(slots), dtype=np.int64)
-        valid = np.flatnonzero(slots[:, _VALID] > 0)
+        valid = np.flatnonzero((slots[:, _VALID] > 0) & (slots[:, _WAITING] == 0))
         full = costs.shape[1] - 1
         delay = slots[:, _LATENCY, None]  # frames
         in_time = (delay + costs <= 1.0) | (delay >= 1.0)  # (K, L): the level's data arrive no older than they must

@@ -132,6 +132,14 @@ class Channel:
         self._held = {}
         self._history = deque(maxlen=self.conditions.history + 1 + self.feature_flow)  # + the frame before
 
+    def snapshot(self) -> tuple:
+        """What a step changes in a pre-rolled episode (the frame, the queue, the memory), to :meth:`restore`."""
+        return self._t, self._backlog, dict(self._held)
+
+    def restore(self, snapshot: tuple) -> None:
+        self._t, self._backlog, held = snapshot
+        self._held = dict(held)
+
     def hold(self, episode: Sequence[FrameView]) -> None:
         """Every frame of the episode is at hand (a pre-rolled episode): late messages read any of them."""
         self._episode = episode

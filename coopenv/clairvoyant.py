@@ -17,6 +17,14 @@ a batch as a whole) the search is on the joint action and the agents' mean rewar
 time. A space of at most ``exact_limit`` actions (an agent's, or the joint one) is searched whole instead. Slots
 without a partner stay at nothing.
 
+With a ``horizon`` of H > 1 frames (the shared medium's queue and a receiver's memory carry a request's
+consequences into later frames) the per-frame search above proposes, and the bound looks ahead: each candidate (the
+per-frame best and every start) is stepped for real on a snapshot of the episode
+(:meth:`~coopenv.coop_perception.CoopPerceptionEnv.snapshot`), then H - 1 frames follow, each with the best of the
+starts by preview, and the candidate with the most mean reward over the H frames wins (the episode restored after
+each): a one-step lookahead with a rollout of the best rule, a search over request sequences that stays within
+tens of previews. Pre-rolled episodes only.
+
 Cost per frame, with A live agents, V slots holding a partner and L levels: a preview per distinct start (at most
 ``1 + len(STARTS)``), then per round of an ascent V (L - 1) previews (every agent at once) or A V (L - 1) (joint),
 less those scored already; an exact agent costs its space. Each preview fuses the receivers it asks for; in a
@@ -53,8 +61,9 @@ class Clairvoyant:
 
     name = CLAIRVOYANT
 
-    def __init__(self, exact_limit: int = 64, starts: Sequence[str] = STARTS):
+    def __init__(self, exact_limit: int = 64, starts: Sequence[str] = STARTS, horizon: int = 1):
         self.exact_limit = integer(exact_limit, "exact_limit", 1)
+        self.horizon = integer(horizon, "horizon", 1)
         self.starts = tuple(starts)
         self._baselines: dict[str, list[Policy]] = {}
         self.previews = 0
@@ -66,10 +75,42 @@ class Clairvoyant:
         starts = self._start_actions(env, observations, agents)
         search = self._independent if env.independent_rewards else self._joint
         chosen = search(env, agents, choices, starts)
+        if self.horizon > 1:
+            chosen = self._look_ahead(env, agents, [chosen, *starts])
         return {a: np.array(chosen[a], dtype=env.action_space(a).dtype) for a in agents}
 
     def __repr__(self) -> str:
-        return f"Clairvoyant(exact_limit={self.exact_limit})"
+        return f"Clairvoyant(exact_limit={self.exact_limit}, horizon={self.horizon})"
+
+    # ------------------------------------------------------------------------------------ horizon
+    def _look_ahead(self, env: CoopPerceptionEnv, agents: list[str], candidates: list[dict]) -> dict[str, Action]:
+        """The first candidate with the most mean reward over the horizon (:meth:`_rollout`)."""
+        values: dict[tuple, float] = {}
+        for joint in candidates:
+            key = _key(joint, agents)
+            if key not in values:
+                values[key] = self._rollout(env, joint)
+        return max(candidates, key=lambda joint: values[_key(joint, agents)])
+
+    def _rollout(self, env: CoopPerceptionEnv, joint: dict[str, Action]) -> float:
+        """The agents' mean reward of stepping ``joint``, plus that of each of the next ``horizon - 1`` frames
+        stepped with the best start there; the episode is restored after."""
+        snapshot = env.snapshot()
+        try:
+            observations, rewards, *_ = env.step(_arrays(joint))
+            self.previews += 1
+            total = float(np.mean(list(rewards.values())))
+            for _ in range(self.horizon - 1):
+                if not env.agents:
+                    break
+                agents = list(env.agents)
+                follow = self._best_joint(env, agents, self._start_actions(env, observations, agents), {})
+                observations, rewards, *_ = env.step(_arrays(follow))
+                self.previews += 1
+                total += float(np.mean(list(rewards.values())))
+        finally:
+            env.restore(snapshot)
+        return total
 
     # ------------------------------------------------------------------------------------ starts
     def _start_actions(self, env: CoopPerceptionEnv, observations: dict, agents: list[str]) -> list[dict]:
@@ -159,7 +200,11 @@ class Clairvoyant:
 
     def _preview(self, env: CoopPerceptionEnv, joint: dict[str, Action]) -> dict[str, float]:
         self.previews += 1
-        return env.preview({a: np.array(action, dtype=np.int64) for a, action in joint.items()})
+        return env.preview(_arrays(joint))
+
+
+def _arrays(joint: dict[str, Action]) -> dict[str, np.ndarray]:
+    return {a: np.array(action, dtype=np.int64) for a, action in joint.items()}
 
 
 def _choices(space: spaces.Space, observation) -> tuple[int, ...]:

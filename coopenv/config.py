@@ -28,7 +28,7 @@ from perception.utils.validation import flag, integer, non_negative_number, real
 
 __all__ = ["SceneConfig", "DetectorChoice", "AgentConfig", "ChannelConfig", "ScoringConfig", "RewardConfig",
            "MemoryConfig", "EnvConfig", "KEYWORDS", "RENDER_MODES", "DEFAULT_FUSION_MEMO", "MAX_EPISODE_SEEDS",
-           "MAX_BEV_SIZE", "MAX_BYTES_PER_VALUE", "MAX_CACHED_FRAMES", "LATE_MERGES",
+           "MAX_BEV_SIZE", "MAX_BYTES_PER_VALUE", "MAX_CACHED_FRAMES", "MAX_MEMORY", "DEFAULT_MEMORY", "LATE_MERGES",
            "MAP_COMPENSATIONS"]
 
 RENDER_MODES = ("rgb_array", "human")
@@ -40,6 +40,8 @@ MAX_BEV_SIZE = 1024  # cells a side of the dict observation's raster: 12 MB of f
 MAX_BYTES_PER_VALUE = 8  # a float64
 MAX_CACHED_FRAMES = 10_000  # frames a cache pre-rolls per episode of live traffic, at its first reset
 MAX_MEMORY = 10  # frames a receiver may keep fusing a partner's last message (1 s at 10 Hz; the observation's age cap)
+# The default memory: a message that waited or was lost for a frame is bridged by the one before (200 ms at 10 Hz).
+DEFAULT_MEMORY = 2
 LATE_MERGES = ("own-first", "score")
 MAP_COMPENSATIONS = ("auto", "none", "object-motion", "feature-flow")
 
@@ -158,10 +160,11 @@ class AgentConfig:
 @dataclass(frozen=True)
 class ChannelConfig:
     """The links: ``budget`` bytes per frame (a link preset such as "dsrc-27", "cv2x-7.2", "dsrc-3.6", or a
-    number of bytes up to :data:`~coopenv.comm.MAX_BUDGET`; after checking, the bytes), per receiver or for all
-    links on one medium with queues (``shared_channel``: :mod:`coopenv.medium`); ``memory``: for how many frames
-    a receiver fuses a partner's last message again, moved to its time, while nothing newer arrives from it (0:
-    each message serves its frame only); the request ``levels`` (the sparse cell fractions between boxes and the
+    number of bytes up to :data:`~coopenv.comm.MAX_BUDGET`; after checking, the bytes), for all links on one
+    medium with queues (``shared_channel``, the default: :mod:`coopenv.medium`) or per receiver
+    (``shared_channel=False``); ``memory``: for how many frames a receiver fuses a partner's last message again,
+    moved to its time, while nothing newer arrives from it (default :data:`DEFAULT_MEMORY`; 0: each message serves
+    its frame only); the request ``levels`` (the sparse cell fractions between boxes and the
     full map: :class:`~coopenv.comm.MessageLevels`), ``bytes_per_value`` (1 to :data:`MAX_BYTES_PER_VALUE`)
     each; ``conditions`` (a preset name or a :class:`~coopenv.conditions.Conditions`) with
     ``pose_noise=(metres, degrees)``, ``latency=`` and ``loss=`` overriding its knobs (after checking,
@@ -169,8 +172,8 @@ class ChannelConfig:
     :class:`~coopenv.comm.Link` (bytes per frame and the rate they stand for)."""
 
     budget: str | int = "cv2x-7.2"
-    shared_channel: bool = False
-    memory: int = 0
+    shared_channel: bool = True
+    memory: int = DEFAULT_MEMORY
     levels: tuple[float, ...] | MessageLevels = DEFAULT_SPARSE
     bytes_per_value: int = 2
     conditions: str | Conditions = "v2x-vit"

@@ -41,14 +41,14 @@ from coopenv.config import KEYWORDS, RENDER_MODES, EnvConfig
 from coopenv.episode_cache import EpisodeCache, FramePrep, FusionMemo
 from coopenv.infos import StepRecord, flat_infos, reset_infos, rich_infos
 from coopenv.observation import (
-    AGE_CAP,
     FrameView,
+    Heard,
     bev_raster,
     bev_space,
     build_view,
     flat_space,
+    observe,
     set_link_delays,
-    with_ages,
 )
 from coopenv.quality import qualities, step_qualities
 from coopenv.rewards import Outcome, checked
@@ -59,7 +59,7 @@ from perception.models.head import Detections
 from perception.models.structures import Request
 from perception.utils.validation import integer
 
-__all__ = ["CoopPerceptionEnv", "parallel_env", "env"]
+__all__ = ["CoopPerceptionEnv", "Snapshot", "parallel_env", "env"]
 
 
 @dataclass
@@ -85,6 +85,20 @@ class Stages:
     quality: np.ndarray
     rewards: np.ndarray
     terms: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """:meth:`CoopPerceptionEnv.snapshot`: what a step changes, to put back."""
+
+    episode: tuple
+    t: int
+    agents: tuple[str, ...]
+    heard: dict
+    load: dict
+    record: StepRecord | None
+    last: dict
+    channel: object
 
 
 class CoopPerceptionEnv(ParallelEnv):
@@ -235,7 +249,8 @@ class CoopPerceptionEnv(ParallelEnv):
             self.channel.advance(self._current)
         view = self._now()
         self.agents = list(view.ids)
-        self._ages = {agent: np.full(self.partners, AGE_CAP) for agent in self.possible_agents}
+        self._heard: dict[str, dict[str, Heard]] = {agent: {} for agent in self.possible_agents}
+        self._load = dict.fromkeys(self.possible_agents, 0.0)
         self._last = {}
         observations = {agent: self._observe(view, agent) for agent in self.agents}
         self._record = None
@@ -268,6 +283,27 @@ class CoopPerceptionEnv(ParallelEnv):
             raise RuntimeError("the episode is over (no live agents); call reset()")
         rewards = self._serve(self._now(), actions).rewards.tolist()
         return dict(zip(self.agents, rewards, strict=True))
+
+    def snapshot(self) -> Snapshot:
+        """The episode's state between two steps (its frame, the live agents, the channel's queue and memory, what
+        each receiver heard and the load it saw), so that an evaluation-only search can step ahead and
+        :meth:`restore` it (:class:`~coopenv.clairvoyant.Clairvoyant` with a ``horizon``). Pre-rolled episodes
+        only (``cache`` >= 1): live traffic cannot go back."""
+        if self._episode is None:
+            raise ValueError("snapshot() needs a pre-rolled episode (cache >= 1): live traffic cannot go back")
+        heard = {agent: {k: replace(h) for k, h in partners.items()} for agent, partners in self._heard.items()}
+        return Snapshot(self._episode_key, self._t, tuple(self.agents), heard, dict(self._load), self._record,
+                        self._last, self.channel.snapshot())
+
+    def restore(self, snapshot: Snapshot) -> None:
+        """Go back to a :meth:`snapshot` of the current episode."""
+        if not isinstance(snapshot, Snapshot) or snapshot.episode != self._episode_key or self._episode is None:
+            raise ValueError("restore() takes a snapshot() of the current pre-rolled episode")
+        self._t, self.agents, self._load = snapshot.t, list(snapshot.agents), dict(snapshot.load)
+        self._heard = {agent: {k: replace(h) for k, h in partners.items()}
+                       for agent, partners in snapshot.heard.items()}
+        self._record, self._last = snapshot.record, snapshot.last
+        self.channel.restore(snapshot.channel)
 
     @property
     def scene_frame(self):
@@ -404,16 +440,19 @@ class CoopPerceptionEnv(ParallelEnv):
         return rich_infos(self._record, list(self._record.requests.per_slot), self._level_names, self.budget)
 
     def _remember(self, view: FrameView, served: Served, detections: list[Detections], rewards) -> None:
-        """Memory: the age of each slot's last data (observed next frame) and what the render shows (what each
-        receiver was sent, what arrived of it, its detections, the bytes and the step's mean reward)."""
+        """Memory: what each receiver heard from its partners and the load it saw (observed next frame), and what
+        the render shows (what each receiver was sent, what arrived of it, its detections, the bytes and the step's
+        mean reward)."""
         for agent in self.agents:
             i = view.index[agent]
-            ages = self._ages[agent]
-            ages += 1
-            arrived = served.arrived(i)
-            for slot, k in enumerate(view.slots[i].tolist()):
-                if k >= 0 and k in arrived:
-                    ages[slot] = 0
+            heard = self._heard[agent]
+            for k in served.arrived(i):
+                partner = heard.setdefault(view.ids[k], Heard())
+                partner.data = self._t
+                if self.levels.kind(served.transmitted[i][k]) != "boxes":
+                    partner.map = self._t
+            on_air = served.medium[i][0] if i in served.medium else served.allocation.bytes[i]
+            self._load[agent] = float(on_air) / self.budget
         live = [view.index[a] for a in self.agents]
         kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.transmitted.items()}
         self._last = {"kinds": kinds, "arrived": {i: set(served.arrived(i)) for i in kinds},
@@ -485,7 +524,13 @@ class CoopPerceptionEnv(ParallelEnv):
 
     def _observe(self, view: FrameView, agent: str):
         i = view.index[agent]
-        vector = with_ages(view, i, self._ages[agent])
+        heard = self._heard[agent]
+        for k in view.slots[i][view.valid[i]].tolist():
+            heard.setdefault(view.ids[k], Heard()).see(self._t)
+        queue = self.channel.backlog.messages
+        waiting = {m.sender for m in queue if agent in m.receivers}
+        backlog = sum(m.cost for m in queue if m.sender == agent) / self.channel.link.frame_bytes
+        vector = observe(view, i, self._t, heard, waiting, backlog, self._load[agent])
         if self.observation_mode == "dict":
             return {"vector": vector, "bev": bev_raster(view, i, self.bev_size, self.backend.extent)}
         return vector
@@ -507,7 +552,7 @@ class CoopPerceptionEnv(ParallelEnv):
         view = build_view(prep.frame, prep.state, prep.ego_detections, prep.ground_truth, prep.ego_quality,
                           self.payload, self.levels, self.budget, self.partners,
                           self.config.scene.communication_range, self.backend.extent,
-                          boxes_with_maps="full" in self.channel.velocities_with)
+                          boxes_with_maps="full" in self.channel.velocities_with, shared=self.channel.shared)
         set_link_delays(view, self.channel.link_delays(view, t))
         if self._tracks is not None:
             view.velocities = self._tracks.update(prep.frame, prep.ego_detections)

@@ -4,17 +4,26 @@ first) the partner's handshake -- computed once per frame in a :class:`FrameView
 Flat observation (``EGO`` then ``SLOT`` x K, float32):
 
     own:  speed / 30 m/s, log(1 + points) / log(1 + 1e5), boxes / 50, mean score, max score,
-          handshake bytes / budget
+          handshake bytes / budget, the agent's own queue on the shared medium (bytes waiting to be sent / one
+          frame of the link), the load it saw last frame (the medium's bytes on the air in its group / one frame;
+          per receiver: the bytes it was sent / its budget)
     slot: valid, dx / R, dy / R, cos dyaw, sin dyaw, distance / R (R: communication range),
           log(1 + partner points) / log(1 + 1e5), partner boxes / 50, partner mean score, novelty (its boxes in
-          the receiver's range that the receiver has not detected, / 10), age of the last data received
-          (frames / 10, 1 if never or 10 frames ago or more), the link's delay this frame as the partner's
+          the receiver's range that the receiver has not detected, / 10), the age of the last data received
+          from the partner and of the last map (frames / 10, 1 if never or 10 frames ago or more), how long the
+          receiver has had the partner in range (frames / 10, at most 1), whether a message of the partner's
+          for the receiver waits in the partner's queue (1) or not (0), the link's delay this frame as the partner's
           handshake measured it (its latency under the channel conditions, in frames, clipped at 2; 0 without
           latency: a request's data take this plus their own airtime, so it tells whether a map would arrive one
           frame old or two), then the cost of each request level 1 ..
           ``MAX_LEVELS - 1`` (boxes, the sparse sizes, full) over the budget left after the handshakes
           (clipped at 10), -1 for the levels this environment does not have (so every configuration of
-          ``levels=`` has the same layout, and a policy reads which levels exist from the observation)
+          ``levels=`` has the same layout, and a policy reads which levels exist from the observation). On the
+          shared medium the budget is the receiver's share of the frame's airtime: what the handshakes of its group
+          leave, over the group's vehicles (a request sized to it leaves room for everyone's).
+
+The ages, the time in range, the queues and the load change with the agents' requests: the environment keeps
+them per agent (:class:`Heard`, per partner id, whatever slot it is in) and :func:`observe` fills them in.
 
 A ``Dict`` observation adds ``bev``: a (3, S, S) raster of the receiver's range with its own detections
 (scores), its partners' handshake box centres, and the partners' positions.
@@ -28,22 +37,27 @@ import numpy as np
 from gymnasium import spaces
 
 from coopenv.comm import FRAME_RATE, MAX_LEVELS, MessageLevels, PayloadSizes
+from coopenv.medium import domains
 from perception.datasets.scene import Frame
 from perception.models.head import Detections
 from perception.utils.geometry import invert_pose
 
-__all__ = ["EGO", "SLOT", "COSTS", "AGE_CAP", "FrameView", "build_view", "with_ages", "bev_raster", "flat_space",
-           "bev_space", "slot_features", "set_link_delays"]
+__all__ = ["EGO", "SLOT", "COSTS", "AGE_CAP", "FrameView", "Heard", "build_view", "observe", "bev_raster",
+           "flat_space", "bev_space", "slot_features", "set_link_delays"]
 
-EGO = ("speed", "points", "boxes", "mean_score", "max_score", "handshake")
+EGO = ("speed", "points", "boxes", "mean_score", "max_score", "handshake", "backlog", "load")
 SLOT = ("valid", "dx", "dy", "cos_dyaw", "sin_dyaw", "distance", "points", "boxes", "mean_score", "novelty",
-        "age", "latency", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
+        "age", "map_age", "tracked", "waiting", "latency", *(f"cost_{level}" for level in range(1, MAX_LEVELS)))
 COSTS = slice(SLOT.index("cost_1"), len(SLOT))  # the per-level costs of a slot, level 1 first
 AGE_CAP = 10
 _POINTS_SCALE = np.log1p(1e5)
 _COST_CAP = 10.0
 _NEW_BOX_RADIUS = 2.0
 _AGE_COLUMN = len(EGO) + SLOT.index("age")
+_MAP_AGE_COLUMN = len(EGO) + SLOT.index("map_age")
+_TRACKED_COLUMN = len(EGO) + SLOT.index("tracked")
+_WAITING_COLUMN = len(EGO) + SLOT.index("waiting")
+_BACKLOG_COLUMN, _LOAD_COLUMN = EGO.index("backlog"), EGO.index("load")
 _LATENCY_COLUMN = len(EGO) + SLOT.index("latency")
 _FRAME_MS = 1000.0 / FRAME_RATE  # the latency feature's unit: one frame
 _LATENCY_CAP = 2.0
@@ -51,9 +65,9 @@ _LATENCY_CAP = 2.0
 
 def flat_space(partners: int) -> spaces.Box:
     """The flat observation space for ``partners`` slots, with each feature's bounds."""
-    own_low, own_high = [0, 0, 0, 0, 0, 0], [2, 1, 1, 1, 1, _COST_CAP]
-    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0] + [-1] * (MAX_LEVELS - 1)
-    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, _LATENCY_CAP] + [_COST_CAP] * (MAX_LEVELS - 1)
+    own_low, own_high = [0, 0, 0, 0, 0, 0, 0, 0], [2, 1, 1, 1, 1, _COST_CAP, 1, 1]
+    slot_low = [0, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0] + [-1] * (MAX_LEVELS - 1)
+    slot_high = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, _LATENCY_CAP] + [_COST_CAP] * (MAX_LEVELS - 1)
     low = np.array(own_low + slot_low * partners, dtype=np.float32)
     high = np.array(own_high + slot_high * partners, dtype=np.float32)
     return spaces.Box(low, high, dtype=np.float32)
@@ -98,9 +112,10 @@ class FrameView:
 def build_view(frame: Frame, state: object, ego_detections: list[Detections], ground_truth: list,
                ego_quality: np.ndarray, payload: PayloadSizes, levels: MessageLevels, budget: int, partners: int,
                communication_range: float, extent: tuple[float, float, float, float],
-               boxes_with_maps: bool = False) -> FrameView:
+               boxes_with_maps: bool = False, shared: bool = False) -> FrameView:
     """Everything about a frame that does not depend on the agents' actions (``boxes_with_maps``: maps carry the
-    sender's boxes and their velocities too, :meth:`MessageLevels.cost`)."""
+    sender's boxes and their velocities too, :meth:`MessageLevels.cost`; ``shared``: ``budget`` is one medium's
+    frame, each receiver's share of it what its group's handshakes leave over the group's vehicles)."""
     ids = list(frame.cavs)
     n = len(ids)
     poses = np.stack([frame.cavs[i].pose for i in ids]).reshape(n, 4, 4)
@@ -122,9 +137,10 @@ def build_view(frame: Frame, state: object, ego_detections: list[Detections], gr
     speed = np.array([frame.cavs[i].speed for i in ids], dtype=float)
     mean_score = np.array([d.scores.mean() if len(d) else 0.0 for d in ego_detections])
     max_score = np.array([d.scores.max() if len(d) else 0.0 for d in ego_detections])
-    room = np.maximum(budget - handshake_in, 1)
+    room = np.maximum(budget - handshake_in, 1) if not shared else _shares(slots, payload.handshake(n_boxes), budget)
     own = np.stack([np.clip(speed / 30.0, 0, 2), np.log1p(points) / _POINTS_SCALE, np.clip(n_boxes / 50.0, 0, 1),
-                    mean_score, max_score, np.clip(handshake_in / budget, 0, _COST_CAP)], axis=1)
+                    mean_score, max_score, np.clip(handshake_in / budget, 0, _COST_CAP), np.zeros(n), np.zeros(n)],
+                   axis=1)
 
     static = np.zeros((n, len(EGO) + partners * len(SLOT)), dtype=np.float32)
     static[:, :len(EGO)] = own
@@ -139,11 +155,21 @@ def build_view(frame: Frame, state: object, ego_detections: list[Detections], gr
                    min(distance[i, k] / communication_range, 1.0), np.log1p(points[k]) / _POINTS_SCALE,
                    min(n_boxes[k] / 50.0, 1.0), mean_score[k],
                    _novelty(ego_detections[i], ego_detections[k], relative[i, k], extent),
-                   1.0, 0.0, *level_costs]
+                   1.0, 1.0, 0.0, 0.0, 0.0, *level_costs]
             start = len(EGO) + s * len(SLOT)
             static[i, start:start + len(SLOT)] = row
     return FrameView(frame, ids, state, ego_detections, ground_truth, ego_quality, costs, handshake_in, slots, static,
                      relative)
+
+
+def _shares(slots: np.ndarray, handshakes: np.ndarray, frame_bytes: int) -> np.ndarray:
+    """(n,) each vehicle's share of one shared medium's frame: what the handshakes of the vehicles in its group
+    that talk leave, over the group's vehicles (at least a byte)."""
+    group = domains(slots)
+    talking = (slots >= 0).any(axis=1)
+    sent = np.bincount(group, weights=handshakes * talking, minlength=len(slots))
+    members = np.bincount(group, minlength=len(slots))
+    return np.maximum((frame_bytes - sent[group]) / members[group], 1.0)
 
 
 def _novelty(own: Detections, theirs: Detections, receiver_from_sender: np.ndarray,
@@ -180,11 +206,47 @@ def set_link_delays(view: FrameView, delay_ms: np.ndarray) -> None:
         view.static[i, columns] = np.clip(delay_ms[i, slots[valid]] / _FRAME_MS, 0.0, _LATENCY_CAP)
 
 
-def with_ages(view: FrameView, agent: int, ages: np.ndarray) -> np.ndarray:
-    """The agent's flat observation with the ages of its slots' last data filled in."""
+@dataclass
+class Heard:
+    """What a receiver keeps of one partner between frames: the frames in which its last data and its last map
+    arrived (None: never), and the first and the last frame of the partner's current stretch in range."""
+
+    data: int | None = None
+    map: int | None = None
+    since: int | None = None
+    seen: int | None = None
+
+    def see(self, t: int) -> None:
+        """The partner is in range at frame ``t`` (a stretch goes on from the frame before, else starts)."""
+        if self.seen != t:
+            self.since = self.since if self.seen == t - 1 else t
+            self.seen = t
+
+
+def observe(view: FrameView, agent: int, t: int, heard: dict[str, Heard], waiting: set[str], backlog: float,
+            load: float) -> np.ndarray:
+    """The agent's flat observation of frame ``t``: the view's static part with what changes with requests filled
+    in: per slot the age of the partner's last data and last map (frames before ``t`` since the step they arrived
+    in), its time in range and whether its queue holds a message for the agent (``waiting``: partner ids), and the
+    agent's own ``backlog`` and last ``load`` (each a share of one frame)."""
     obs = view.static[agent].copy()
-    obs[_AGE_COLUMN::len(SLOT)] = np.where(view.valid[agent], np.minimum(ages, AGE_CAP) / AGE_CAP, 0.0)
+    obs[_BACKLOG_COLUMN], obs[_LOAD_COLUMN] = min(max(backlog, 0.0), 1.0), min(max(load, 0.0), 1.0)
+    for s, k in enumerate(view.slots[agent].tolist()):
+        if k < 0:
+            continue
+        partner = heard.get(view.ids[k], Heard())
+        offset = s * len(SLOT)
+        obs[_AGE_COLUMN + offset] = _age(t, partner.data)
+        obs[_MAP_AGE_COLUMN + offset] = _age(t, partner.map)
+        obs[_TRACKED_COLUMN + offset] = min(t - partner.since, AGE_CAP) / AGE_CAP if partner.since is not None else 0.0
+        obs[_WAITING_COLUMN + offset] = float(view.ids[k] in waiting)
     return obs
+
+
+def _age(t: int, arrived: int | None) -> float:
+    """Frames since the step of frame ``arrived`` (0 right after it, and after an episode's last step, which
+    observes its own frame again), / AGE_CAP, 1 if never or long ago."""
+    return 1.0 if arrived is None else min(max(t - 1 - arrived, 0), AGE_CAP) / AGE_CAP
 
 
 def bev_raster(view: FrameView, agent: int, size: int, extent: tuple[float, float, float, float]) -> np.ndarray:

@@ -26,7 +26,7 @@ from coopenv.backends import DEFAULT_DETECTOR
 from coopenv.baselines import make_policy
 from coopenv.baselines import policy_names as baseline_names
 from coopenv.conditions import PRESETS
-from coopenv.config import LATE_MERGES, MAP_COMPENSATIONS, MAX_MEMORY
+from coopenv.config import DEFAULT_MEMORY, LATE_MERGES, MAP_COMPENSATIONS, MAX_MEMORY
 from perception.evaluation.conventions import CONVENTIONS
 
 __all__ = ["main"]
@@ -76,6 +76,9 @@ def _add_policy_commands(commands) -> None:
     evaluate.add_argument("--clairvoyant", action="store_true",
                           help="also the clairvoyant bound (coopenv.clairvoyant: per frame it previews tens of request "
                                "sets on the environment, each a fusion: slow with a learned detector)")
+    evaluate.add_argument("--horizon", type=int, default=1, choices=range(1, 11), metavar="FRAMES",
+                          help="the clairvoyant's lookahead: each frame's candidates stepped, then FRAMES - 1 frames "
+                               "of the best rule (1 to 10; default 1: each frame on its own)")
     evaluate.add_argument("--budget", nargs="+", default=["cv2x-7.2"], help="link presets or byte counts")
     evaluate.add_argument("--detector", default=DEFAULT_DETECTOR)
     evaluate.add_argument("--scenario", default="intersection")
@@ -132,8 +135,8 @@ def _add_policy_commands(commands) -> None:
                        help="PPO rollout length per agent slot (default 128; SB3's 2048 times every slot is huge)")
     train.add_argument("--gamma", type=_number(0.0, 1.0), default=0.99,
                        help="discount in [0, 1]; per receiver and without a memory a request changes no later "
-                            "reward, so 0 (a contextual bandit) is exact there; --shared-channel and --memory give "
-                            "requests later consequences")
+                            "reward, so 0 (a contextual bandit) is exact there (--per-receiver --memory 0); the "
+                            "default shared medium and memory give requests later consequences")
     train.add_argument("--learning-rate", type=_number(0.0, low_open=True), default=3e-4, help="> 0")
     train.add_argument("--ent-coef", type=_number(0.0), default=0.0, help="entropy bonus, >= 0")
     train.add_argument("--init", default=None,
@@ -150,13 +153,13 @@ def _add_policy_commands(commands) -> None:
                             "at most --envs), each with its own detector and episode cache: one per core")
 
 
-def _policy(name: str):
+def _policy(name: str, horizon: int = 1):
     """The policy ``--policy`` names; a file that is not a valid policy ends the command with its named error."""
     from coopenv.clairvoyant import CLAIRVOYANT, Clairvoyant
     from policies.pretrained import load_pretrained_policy
 
     if name == CLAIRVOYANT:
-        return Clairvoyant()
+        return Clairvoyant(horizon=horizon)
     if name in baseline_names():
         return make_policy(name)
     try:
@@ -192,10 +195,12 @@ def _run_demo(args) -> int:
 def _channel_arguments(parser) -> None:
     """The medium, the receivers' memory and how they treat late partner data (coopenv.config.ChannelConfig and
     DetectorChoice)."""
-    parser.add_argument("--shared-channel", action="store_true",
-                        help="one medium for the CAVs in range: broadcasts once, queues what a frame cannot carry")
-    parser.add_argument("--memory", type=int, default=0, choices=range(MAX_MEMORY + 1), metavar="FRAMES",
-                        help=f"frames a receiver fuses a partner's last message again (0 to {MAX_MEMORY}; 0)")
+    parser.add_argument("--per-receiver", action="store_true",
+                        help="a budget per receiver instead of the default shared medium (one medium for the CAVs "
+                             "in range: broadcasts once, queues what a frame cannot carry)")
+    parser.add_argument("--memory", type=int, default=DEFAULT_MEMORY, choices=range(MAX_MEMORY + 1),
+                        metavar="FRAMES", help=f"frames a receiver fuses a partner's last message again (0 to "
+                                               f"{MAX_MEMORY}; default {DEFAULT_MEMORY})")
     parser.add_argument("--no-box-compensation", action="store_true",
                         help="merge partners' boxes where they were captured, not moved by their tracks' velocity")
     parser.add_argument("--late-merge", default="own-first", choices=LATE_MERGES,
@@ -211,7 +216,7 @@ def _channel_arguments(parser) -> None:
 
 
 def _channel_config(args) -> dict:
-    return {"shared_channel": args.shared_channel, "memory": args.memory,
+    return {"shared_channel": not args.per_receiver, "memory": args.memory,
             "box_compensation": not args.no_box_compensation, "late_merge": args.late_merge,
             "box_alignment": not args.no_box_alignment, "map_compensation": args.map_compensation}
 
@@ -225,12 +230,14 @@ def _run_evaluate(args) -> int:
     if args.all:
         policies = {n: make_policy(n) for n in baseline_names()}
         if args.policy is not None and args.policy not in policies:
-            policies[args.policy] = _policy(args.policy)
+            policies[args.policy] = _policy(args.policy, args.horizon)
     else:
         name = args.policy or "knapsack"
-        policies = {name: _policy(name)}
+        policies = {name: _policy(name, args.horizon)}
     if args.clairvoyant:
-        policies[CLAIRVOYANT] = Clairvoyant()
+        policies[CLAIRVOYANT] = Clairvoyant(horizon=args.horizon)
+    if args.horizon > 1 and CLAIRVOYANT in policies:
+        policies[f"{CLAIRVOYANT}-h{args.horizon}"] = policies.pop(CLAIRVOYANT)
     scene = {"data_dir": args.data_dir} if args.data_dir else {"scenario": args.scenario}
     try:
         results = sweep(policies, budgets=budgets, episodes=args.episodes, seed=args.seed, detector=args.detector,

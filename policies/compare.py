@@ -59,6 +59,7 @@ class Evaluation:
     ap_vehicle_70: float
     ap_pedestrian_10: float
     bytes_per_frame: float  # per agent and frame: handshakes plus payloads taken in
+    airtime_per_frame: float  # per agent and frame: the bytes on the air in its medium (per receiver: its own)
     link_bytes: float  # mean payload of a served request (a link's message)
     log2_link_bytes: float
     mbit_per_s: float  # bytes_per_frame at 10 frames per second
@@ -120,7 +121,7 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
         policy.check_env(env)
     evaluator = APEvaluator(iou_thresholds=AP_THRESHOLDS, sort=sort)
     frames = requests = dropped = 0
-    taken, link, reward, gain, episode_rewards, episode_aps = [], [], [], [], [], []
+    taken, airtime, link, reward, gain, episode_rewards, episode_aps = [], [], [], [], [], [], []
     for episode in range(episodes):
         observations, _ = env.reset(seed=seed + episode)
         per_episode = APEvaluator(iou_thresholds={0: (0.7,)}, sort=sort)
@@ -134,6 +135,7 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
                         scored.add(d["boxes"], d["scores"], gt["boxes"], d["labels"], gt["labels"])
                 frames += 1
                 taken.append(info["bytes"])
+                airtime.append(info["airtime_bytes"])
                 link += list(info["link_bytes"].values())
                 requests += len(info["requested"])
                 dropped += len(info["dropped"])
@@ -150,7 +152,8 @@ def evaluate(policy, name: str | None = None, episodes: int = 5, seed: int = 0, 
         policy=name or getattr(policy, "name", type(policy).__name__), budget=str(budget),
         budget_bytes=env.budget, episodes=episodes, agent_frames=frames,
         ap_vehicle_50=100 * ap[0][0.5], ap_vehicle_70=100 * ap[0][0.7], ap_pedestrian_10=100 * ap[1][0.1],
-        bytes_per_frame=per_frame, link_bytes=link_mean, log2_link_bytes=math.log2(link_mean) if link_mean else 0.0,
+        bytes_per_frame=per_frame, airtime_per_frame=float(np.mean(airtime)), link_bytes=link_mean,
+        log2_link_bytes=math.log2(link_mean) if link_mean else 0.0,
         mbit_per_s=per_frame * 8 * FRAME_RATE / 1e6, requests=requests,
         dropped_share=dropped / requests if requests else 0.0, mean_reward=float(np.mean(reward)),
         mean_quality_gain=float(np.mean(gain)), reward_episode_mean=reward_mean, reward_ci95=reward_ci,
@@ -206,17 +209,20 @@ _COLUMNS = (("policy", _plain("policy", "{}")), ("budget", _plain("budget", "{}"
             ("AP@0.5 veh", _plain("ap_vehicle_50", "{:.1f}")), ("AP@0.7 veh", _plain("ap_vehicle_70", "{:.1f}")),
             ("AP@0.7 veh / episode", _interval("ap_vehicle_70", "{:.1f}")),
             ("AP@0.1 ped", _plain("ap_pedestrian_10", "{:.1f}")), ("kB / frame", _plain("bytes_per_frame", "{:.1f}")),
-            ("Mbit/s", _plain("mbit_per_s", "{:.2f}")), ("log2 B / link", _plain("log2_link_bytes", "{:.1f}")),
+            ("airtime kB / frame", _plain("airtime_per_frame", "{:.1f}")), ("Mbit/s", _plain("mbit_per_s", "{:.2f}")),
+            ("log2 B / link", _plain("log2_link_bytes", "{:.1f}")),
             ("dropped", _plain("dropped_share", "{:.0%}")), ("reward / episode", _interval("reward", "{:+.3f}")))
 
 
 def markdown_table(results: Sequence[Evaluation]) -> str:
-    """The results as a Markdown table (kB per frame per agent, including handshakes; AP over the whole run, and
-    per episode as its mean ± the half-width of a 95% Student-t interval over episodes, as is the reward)."""
+    """The results as a Markdown table (kB per frame per agent, including handshakes, and on the air in its medium;
+    AP over the whole run, and per episode as its mean ± the half-width of a 95% Student-t interval over episodes,
+    as is the reward)."""
     lines = ["| " + " | ".join(c for c, _ in _COLUMNS) + " |", "|" + " --- |" * len(_COLUMNS)]
     for r in results:
         values = asdict(r)
         values["bytes_per_frame"] /= 1000
+        values["airtime_per_frame"] /= 1000
         lines.append("| " + " | ".join(cell(values) for _, cell in _COLUMNS) + " |")
     return "\n".join(lines)
 

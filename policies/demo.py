@@ -18,7 +18,7 @@ from policies.video import episode_frames, write_video
 __all__ = ["BASELINES", "BUDGETS", "run_demo"]
 
 BASELINES = ("none", "boxes", "all-full", "random", "nearest-1", "where2comm", "where2comm-fresh", "when2com",
-             "knapsack")
+             "knapsack", "oldest-first")
 BUDGETS = ("dsrc-3.6", "cv2x-7.2", "dsrc-27")
 
 

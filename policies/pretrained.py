@@ -2,7 +2,7 @@
 see :func:`policies.sb3.save_policy`), listed with their sha256 checksums and the command that trained them
 in ``manifest.json``. Every load verifies the checksum first.
 
-    load_pretrained_policy("ppo-lite-sada-gate")    # or a path to any saved policy file
+    load_pretrained_policy("ppo-lite-wide-sada-gate")    # or a path to any saved policy file
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ __all__ = ["DEFAULT_POLICY", "HELD_OUT_SLICE", "policy_names", "load_pretrained_
 PRETRAINED_DIR = Path(str(resources.files("policies"))) / "weights"
 MANIFEST = "manifest.json"
 FORMAT = "coopenv-policies/1"
-DEFAULT_POLICY = "ppo-lite-sada-gate"
+DEFAULT_POLICY = "ppo-lite-wide-sada-gate"
 # A small held-out slice (no training scene's seed) on which a shipped policy's mean reward is recorded, so
 # that a test can tell that the file loads and acts as it did when it was shipped.
 HELD_OUT_SLICE = {"seed": 4243, "episodes": 1, "max_cycles": 16, "budget": "cv2x-7.2"}

@@ -321,10 +321,12 @@ class _AtomicCheckpoints(CheckpointCallback):
         return True
 
 
-POLICY_FORMAT = "coopenv-policy/3"
+POLICY_FORMAT = "coopenv-policy/4"
 # Earlier formats, for the error that says why such a file does not load.
 _RETIRED_FORMATS = {"coopenv-policy/1": "four request levels and the observation layout before channel conditions",
-                    "coopenv-policy/2": "the observation layout before each slot's link delay"}
+                    "coopenv-policy/2": "the observation layout before each slot's link delay",
+                    "coopenv-policy/3": "the observation layout before the shared medium's queues and load, and each "
+                                        "slot's map age and time in range"}
 # Bounds on what a policy file may describe, checked before any space or network is built from it.
 MAX_POLICY_BYTES = 64 << 20  # the file on disk and its zip entries inflated; the shipped policy has 76 kB
 MAX_PARTNERS = 256  # partner slots (a scene's CAVs but one)

@@ -304,7 +304,7 @@ def test_under_harsh_the_long_links_lose_messages_and_a_receiver_that_lost_all_f
     # highway-env's own intersection traffic, whose seed 0 spreads the CAVs out to the loss curve's distances
     sparse = {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}
     env = coopenv.parallel_env(**{**FAST, "max_cycles": 8}, conditions="harsh", budget="dsrc-27",
-                               source_options=sparse)
+                               source_options=sparse, shared_channel=False, memory=0)
     record = spied(env)
     env.reset(seed=0)
     lost = kept = all_lost = fused = 0

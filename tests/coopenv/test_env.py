@@ -190,7 +190,8 @@ def test_shared_channel_caps_the_airtime():
 def test_more_data_finds_more():
     # room for one full map (401 kB on the default 89.6 m square) per receiver; a 32-channel LiDAR
     env = coopenv.parallel_env(detector="oracle", budget=500_000, cost_weight=0.0, drop_penalty=0.0,
-                               quality="recall", cache=1, max_cycles=12, conditions="ideal")
+                               quality="recall", cache=1, max_cycles=12, conditions="ideal", shared_channel=False,
+                               memory=0)
     totals = {}
     for level in (0, 1, 2, 3, 4, 5):
         env.reset(seed=4)
@@ -269,7 +270,7 @@ def test_the_bev_raster_shows_own_detections_and_the_partners():
 
 
 def test_whom_mode_asks_the_chosen_partner_for_its_full_map():
-    env = coopenv.parallel_env(action_mode="whom", budget=900_000, **FAST)  # one full map with its flow each
+    env = coopenv.parallel_env(action_mode="whom", budget=900_000, shared_channel=False, **FAST)  # a full map each
     observations, _ = env.reset(seed=3)
     _, _, _, _, infos = env.step({a: np.array([1, 0, 0], dtype=np.int8) for a in env.agents})
     asked = 0

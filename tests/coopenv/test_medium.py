@@ -140,3 +140,83 @@ def test_queues_and_memory_give_the_same_rewards_live_pre_rolled_and_remembered(
     cached = coopenv.parallel_env(cache=EpisodeCache(1), **scene)
     assert rewards(cached) == live == rewards(cached)  # the second run reads the fusion memo
     assert rewards(coopenv.parallel_env(cache=EpisodeCache(1), fusion_memo=0, **scene)) == live
+
+
+def test_the_observation_tells_what_each_partner_sent_how_long_ago_and_what_waits():
+    """Per slot, by partner (whatever slot it moves to): the age of its last data and of its last map, its time in
+    range, whether its queue holds a message for the receiver; per agent its own queue and the medium's load."""
+    from coopenv.observation import EGO, SLOT, slot_features
+
+    env = coopenv.parallel_env(budget=100_000, conditions="ideal", **SCENE)
+    observations, _ = env.reset(seed=1)
+    column = {name: SLOT.index(name) for name in ("age", "map_age", "tracked", "waiting")}
+    first = slot_features(observations["cav0"])
+    valid = first[:, SLOT.index("valid")] > 0
+    assert (first[valid, column["age"]] == 1).all() and (first[valid, column["map_age"]] == 1).all()
+    assert (first[valid, column["tracked"]] == 0).all() and (first[valid, column["waiting"]] == 0).all()
+    assert observations["cav0"][EGO.index("load")] == 0 and observations["cav0"][EGO.index("backlog")] == 0
+    # Everyone asks its nearest partner for a 10 % map: a frame cannot carry them all, some wait in the queue.
+    observations, _, _, _, infos = env.step({a: np.array([SPARSE_10, 1, 0]) for a in env.agents})
+    view = env.unwrapped._now()
+    for agent, info in infos.items():
+        slots = slot_features(observations[agent])
+        i = view.index[agent]
+        for s, k in enumerate(view.slots[i].tolist()):
+            if k < 0:
+                continue
+            was = int(np.flatnonzero(info["partner"] == env.possible_agents.index(view.ids[k]))[0]) \
+                if (info["partner"] == env.possible_agents.index(view.ids[k])).any() else None
+            arrived = was is not None and bool(info["arrived"][was])
+            got_map = arrived and info["served"][was] >= 2
+            assert slots[s, column["age"]] == (0.0 if arrived else 1.0)
+            assert slots[s, column["map_age"]] == (0.0 if got_map else 1.0)
+            assert slots[s, column["tracked"]] == pytest.approx(0.1 if was is not None else 0.0)
+            assert slots[s, column["waiting"]] == float(was is not None and bool(info["queued"][was]))
+        assert observations[agent][EGO.index("load")] == pytest.approx(info["airtime_bytes"] / 100_000)
+    own = {a: sum(m.cost for m in env.unwrapped.channel.backlog.messages if m.sender == a) for a in env.agents}
+    assert any(own.values())
+    for agent in env.agents:
+        assert observations[agent][EGO.index("backlog")] == pytest.approx(own[agent] / 100_000)
+
+
+def test_a_snapshot_brings_the_episode_back_queue_memory_and_observations_included():
+    env = coopenv.parallel_env(budget=100_000, conditions="v2x-vit", cache=1, **SCENE)
+    env.reset(seed=1)
+    actions = {a: np.array([SPARSE_10, 1, 0]) for a in env.agents}
+    env.step(actions)
+    snapshot = env.snapshot()
+    first = env.step(actions)
+    env.step({a: np.array([FULL, FULL, 1]) for a in env.agents})
+    env.restore(snapshot)
+    again = env.step(actions)
+    for one, other in zip(first, again, strict=True):
+        assert one.keys() == other.keys()
+        for agent in one:
+            if isinstance(one[agent], dict):
+                for key in one[agent]:
+                    np.testing.assert_array_equal(one[agent][key], other[agent][key], err_msg=key)
+            else:
+                np.testing.assert_array_equal(one[agent], other[agent])
+    live = coopenv.parallel_env(budget=100_000, **SCENE)
+    live.reset(seed=1)
+    with pytest.raises(ValueError, match="pre-rolled"):
+        live.snapshot()
+
+
+def test_the_clairvoyant_with_a_horizon_steps_ahead_and_leaves_the_episode_as_it_was():
+    from coopenv.clairvoyant import Clairvoyant
+
+    config = {**SCENE, "budget": 100_000, "cache": 1}
+    searched, plain = coopenv.parallel_env(**config), coopenv.parallel_env(**config)
+    observations, _ = searched.reset(seed=2)
+    plain.reset(seed=2)
+    bound = Clairvoyant(horizon=3)
+    for _ in range(3):
+        before = bound.previews
+        actions = bound.act_all(searched, observations)
+        assert bound.previews > before
+        observations, rewards, _, _, _ = searched.step(actions)
+        _, expected, _, _, _ = plain.step(actions)
+        assert rewards == expected  # the lookahead's steps were undone
+    with pytest.raises(ValueError, match="horizon"):
+        Clairvoyant(horizon=0)

@@ -43,8 +43,8 @@ def test_preview_gives_the_steps_rewards_and_changes_nothing(shared_channel, cac
         previewed.preview({})
 
 
-@pytest.mark.parametrize("config, independent", [({}, True), ({"shared_channel": True}, False),
-                                                 ({"team_reward": True}, False)])
+@pytest.mark.parametrize("config, independent", [({"shared_channel": False}, True), ({}, False),
+                                                 ({"shared_channel": False, "team_reward": True}, False)])
 def test_independent_rewards_hold_where_the_env_says_so(config, independent):
     """With a budget per receiver and no team reward, what the others ask never changes an agent's reward."""
     env = coopenv.parallel_env(**SCENE, budget=30_000, **config)

@@ -71,7 +71,7 @@ def test_evaluate_runs_the_clairvoyant_bound_only_when_asked(capsys):
     (["demo", "--frames", "0"], "--frames"),
     (["evaluate", "--episodes", "0"], "--episodes"),
     (["coop-synth", "--out", "x", "--splits", "nope"], "unknown splits"),
-    (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-sada-gate"], "--init"),
+    (["train-policy", "--out", "x", "--engine", "rllib", "--init", "ppo-lite-wide-sada-gate"], "--init"),
     (["train-policy", "--out", "x", "--threads", "0"], "--threads"),
     (["train-policy", "--out", "x", "--engine", "rllib", "--threads", "2"], "--threads is for the sb3 engine"),
     (["train-policy", "--out", "x", "--processes", "0"], "--processes"),
@@ -139,12 +139,12 @@ def test_the_channel_flags_reach_the_environments_keywords():
     parser = argparse.ArgumentParser()
     _channel_arguments(parser)
     assert _channel_config(parser.parse_args([])) == {
-        "shared_channel": False, "memory": 0, "box_compensation": True, "late_merge": "own-first",
+        "shared_channel": True, "memory": 2, "box_compensation": True, "late_merge": "own-first",
         "box_alignment": True, "map_compensation": "auto"}
-    flags = ["--shared-channel", "--memory", "2", "--no-box-compensation", "--late-merge", "score",
+    flags = ["--per-receiver", "--memory", "0", "--no-box-compensation", "--late-merge", "score",
              "--no-box-alignment", "--map-compensation", "object-motion"]
     assert _channel_config(parser.parse_args(flags)) == {
-        "shared_channel": True, "memory": 2, "box_compensation": False, "late_merge": "score",
+        "shared_channel": False, "memory": 0, "box_compensation": False, "late_merge": "score",
         "box_alignment": False, "map_compensation": "object-motion"}
     with pytest.raises(SystemExit):
         parser.parse_args(["--memory", "11"])

@@ -164,10 +164,12 @@ def test_a_short_ppo_run_beats_requesting_nothing_boxes_and_random_on_held_out_s
     where2comm and the constant smallest map from everyone (the others score below boxes on these seeds:
     all-full and nearest-k below nothing, knapsack as boxes, when2com below). Its actions follow its observations
     (a network that ignores them, one constant action, can score as the constant rule but is not what PPO
-    learned). In the world these claims were measured in: lite's 64 m square, highway-env's own traffic."""
+    learned). In the world these claims were measured in: lite's 64 m square, highway-env's own traffic, a budget
+    per receiver without a memory."""
     from coopenv.backends import OracleBackend
 
     config = {"detector": OracleBackend("lite"), "max_cycles": 20, "cache": 4, "episode_seeds": 4,
+              "shared_channel": False, "memory": 0,
               "source_options": {"env_config": {"initial_vehicle_count": 10, "spawn_probability": 0.6}}}
     model = train("ppo", total_timesteps=4096, env_config=config, n_envs=2, seed=0, progress_bar=False,
                   algo_kwargs={"n_steps": 256, "batch_size": 256, "gamma": 0.0})
@@ -217,14 +219,14 @@ def test_copies_with_their_own_budgets_share_one_detector_and_cache():
     assert len(inner[0]._cache) <= 2
 
 
-SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-sada-gate.pt"
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-wide-sada-gate.pt"
 
 
 @pytest.mark.parametrize("change, message", [
     ({"partners": 10**7}, "partners must be an integer from 1 to 256, got 10000000"),
     ({"partners": "3"}, "partners must be an integer from 1 to 256, got '3'"),
     ({"observation": "dict", "bev_size": 10**5}, "bev_size must be an integer from 1 to 1024"),
-    ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 63 inputs"),
+    ({"net_arch": {"pi": [1 << 20, 1 << 20], "vf": [64]}}, "its net_arch needs at least .* weights for 74 inputs"),
     ({"net_arch": "64x64"}, "net_arch must be"),
     ({"levels": 5}, "levels must be a list of sparse cell fractions, got 5"),
     ({"levels": [0.5, 0.1]}, "levels must be distinct ascending fractions"),
@@ -248,7 +250,8 @@ def test_policy_files_with_wrong_types_or_sizes_are_named_before_anything_is_bui
 
 
 @pytest.mark.parametrize("version, layout", [("coopenv-policy/1", "four request levels"),
-                                             ("coopenv-policy/2", "before each slot's link delay")])
+                                             ("coopenv-policy/2", "before each slot's link delay"),
+                                             ("coopenv-policy/3", "before the shared medium's queues")])
 def test_a_policy_file_of_an_earlier_format_says_to_retrain(tmp_path, version, layout):
     import torch
 
@@ -265,7 +268,7 @@ def test_policy_files_with_objects_are_refused_without_the_unsafe_hint(tmp_path)
     from policies.sb3 import load_policy
 
     # len, not print: Ray (imported by other tests of the session) replaces builtins.print with its own
-    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/3", "hook": len}, protocol=2))
+    (tmp_path / "p.pt").write_bytes(pickle.dumps({"format": "coopenv-policy/4", "hook": len}, protocol=2))
     with pytest.raises(ValueError, match="p.pt: not a valid policy file for this project") as error:
         load_policy(tmp_path / "p.pt")
     assert "GLOBAL len" in str(error.value)

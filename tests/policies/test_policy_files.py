@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-sada-gate.pt"
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "policies" / "weights" / "ppo-lite-wide-sada-gate.pt"
 SMALL_RUN = {"detector": "oracle", "episodes": 1, "max_cycles": 2}
 
 
@@ -52,7 +52,8 @@ def test_a_policy_file_over_its_bound_is_refused_before_it_is_read(tmp_path, mon
     assert policies.sb3.MAX_POLICY_BYTES < perception.models.checkpoint.MAX_DETECTOR_BYTES
     monkeypatch.setattr(policies.sb3, "MAX_POLICY_BYTES", 1000)
     monkeypatch.setattr(perception.models.checkpoint.torch, "load", lambda *a, **k: pytest.fail("torch.load ran"))
-    with pytest.raises(ValueError, match=r"ppo-lite-sada-gate.pt: not a valid policy file .*more than the 1000 bytes"):
+    with pytest.raises(ValueError,
+                       match=r"ppo-lite-wide-sada-gate.pt: not a valid policy file .*more than the 1000 bytes"):
         load_policy(SHIPPED_POLICY)
 
 
@@ -125,7 +126,7 @@ def test_the_shipped_policy_binds_to_the_default_environment():
     from coopenv.coop_perception import CoopPerceptionEnv
     from policies.pretrained import load_pretrained_policy
 
-    load_pretrained_policy("ppo-lite-sada-gate").check_env(CoopPerceptionEnv(detector="oracle"))
+    load_pretrained_policy("ppo-lite-wide-sada-gate").check_env(CoopPerceptionEnv(detector="oracle"))
 
 
 def test_training_checkpoints_are_written_atomically(tmp_path, monkeypatch):
