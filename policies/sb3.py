@@ -328,7 +328,7 @@ _RETIRED_FORMATS = {"coopenv-policy/1": "four request levels and the observation
                     "coopenv-policy/3": "the observation layout before the shared medium's queues and load, and each "
                                         "slot's map age and time in range"}
 # Bounds on what a policy file may describe, checked before any space or network is built from it.
-MAX_POLICY_BYTES = 64 << 20  # the file on disk and its zip entries inflated; the shipped policy has 76 kB
+MAX_POLICY_BYTES = 64 << 20  # the file on disk and its zip entries inflated; the shipped policy has 82 kB
 MAX_PARTNERS = 256  # partner slots (a scene's CAVs but one)
 _MAX_LAYERS = 16  # hidden layers of each of net_arch's pi and vf
 _DESCRIPTION = ("partners", "levels", "action_mode", "observation", "bev_size", "net_arch", "state_dict")
