@@ -24,7 +24,7 @@ import numpy as np
 from coopenv.backends import Delivery, Previous
 from coopenv.comm import Allocation, Link, MessageLevels, PayloadSizes, allocate
 from coopenv.conditions import Conditions, FrameDraws
-from coopenv.medium import Backlog, Message, domains, schedule
+from coopenv.medium import Backlog, Message, schedule
 from coopenv.observation import FrameView
 from perception.datasets.latency import delayed_frame
 from perception.utils.geometry import relative
@@ -74,6 +74,11 @@ class Served:
         when asked for; ``costs``: the frame's (n, levels) bytes per level)."""
         held = self.sent_bytes.get(receiver, {})
         return int(held[sender]) if sender in held else int(costs[sender][self.transmitted[receiver][sender]])
+
+    def on_air(self, receiver: int) -> tuple[int, int]:
+        """The bytes on the air in ``receiver``'s medium this frame and left in its queues after it (per receiver:
+        the bytes it took in, and none)."""
+        return self.medium.get(receiver, (int(self.allocation.bytes[receiver]), 0))
 
     def arrived(self, receiver: int) -> Iterable[int]:
         """The senders whose message reached ``receiver``."""
@@ -265,7 +270,7 @@ class Channel:
         of vehicles in range (:func:`coopenv.medium.schedule`), the new ones that wait prepared now (their data
         are the ones asked for), those that leave the queue delivered older by the frames they waited."""
         new = self._new_messages(view, requests)
-        group = domains(view.slots)
+        group = view.group
         talking = (view.slots >= 0).any(axis=1)
         handshakes = self.payload.handshake(np.array([len(d) for d in view.ego_detections])) * talking
         sent, waiting, dropped, airtime = [], [], [], {}

@@ -451,8 +451,7 @@ class CoopPerceptionEnv(ParallelEnv):
                 partner.data = self._t
                 if self.levels.kind(served.transmitted[i][k]) != "boxes":
                     partner.map = self._t
-            on_air = served.medium[i][0] if i in served.medium else served.allocation.bytes[i]
-            self._load[agent] = float(on_air) / self.budget
+            self._load[agent] = served.on_air(i)[0] / self.budget
         live = [view.index[a] for a in self.agents]
         kinds = {i: {k: self.levels.kind(level) for k, level in got.items()} for i, got in served.transmitted.items()}
         self._last = {"kinds": kinds, "arrived": {i: set(served.arrived(i)) for i in kinds},

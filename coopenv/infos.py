@@ -93,7 +93,7 @@ def flat_infos(record: StepRecord, agents: Sequence[str], possible_agents: Seque
         slots = view.slots[i]
         got, lost = served.transmitted[i], set(served.lost[i])
         arrived, waits, held = set(served.arrived(i)), set(served.queued.get(i, ())), served.held.get(i, {})
-        airtime, backlog = served.medium.get(i, (int(served.allocation.bytes[i]), 0))
+        airtime, backlog = served.on_air(i)
         requested = np.where(slots >= 0, np.asarray(record.requests.per_slot[agent], np.int64), NOTHING)
         level = np.zeros(partners, np.int64)
         link_bytes = np.zeros(partners, np.int64)
@@ -147,7 +147,7 @@ def rich_infos(record: StepRecord, agents: Sequence[str], level_names: Sequence[
                      if level != NOTHING and k >= 0}
         served_names = {ids[k]: level_names[level] for k, level in got.items()}
         lost, waits = served.lost[i], {ids[k] for k in served.queued.get(i, ())}
-        airtime, backlog = served.medium.get(i, (taken[i], 0))
+        airtime, backlog = served.on_air(i)
         gt_boxes, gt_labels = view.ground_truth[i]
         detections = record.detections[j]
         infos[agent] = {

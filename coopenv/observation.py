@@ -96,6 +96,7 @@ class FrameView:
     relative: np.ndarray  # (n, n, 4, 4) receiver_from_sender
     index: dict[str, int] = field(init=False)  # each CAV id's index (built once, read every stage)
     valid: np.ndarray = field(init=False)  # (n, K) which slots hold a partner
+    group: np.ndarray = field(init=False)  # (n,) the shared medium each vehicle is on (coopenv.medium.domains)
     # The channel's record of the frame (coopenv.channel.FrameLinks: its draws, reported poses, each link's outcome),
     # made on first use and kept with the view.
     links: object | None = field(init=False, repr=False)
@@ -105,6 +106,7 @@ class FrameView:
     def __post_init__(self):
         self.index = {cav_id: k for k, cav_id in enumerate(self.ids)}
         self.valid = self.slots >= 0
+        self.group = domains(self.slots)
         self.links = None
         self.velocities = None
 
@@ -137,7 +139,8 @@ def build_view(frame: Frame, state: object, ego_detections: list[Detections], gr
     speed = np.array([frame.cavs[i].speed for i in ids], dtype=float)
     mean_score = np.array([d.scores.mean() if len(d) else 0.0 for d in ego_detections])
     max_score = np.array([d.scores.max() if len(d) else 0.0 for d in ego_detections])
-    room = np.maximum(budget - handshake_in, 1) if not shared else _shares(slots, payload.handshake(n_boxes), budget)
+    room = np.maximum(budget - handshake_in, 1) if not shared else \
+        _shares(domains(slots), (slots >= 0).any(axis=1) * payload.handshake(n_boxes), budget)
     own = np.stack([np.clip(speed / 30.0, 0, 2), np.log1p(points) / _POINTS_SCALE, np.clip(n_boxes / 50.0, 0, 1),
                     mean_score, max_score, np.clip(handshake_in / budget, 0, _COST_CAP), np.zeros(n), np.zeros(n)],
                    axis=1)
@@ -162,13 +165,11 @@ def build_view(frame: Frame, state: object, ego_detections: list[Detections], gr
                      relative)
 
 
-def _shares(slots: np.ndarray, handshakes: np.ndarray, frame_bytes: int) -> np.ndarray:
-    """(n,) each vehicle's share of one shared medium's frame: what the handshakes of the vehicles in its group
-    that talk leave, over the group's vehicles (at least a byte)."""
-    group = domains(slots)
-    talking = (slots >= 0).any(axis=1)
-    sent = np.bincount(group, weights=handshakes * talking, minlength=len(slots))
-    members = np.bincount(group, minlength=len(slots))
+def _shares(group: np.ndarray, handshakes: np.ndarray, frame_bytes: int) -> np.ndarray:
+    """(n,) each vehicle's share of one shared medium's frame: what the ``handshakes`` on the air in its ``group``
+    leave, over the group's vehicles (at least a byte)."""
+    sent = np.bincount(group, weights=handshakes, minlength=len(group))
+    members = np.bincount(group, minlength=len(group))
     return np.maximum((frame_bytes - sent[group]) / members[group], 1.0)
 
 
